@@ -223,6 +223,17 @@ def bench_sim(
     _emit(run(vehicles=vehicles, panda_seconds=seconds), as_json)
 
 
+@bench_app.command("web")
+def bench_web(
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    seconds: Annotated[float, typer.Option(help="seconds of live trial measured")] = 20.0,
+) -> None:
+    """The study app with a live headless Chromium: input Hz, scene updates/s, loop jitter, RSS."""
+    from app.bench_web import bench_web as run
+
+    _emit(run(seconds=seconds, progress=not as_json), as_json)
+
+
 def _checkpoints(diffusion: Path | None, state_based: Path | None) -> dict[str, Any]:
     return {"diffusion": diffusion, "state-based": state_based}
 

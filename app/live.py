@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from sqlalchemy import select
@@ -39,7 +39,7 @@ from study.db import transaction
 from study.errors import CopilotUnavailableError, NotFoundError, StateError, StudyError
 from study.models import Participant, Study, Trial
 from study.pages import Flow, SessionView, run_next_trial
-from study.runner import TrialControl, TrialPlan, WallClock, make_trial_env
+from study.runner import TickStats, TrialControl, TrialPlan, WallClock, make_trial_env
 from study.store import hash_token
 
 log = logging.getLogger(__name__)
@@ -74,6 +74,7 @@ class TrialRun:
     stutters: int = 0
     message: str = ""  # for the participant
     detail: str = ""  # for the experimenter
+    ticks: TickStats = field(default_factory=TickStats, repr=False)  # period start times
 
     def time_left_s(self, now: float) -> float | None:
         if self.phase != "running" or self.started is None:
@@ -393,7 +394,7 @@ class LiveManager:
             self.flow,
             live.session_id,
             source,
-            clock=WallClock(),
+            clock=WallClock(run.ticks),
             control=control,
             env_factory=factory,
             on_frame=on_frame,
@@ -504,7 +505,9 @@ class LiveManager:
         return out
 
     def snapshot(self, live: LiveSession) -> dict[str, Any]:
-        """One row of the admin's live list (condition labels included)."""
+        """One row of the admin's live list (condition labels included), with the counters
+        ``disco bench web`` reads: ``input_received``, ``viewer_updates`` and, for the trial,
+        ``ticks`` (:meth:`study.runner.TickStats.summary` of its control periods)."""
         stats = live.channel.stats()
         run = live.run
         try:
@@ -523,17 +526,19 @@ class LiveManager:
             "position": position,
             "n_trials": n,
             "input_hz": round(stats.rate_hz, 1),
+            "input_received": stats.received,
             "input_connections": stats.connections,
             "input_dropped": sum(stats.dropped.values()),
             "input_last_error": stats.last_error,
             "viewer_clients": len(live.viewer.server.get_clients()) if live.viewer else 0,
+            "viewer_updates": live.viewer.view.updates if live.viewer else 0,
             "trials_run": live.trials_run,
             "run": None,
         }
         if run is not None:
-            r = asdict(run)
-            for k in ("countdown_until", "started", "last_frame", "ended"):
-                r.pop(k)
+            hidden = ("countdown_until", "started", "last_frame", "ended", "ticks")
+            r = {f.name: getattr(run, f.name) for f in fields(run) if f.name not in hidden}
+            r["ticks"] = run.ticks.summary(run.control_dt)
             r["loop_hz"] = _round(run.loop_hz())
             r["time_left_s"] = _round(run.time_left_s(time.monotonic()))
             r["max_gap_s"] = round(run.max_gap_s, 3)

@@ -5,11 +5,15 @@ Every route here except the login form needs a valid admin session: pages redire
 session's CSRF token (form field ``csrf`` or header ``X-CSRF-Token``): 403 without it.
 
 Pages: the study list; a new study from a form (task and the main options) or pasted TOML;
-a study (conditions and whether their copilots can run, participants and their session state,
-new participant links — shown once, since only their hashes are stored —, the long-table CSV,
-the analysis, pilot bots); live sessions (step, trial, condition, input rate, loop rate, late
-control periods, copilot stutters; pause / resume, abort the trial with a reason, end the
-session).
+editing a study with the same form (every field until a participant opens a link, then only
+the name: :func:`study.store.update_study`); a study (conditions and whether their copilots can
+run, participants and their session state, new participant links — shown once, since only their
+hashes are stored —, the trials that ran with a Replay link each, the long-table CSV, the
+analysis, pilot bots); a trial replay (:mod:`app.replay`, a viser view with Play / Pause and a
+frame slider); live sessions (step, trial, condition, input rate, loop rate, late control
+periods, copilot stutters; pause / resume, abort the trial with a reason, end the session).
+The live rows of the API also carry the counters ``disco bench web`` reads (accepted input
+messages, viewer pose updates, the control loop's tick jitter).
 """
 
 from __future__ import annotations
@@ -20,7 +24,6 @@ import subprocess
 import sys
 import threading
 import time
-import tomllib
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
@@ -31,12 +34,12 @@ from sqlalchemy import func, select
 
 from app.auth import AdminSession, NeedLogin
 from app.goals import goal_prompt
+from app.study_forms import NEW_STUDY_DEFAULTS, config_from_form, edit_form_values
 from app.web import Form, check_same_origin, read_form, redirect, render
-from study.config import StudyConfig
 from study.db import transaction
 from study.errors import StateError, StudyConfigError
-from study.models import Participant, Study, StudySession, Trial
-from study.store import add_participant, create_study, get_study
+from study.models import Condition, Participant, Study, StudySession, Trajectory, Trial
+from study.store import add_participant, create_study, get_study, study_config, update_study
 
 MAX_PARTICIPANTS_PER_REQUEST = 200
 MAX_BOTS_PER_JOB = 20
@@ -209,6 +212,37 @@ def _condition_rows(study: Study) -> list[dict[str, Any]]:
     return rows
 
 
+MAX_TRIALS_LISTED = 500
+
+
+def _run_trials(db: Any, study_id: int) -> list[dict[str, Any]]:
+    """The study's trials that ran (stored frames: they can be replayed), newest first."""
+    q = (
+        select(Trial, Participant.code, Condition.label, Trajectory.n_frames)
+        .join(StudySession, StudySession.id == Trial.session_id)
+        .join(Participant, Participant.id == StudySession.participant_id)
+        .join(Condition, Condition.id == Trial.condition_id)
+        .join(Trajectory, Trajectory.trial_id == Trial.id)
+        .where(StudySession.study_id == study_id)
+        .order_by(Trial.id.desc())
+        .limit(MAX_TRIALS_LISTED)
+    )
+    return [
+        {
+            "id": t.id,
+            "participant": code,
+            "practice": bool(t.is_practice),
+            "position": t.position,
+            "condition": label,
+            "goal": t.goal,
+            "status": t.status,
+            "outcome": t.outcome,
+            "n_frames": n,
+        }
+        for t, code, label, n in db.execute(q)
+    ]
+
+
 def _study_detail(request: Request, study_id: int) -> dict[str, Any]:
     with transaction(_server(request).engine) as db:
         study = get_study(db, study_id)
@@ -246,93 +280,13 @@ def _study_detail(request: Request, study_id: int) -> dict[str, Any]:
             "name": study.name,
             "task": study.task,
             "seed": study.seed,
+            "trials": _run_trials(db, study_id),
             "created_at": study.created_at.isoformat(timespec="seconds"),
             "code_version": study.code_version,
             "config": study.config,
             "conditions": _condition_rows(study),
             "participants": participants,
         }
-
-
-# ----------------------------------------------------------------------------- study forms
-def _number(form: Form, name: str, kind: type = float, optional: bool = False) -> Any:
-    raw = form.get(name, "").strip()
-    if raw == "":
-        if optional:
-            return None
-        raise StudyConfigError(f"{name}: a value is required")
-    try:
-        return kind(raw)
-    except ValueError:
-        what = "a whole number" if kind is int else "a number"
-        raise StudyConfigError(f"{name}: must be {what} (got {raw!r})") from None
-
-
-def config_from_form(form: Form) -> StudyConfig:
-    """A study config from the new-study form, or from its pasted TOML when given."""
-    pasted = form.get("toml", "").strip()
-    if pasted:
-        try:
-            data = tomllib.loads(pasted)
-        except tomllib.TOMLDecodeError as exc:
-            raise StudyConfigError(f"cannot parse the pasted TOML: {exc}") from None
-        return StudyConfig.parse(data, source="pasted study config")
-    data: dict[str, Any] = {"task": form.get("task", "")}
-    if form.get("name", "").strip():
-        data["name"] = form["name"].strip()
-    data["trials_per_condition"] = _number(form, "trials_per_condition", int)
-    limit = _number(form, "time_limit_s", float, optional=True)
-    if limit is not None:
-        data["time_limit_s"] = limit
-    data["practice"] = {"duration_s": _number(form, "practice_s", float)}
-    data["corruption"] = {"kind": form.get("corruption", "paper")}
-    data["order_scheme"] = form.get("order_scheme", "randomized-interleaved")
-    conditions: list[dict[str, Any]] = []
-    if form.get("c_none"):
-        conditions.append({"label": "No Copilot", "copilot": "none"})
-    if form.get("c_sb"):
-        conditions.append(
-            {
-                "label": "State-Based Copilot",
-                "copilot": "state-based",
-                "gamma": _number(form, "sb_gamma"),
-            }
-        )
-    if form.get("c_disco"):
-        conditions.append(
-            {
-                "label": "DiSCo",
-                "copilot": "disco",
-                "gamma": _number(form, "disco_gamma"),
-                "rho": _number(form, "disco_rho"),
-                "beta": _number(form, "disco_beta"),
-                "seeding": form.get("disco_seeding", "user"),
-            }
-        )
-    if not conditions:
-        raise StudyConfigError("choose at least one condition")
-    data["conditions"] = conditions
-    return StudyConfig.parse(data, source="study form")
-
-
-NEW_STUDY_DEFAULTS = {
-    "task": "block-choice",
-    "name": "",
-    "trials_per_condition": "4",
-    "time_limit_s": "",
-    "practice_s": "300",
-    "corruption": "paper",
-    "order_scheme": "randomized-interleaved",
-    "c_none": "1",
-    "c_sb": "1",
-    "c_disco": "1",
-    "sb_gamma": "0.3",
-    "disco_gamma": "0.3",
-    "disco_rho": "1.0",
-    "disco_beta": "0.3",
-    "disco_seeding": "user",
-    "toml": "",
-}
 
 
 # ----------------------------------------------------------------------------- actions
@@ -498,19 +452,71 @@ def admin_router() -> APIRouter:
         return _new_study_page(request, admin, dict(NEW_STUDY_DEFAULTS))
 
     def _new_study_page(
-        request: Request, admin: AdminSession, values: dict[str, str], error: str = ""
+        request: Request,
+        admin: AdminSession,
+        values: dict[str, str],
+        error: str = "",
+        status_code: int | None = None,
+        **edit: Any,
     ) -> Response:
         from sim.tasks import TASK_NAMES
 
         return render(
             request,
             "admin_study_new.html",
-            status_code=400 if error else 200,
+            status_code=status_code or (400 if error else 200),
             admin=admin,
             values=values,
             tasks=TASK_NAMES,
             error=error,
+            **edit,
         )
+
+    def _edit_page(
+        request: Request,
+        admin: AdminSession,
+        study_id: int,
+        values: dict[str, str] | None = None,
+        error: str = "",
+        status_code: int | None = None,
+    ) -> Response:
+        with transaction(_server(request).engine) as db:
+            study = get_study(db, study_id)
+            stored = study_config(study)
+            sessions = int(
+                db.scalar(select(func.count()).where(StudySession.study_id == study_id)) or 0
+            )
+        needs_toml = False
+        if values is None:
+            values, needs_toml = edit_form_values(stored)
+        return _new_study_page(
+            request,
+            admin,
+            values,
+            error=error,
+            status_code=status_code,
+            study_id=study_id,
+            sessions=sessions,
+            needs_toml=needs_toml,
+        )
+
+    @router.get("/studies/{study_id}/edit")
+    def edit_study_form(request: Request, admin: Admin, study_id: int) -> Response:
+        return _edit_page(request, admin, study_id)
+
+    @router.post("/studies/{study_id}/edit")
+    def edit_study(
+        request: Request, admin: Admin, study_id: int, form: Annotated[Form, Depends(read_form)]
+    ) -> Response:
+        check_csrf(request, admin, form)
+        try:
+            cfg = config_from_form(form)
+            update_study(_server(request).engine, study_id, cfg)
+        except (StudyConfigError, StateError) as exc:
+            values = {**{k: "" for k in ("c_none", "c_sb", "c_disco")}, **dict(form)}
+            code = 409 if isinstance(exc, StateError) else 400
+            return _edit_page(request, admin, study_id, values, str(exc), status_code=code)
+        return redirect(f"/admin/studies/{study_id}")
 
     @router.post("/studies")
     def create(
@@ -536,6 +542,19 @@ def admin_router() -> APIRouter:
             s=detail,
             jobs=jobs,
             config_json=json.dumps(detail["config"], indent=2),
+        )
+
+    @router.get("/studies/{study_id}/trials/{trial_id}/replay")
+    def replay_page(request: Request, admin: Admin, study_id: int, trial_id: int) -> Response:
+        server = _server(request)
+        replay = server.replays.open(trial_id, study_id)
+        return render(
+            request,
+            "admin_replay.html",
+            admin=admin,
+            r=replay.data.summary,
+            token=replay.token,
+            view_url=server.view_url(request, replay.token),
         )
 
     @router.post("/studies/{study_id}/participants")
@@ -669,13 +688,28 @@ def admin_api_router() -> APIRouter:
 
     @router.get("/studies/{study_id}")
     def api_study(request: Request, study_id: int) -> dict[str, Any]:
-        """One study: config, conditions (and whether their copilots can run), participants."""
+        """One study: config, conditions (and whether their copilots can run), participants,
+        the trials that ran (newest first, at most 500; each can be replayed)."""
         return _study_detail(request, study_id)
 
     @router.get("/live")
     def api_live(request: Request) -> list[dict[str, Any]]:
-        """Live sessions: step, trial in flight, condition, input rate, loop rate, stutters."""
+        """Live sessions: step, trial in flight, condition, input rate and count, viewer pose
+        updates, loop rate, tick jitter (``run.ticks``), stutters."""
         return _live_rows(request)
+
+    @router.get("/trials/{trial_id}/replay")
+    def api_replay(request: Request, trial_id: int) -> dict[str, Any]:
+        """Open (or reuse) the replay of a stored trial: its viewer path and facts (frames,
+        whether the re-simulation matches the stored observations)."""
+        server = _server(request)
+        replay = server.replays.open(trial_id)
+        return {
+            **replay.data.summary,
+            "token": replay.token,
+            "view_path": f"/view/{replay.token}/",
+            "view_url": server.view_url(request, replay.token),
+        }
 
     @router.get("/jobs")
     def api_jobs(request: Request, study: Annotated[int | None, Query()] = None) -> list[dict]:

@@ -16,6 +16,7 @@ both ports and runs until interrupted, stopping live trials cleanly (recorded as
 
 from __future__ import annotations
 
+import gc
 import logging
 import re
 import socket
@@ -98,12 +99,22 @@ class DiscoServer:
         default_factory=lambda: Jinja2Templates(directory=str(TEMPLATES_DIR))
     )
     jobs: Any = None  # app.routes_admin.BotJobs
+    replays: Any = None  # app.replay.ReplayManager
 
     @property
     def admin_cookie(self) -> str:
         """Cookies are per host, not per port: name them after the port so two servers on one
         host keep their admin sessions apart."""
         return f"disco_admin_{self.settings.port}"
+
+    def view_port_for(self, token: str) -> int | None:
+        """The viewer port behind ``/view/{token}/``: a participant's live view, or a trial
+        replay opened by an experimenter (``replay-…`` tokens); ``None`` refuses."""
+        if self.replays is not None:
+            port = self.replays.port_for(token)
+            if port is not None:
+                return port
+        return self.manager.viewer_port_for(token)
 
     def view_url(self, request: Request, token: str) -> str:
         """Where the participant page loads the viewer from (the view origin)."""
@@ -136,9 +147,11 @@ def build_server(settings: ServerSettings) -> DiscoServer:
         url=url,
         recovered=recovered,
     )
+    from app.replay import ReplayManager
     from app.routes_admin import BotJobs
 
     server.jobs = BotJobs(url)
+    server.replays = ReplayManager(engine)
     return server
 
 
@@ -154,6 +167,8 @@ def create_app(server: DiscoServer) -> FastAPI:
         server.manager.shutdown()
         if server.jobs is not None:
             server.jobs.shutdown()
+        if server.replays is not None:
+            server.replays.shutdown()
 
     app = FastAPI(
         title="disco-study",
@@ -170,7 +185,7 @@ def create_app(server: DiscoServer) -> FastAPI:
     app.include_router(admin_router())
     app.include_router(admin_api_router())
     app.include_router(input_router(server.manager.channel_for))
-    app.include_router(viser_proxy_router(server.manager.viewer_port_for))
+    app.include_router(viser_proxy_router(server.view_port_for))
     app.mount("/static", StaticFiles(directory=str(STATIC_DIR)), name="static")
 
     @app.get("/", include_in_schema=False)
@@ -444,6 +459,15 @@ def warm_up() -> None:
     import sim.panda  # noqa: F401  (MuJoCo, mink)
 
 
+def freeze_heap() -> None:
+    """Collect once, then move every object alive now (torch, MuJoCo, viser, the imports) to
+    the collector's permanent generation: a full collection then walks only what trials and
+    requests allocate. Measured with ``disco bench web``: full collections of the warmed-up
+    heap took up to ~230 ms and were the worst stalls of the 10 Hz loop."""
+    gc.collect()
+    gc.freeze()
+
+
 def display_host(host: str) -> str:
     """The host to print in links (a wildcard address becomes this machine's name)."""
     if host in ("0.0.0.0", "::", ""):
@@ -460,6 +484,7 @@ def serve(settings: ServerSettings, echo: Callable[[str], None] = print) -> None
         server = build_server(settings)
         demos = create_demo_studies(server, echo) if settings.demo_studies else []
         app = create_app(server)
+        freeze_heap()
         base = f"http://{display_host(settings.host)}:{settings.port}"
         if server.recovered:
             echo(f"recovered {len(server.recovered)} interrupted trial(s): recorded as aborted")

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, is_dataclass
 from dataclasses import replace as dc_replace
@@ -297,10 +298,52 @@ class Clock(Protocol):
     def wait_until(self, t: float) -> None: ...
 
 
+class TickStats:
+    """When each control period of a wall-clock loop really began (the last ``maxlen``).
+
+    :meth:`record` costs one deque append per period. :meth:`summary` gives the *jitter* — how
+    far each period (start to next start) was from the nominal one, ``|Δt − dt|`` — and the
+    *lateness* of each start behind its schedule (``t0 + i · dt``), as p50 / p99 / max in ms.
+    """
+
+    def __init__(self, maxlen: int = 6000) -> None:
+        self._starts: deque[float] = deque(maxlen=maxlen)
+        self._late: deque[float] = deque(maxlen=maxlen)
+        self._lock = threading.Lock()
+
+    def record(self, scheduled: float, actual: float) -> None:
+        """A period scheduled at ``scheduled`` began at ``actual`` (same clock, seconds)."""
+        with self._lock:
+            self._starts.append(actual)
+            self._late.append(max(0.0, actual - scheduled))
+
+    def __len__(self) -> int:
+        return len(self._starts)
+
+    def summary(self, period_s: float) -> dict[str, Any]:
+        """``n`` periods seen, ``jitter_{p50,p99,max}_ms`` and ``late_{p50,p99,max}_ms``
+        (``None`` until there are two starts)."""
+        with self._lock:
+            starts = np.fromiter(self._starts, dtype=np.float64, count=len(self._starts))
+            late = np.fromiter(self._late, dtype=np.float64, count=len(self._late))
+        out: dict[str, Any] = {"n": int(len(starts))}
+        jitter = np.abs(np.diff(starts) - period_s) * 1e3 if len(starts) > 1 else None
+        for name, values in (("jitter", jitter), ("late", late * 1e3 if len(late) > 1 else None)):
+            for label, q in (("p50", 50.0), ("p99", 99.0), ("max", 100.0)):
+                out[f"{name}_{label}_ms"] = (
+                    None if values is None else round(float(np.percentile(values, q)), 3)
+                )
+        return out
+
+
 class WallClock:
-    """Real time: ``wait_until`` sleeps; the deadline is wall time."""
+    """Real time: ``wait_until`` sleeps; the deadline is wall time. With ``ticks``, each
+    ``wait_until`` (one per control period) records when the period really began."""
 
     kind = "wall"
+
+    def __init__(self, ticks: TickStats | None = None) -> None:
+        self.ticks = ticks
 
     def now(self) -> float:
         return time.monotonic()
@@ -309,6 +352,8 @@ class WallClock:
         delay = t - time.monotonic()
         if delay > 0:
             time.sleep(delay)
+        if self.ticks is not None:
+            self.ticks.record(t, time.monotonic())
 
 
 class VirtualClock:

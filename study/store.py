@@ -18,8 +18,8 @@ from sqlalchemy.orm import Session
 from sim.version import code_version
 from study.config import ConditionConfig, StudyConfig, task_facts
 from study.db import transaction
-from study.errors import NotFoundError, StudyError
-from study.models import Condition, Event, Participant, Study
+from study.errors import NotFoundError, StateError, StudyError
+from study.models import Condition, Event, Participant, Study, StudySession
 
 
 def hash_token(token: str) -> str:
@@ -61,6 +61,55 @@ def create_study(engine: Engine, config: StudyConfig, actor: str = "admin") -> i
         db.flush()
         db.add(Event(study_id=study.id, actor=actor, kind="study-created", detail={}))
         return study.id
+
+
+EDITABLE_WITH_SESSIONS: frozenset[str] = frozenset({"name"})
+
+
+def update_study(
+    engine: Engine, study_id: int, config: StudyConfig, actor: str = "admin"
+) -> list[str]:
+    """Replace a study's stored config with ``config`` (resolved; the stored seed is kept when
+    ``config`` gives none); returns the top-level fields that changed.
+
+    Before any participant opened their link (no session) every field may change and the
+    conditions are rebuilt. Once a session exists its planned trials, seeds and data depend on
+    the config, so only :data:`EDITABLE_WITH_SESSIONS` may change; anything else raises
+    :class:`StateError` naming the fields and nothing is written.
+    """
+    with transaction(engine) as db:
+        study = get_study(db, study_id)
+        if config.seed is None:
+            config = config.model_copy(update={"seed": int(study.seed)})
+        resolved = config.resolved()
+        new = resolved.snapshot()
+        old = dict(study.config)
+        changed = sorted(k for k in set(new) | set(old) if new.get(k) != old.get(k))
+        if not changed:
+            return []
+        sessions = int(
+            db.scalar(select(func.count()).where(StudySession.study_id == study_id)) or 0
+        )
+        locked = [k for k in changed if k not in EDITABLE_WITH_SESSIONS]
+        if sessions and locked:
+            raise StateError(
+                f"study {study_id} has {sessions} session(s) already, so only its name can be "
+                f"changed (this edit changes {', '.join(locked)}); create a new study instead"
+            )
+        study.name, study.task, study.seed = resolved.name, resolved.task, int(resolved.seed or 0)
+        study.config = new
+        study.task_facts = task_facts(resolved.task)
+        if not sessions and ({"conditions", "practice", "task"} & set(changed)):
+            study.conditions.clear()
+            db.flush()  # the old rows go before the new ones take their (study, index) slots
+            study.conditions.extend(
+                [_condition_row(i, c, False) for i, c in enumerate(resolved.conditions)]
+                + [_condition_row(0, resolved.practice.condition, True)]
+            )
+        db.add(
+            Event(study_id=study_id, actor=actor, kind="study-edited", detail={"changed": changed})
+        )
+        return changed
 
 
 def get_study(db: Session, study_id: int) -> Study:

@@ -1,0 +1,456 @@
+"""``disco bench web``: the study app under a live browser, measured from outside.
+
+It starts ``disco serve`` as a child process (free loopback ports, a temporary SQLite database
+through ``DISCO_DATABASE_URL``, ``DISCO_ADMIN_PASSWORD`` set), logs in to the admin pages and
+creates an intersection study (one No Copilot trial, no practice, no demographics) and a
+participant link through the admin forms, then a headless Chromium (Debian's, through
+Playwright; a fake gamepad from an init script overriding ``navigator.getGamepads``) opens the
+link, starts the trial and drives it for ``seconds`` (the pad holds the brake, so the car stops
+and the trial runs to its time limit).
+
+What it reports (one JSON object), measured between two reads of the admin API
+``/api/admin/live`` taken ``seconds`` apart once the trial runs:
+
+* ``input_hz``: input messages the server accepted for the session per second;
+* ``scene_updates_per_s``: pose batches pushed to the session's viser view per second (one
+  ``server.atomic()`` batch per control period; a browser is connected to that view);
+* ``control_loop_jitter_p50_ms`` / ``_p99_ms`` / ``_max_ms``: ``|Δt − 100 ms|`` over the trial's
+  control periods (:class:`study.runner.TickStats`, recorded by the loop's clock), and
+  ``control_loop_late_p99_ms``: how late periods began behind their schedule;
+* ``serve_peak_rss_mb``: the kernel's peak resident set (``VmHWM``) of the serve process plus
+  that of every child process seen while it ran;
+* ``targets`` / ``meets_targets`` (input ≥ 60 Hz, jitter p99 ≤ 2 ms, RSS ≤ 1 GB) and the settings.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+CHROMIUM_ENV = "DISCO_TEST_CHROMIUM"  # the variable the browser tests read
+DEFAULT_CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+)
+VIEWPORT = {"width": 1100, "height": 650}
+TARGETS = {"input_hz": 60.0, "control_loop_jitter_p99_ms": 2.0, "serve_peak_rss_mb": 1024.0}
+MAX_SECONDS = 3000.0
+WAIT_S = 180.0  # start-up bounds on a busy 2-core machine (imports, software WebGL)
+
+# A standard-mapping gamepad: brake held (right stick down), the left stick sweeping a little.
+FAKE_GAMEPAD = """
+(() => {
+  const t0 = performance.now();
+  navigator.getGamepads = () => {
+    const t = (performance.now() - t0) / 1000;
+    const buttons = Array.from({ length: 17 }, () => ({ pressed: false, value: 0 }));
+    return [{ id: "bench pad (STANDARD GAMEPAD)", index: 0, connected: true, mapping: "standard",
+              timestamp: performance.now(), axes: [0.1 * Math.sin(t), 0, 0, 0.8], buttons }];
+  };
+})();
+"""
+
+
+class BenchError(ValueError):
+    """The benchmark cannot run (no browser, the server did not start): one line for the CLI."""
+
+
+# ----------------------------------------------------------------------------- the browser
+def chromium_path() -> str:
+    """The Chromium the browser tests use: ``$DISCO_TEST_CHROMIUM`` or ``/usr/bin/chromium``."""
+    return os.environ.get(CHROMIUM_ENV, DEFAULT_CHROMIUM)
+
+
+def browser_problems() -> list[str]:
+    """What is missing to drive a browser (empty when Chromium and Playwright are there)."""
+    problems = []
+    path = chromium_path()
+    if not (Path(path).is_file() and os.access(path, os.X_OK)):
+        problems.append(
+            f"{path} is missing: install Debian's chromium "
+            "(scripts/install_chromium.sh, or as root: apt-get install -y chromium)"
+        )
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        problems.append(
+            "the playwright package is missing: pip install playwright (no browser download)"
+        )
+    return problems
+
+
+# ----------------------------------------------------------------------------- memory
+def _status_kib(pid: int, key: str) -> int:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0
+
+
+def descendants(pid: int) -> list[int]:
+    """Every live descendant of ``pid`` (from ``/proc/*/stat``; empty off Linux)."""
+    parents: dict[int, int] = {}
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return []
+    for name in entries:
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat") as f:
+                stat = f.read()
+            parents[int(name)] = int(stat.rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parents.items() if pp == p]
+        out.extend(kids)
+        todo.extend(kids)
+    return out
+
+
+@dataclass
+class PeakMemory:
+    """Peak resident memory of a process tree: each process's ``VmHWM`` (the kernel's own
+    high-water mark) as last read, summed; and the largest sampled sum of ``VmRSS``."""
+
+    pid: int
+    hwm_kib: dict[int, int] = field(default_factory=dict)
+    peak_rss_sum_kib: int = 0
+
+    def sample(self) -> None:
+        """Read the tree once (cheap: a few small /proc files)."""
+        pids = [self.pid, *descendants(self.pid)]
+        rss = 0
+        for p in pids:
+            hwm = _status_kib(p, "VmHWM")
+            if hwm:
+                self.hwm_kib[p] = max(self.hwm_kib.get(p, 0), hwm)
+            rss += _status_kib(p, "VmRSS")
+        self.peak_rss_sum_kib = max(self.peak_rss_sum_kib, rss)
+
+    @property
+    def peak_mb(self) -> float:
+        """Sum of the peaks (≥ the true simultaneous peak), in MiB."""
+        return round(max(sum(self.hwm_kib.values()), self.peak_rss_sum_kib) / 1024.0, 1)
+
+
+# ----------------------------------------------------------------------------- the numbers
+@dataclass(frozen=True)
+class Sample:
+    """One read of the session's counters on the server."""
+
+    t: float  # monotonic seconds
+    input_received: int
+    viewer_updates: int
+    frames: int  # control periods of the trial so far
+
+
+def sample_from_row(row: dict[str, Any], t: float) -> Sample:
+    """A :class:`Sample` from one row of ``/api/admin/live``."""
+    run = row.get("run") or {}
+    return Sample(
+        t=t,
+        input_received=int(row.get("input_received", 0)),
+        viewer_updates=int(row.get("viewer_updates", 0)),
+        frames=int(run.get("frames", 0)),
+    )
+
+
+def _rate(a: Sample, b: Sample, name: str) -> float:
+    dt = b.t - a.t
+    if dt <= 0:
+        raise ValueError(f"samples must be taken in order (dt = {dt})")
+    return round((getattr(b, name) - getattr(a, name)) / dt, 2)
+
+
+def summarize(
+    first: Sample,
+    last: Sample,
+    run: dict[str, Any],
+    peak_mb: float,
+    settings: dict[str, Any],
+    viewer_clients: int | None = None,
+) -> dict[str, Any]:
+    """The benchmark's JSON object from two samples, the last live-row ``run`` and the peak."""
+    ticks = run.get("ticks") or {}
+    out: dict[str, Any] = {
+        "input_hz": _rate(first, last, "input_received"),
+        "scene_updates_per_s": _rate(first, last, "viewer_updates"),
+        "control_loop_hz": _rate(first, last, "frames"),
+        "control_loop_jitter_p50_ms": ticks.get("jitter_p50_ms"),
+        "control_loop_jitter_p99_ms": ticks.get("jitter_p99_ms"),
+        "control_loop_jitter_max_ms": ticks.get("jitter_max_ms"),
+        "control_loop_late_p99_ms": ticks.get("late_p99_ms"),
+        "control_periods": ticks.get("n"),
+        "late_frames": run.get("late_frames"),
+        "viewer_clients": viewer_clients,
+        "serve_peak_rss_mb": peak_mb,
+        "measured_s": round(last.t - first.t, 2),
+    }
+    out["targets"] = {
+        "input_hz": f">= {TARGETS['input_hz']:g}",
+        "control_loop_jitter_p99_ms": f"<= {TARGETS['control_loop_jitter_p99_ms']:g}",
+        "serve_peak_rss_mb": f"<= {TARGETS['serve_peak_rss_mb']:g}",
+    }
+    jitter = out["control_loop_jitter_p99_ms"]
+    out["meets_targets"] = {
+        "input_hz": out["input_hz"] >= TARGETS["input_hz"],
+        "control_loop_jitter_p99_ms": jitter is not None
+        and jitter <= TARGETS["control_loop_jitter_p99_ms"],
+        "serve_peak_rss_mb": peak_mb <= TARGETS["serve_peak_rss_mb"],
+    }
+    out["settings"] = settings
+    return out
+
+
+# ----------------------------------------------------------------------------- the server
+def free_port() -> int:
+    """A loopback port nobody listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def study_toml(time_limit_s: float) -> str:
+    """The benchmark's study: intersection, one No Copilot trial, no practice or demographics."""
+    return (
+        'task = "intersection"\n'
+        'name = "disco bench web"\n'
+        "trials_per_condition = 1\n"
+        f"time_limit_s = {time_limit_s:g}\n"
+        "demographics = []\n"
+        "[practice]\nduration_s = 0\n"
+        '[corruption]\nkind = "none"\n'
+        '[[conditions]]\nlabel = "No Copilot"\ncopilot = "none"\n'
+    )
+
+
+class ServeProcess:
+    """``disco serve`` in a child process on free ports with a fresh database."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.workdir = workdir
+        self.port, self.view_port = free_port(), free_port()
+        while self.view_port == self.port:
+            self.view_port = free_port()
+        self.password = secrets.token_urlsafe(16)
+        self.log_path = workdir / "serve.log"
+        env = {
+            **os.environ,
+            "DISCO_DATABASE_URL": f"sqlite:///{workdir / 'bench.db'}",
+            "DISCO_ADMIN_PASSWORD": self.password,
+        }
+        cmd = [
+            sys.executable,
+            "-m",
+            "app.cli",
+            "serve",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(self.port),
+            "--view-port",
+            str(self.view_port),
+            "--no-demo",
+        ]
+        self._log = open(self.log_path, "w")  # noqa: SIM115 (closed in stop)
+        self.proc = subprocess.Popen(
+            cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+        )
+        self.base = f"http://127.0.0.1:{self.port}"
+
+    def log_tail(self, n: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text().splitlines()[-n:])
+        except OSError:
+            return ""
+
+    def wait_ready(self, client: Any, timeout_s: float = WAIT_S) -> None:
+        """Until ``/healthz`` answers; :class:`BenchError` if the process dies or never does."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise BenchError(f"disco serve exited ({self.proc.returncode}): {self.log_tail()}")
+            try:
+                if client.get("/healthz").status_code == 200:
+                    return
+            except Exception:
+                pass
+            time.sleep(0.25)
+        raise BenchError(f"disco serve did not answer within {timeout_s:g} s: {self.log_tail()}")
+
+    def stop(self) -> None:
+        """Ctrl-C (trials in flight are recorded as aborted), then kill if it hangs."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        self._log.close()
+
+
+def admin_login(client: Any, password: str) -> str:
+    """Log in through the login form; returns the session's CSRF token."""
+    page = client.get("/admin/login")
+    m = re.search(r'name="csrf" value="([^"]+)"', page.text)
+    if m is None:
+        raise BenchError(f"no login form at /admin/login ({page.status_code})")
+    r = client.post("/admin/login", data={"csrf": m.group(1), "password": password})
+    if r.status_code != 303:
+        raise BenchError(f"admin login failed ({r.status_code})")
+    home = client.get("/admin")
+    m = re.search(r'data-csrf="([^"]+)"', home.text)
+    if m is None:
+        raise BenchError("no CSRF token on the admin page")
+    return m.group(1)
+
+
+def create_link(client: Any, csrf: str, time_limit_s: float) -> tuple[int, str]:
+    """Create the study and one participant through the admin forms: (study id, link)."""
+    r = client.post("/admin/studies", data={"csrf": csrf, "toml": study_toml(time_limit_s)})
+    if r.status_code != 303:
+        raise BenchError(f"creating the study failed ({r.status_code}): {r.text[:300]}")
+    study_id = int(r.headers["location"].rstrip("/").rsplit("/", 1)[1])
+    r = client.post(f"/admin/studies/{study_id}/participants", data={"csrf": csrf, "n": "1"})
+    links = re.findall(r'data-copy="(http://[^"]+/p/[^"]+)"', r.text)
+    if r.status_code != 200 or not links:
+        raise BenchError(f"creating a participant link failed ({r.status_code})")
+    return study_id, links[0]
+
+
+def live_row(client: Any, study_id: int) -> dict[str, Any] | None:
+    """The study's row of ``/api/admin/live`` (None before the page attached)."""
+    rows = client.get("/api/admin/live").json()
+    return next((r for r in rows if r["study_id"] == study_id), None)
+
+
+# ----------------------------------------------------------------------------- the run
+def _open_trial(page: Any, link: str) -> None:
+    wait = int(WAIT_S * 1000)
+    page.goto(link)
+    page.click("#agree")
+    page.wait_for_selector("form[action$='/instructions']", timeout=wait)
+    page.click("#continue")
+    page.wait_for_selector("#start:not([hidden])", timeout=wait)
+    page.click("#start")
+    page.wait_for_selector("#hud:not([hidden])", timeout=wait)
+
+
+def _wait_running(client: Any, study_id: int, min_frames: int) -> dict[str, Any]:
+    deadline = time.monotonic() + WAIT_S
+    while time.monotonic() < deadline:
+        row = live_row(client, study_id)
+        run = (row or {}).get("run") or {}
+        if run.get("phase") == "running" and run.get("frames", 0) >= min_frames:
+            return row  # type: ignore[return-value]
+        if run.get("phase") in ("finished", "error"):
+            raise BenchError(f"the trial ended before the measurement: {run}")
+        time.sleep(0.1)
+    raise BenchError("the trial never started running")
+
+
+def bench_web(seconds: float = 20.0, progress: bool = False) -> dict[str, Any]:
+    """Run the benchmark (see the module docstring); returns the JSON object."""
+    if not (0 < seconds <= MAX_SECONDS):
+        raise BenchError(f"--seconds must be in (0, {MAX_SECONDS:g}], got {seconds:g}")
+    problems = browser_problems()
+    if problems:
+        raise BenchError("; ".join(problems))
+    import httpx
+    from playwright.sync_api import sync_playwright
+
+    def say(msg: str) -> None:
+        if progress:
+            print(msg, file=sys.stderr, flush=True)
+
+    time_limit_s = float(seconds) + 15.0  # the car waits braked until the measurement is over
+    with tempfile.TemporaryDirectory(prefix="disco-bench-web-") as tmp:
+        serve = ServeProcess(Path(tmp))
+        memory = PeakMemory(serve.proc.pid)
+        stop_sampling = threading.Event()
+
+        def sample_memory() -> None:
+            while not stop_sampling.is_set():
+                memory.sample()
+                stop_sampling.wait(0.25)
+
+        sampler = threading.Thread(target=sample_memory, daemon=True)
+        sampler.start()
+        try:
+            with httpx.Client(base_url=serve.base, timeout=30.0) as client:
+                say(f"starting disco serve on ports {serve.port} / {serve.view_port} ...")
+                serve.wait_ready(client)
+                csrf = admin_login(client, serve.password)
+                study_id, link = create_link(client, csrf, time_limit_s)
+                with sync_playwright() as pw:
+                    browser = pw.chromium.launch(
+                        executable_path=chromium_path(), args=list(CHROMIUM_ARGS)
+                    )
+                    try:
+                        page = browser.new_page(viewport=VIEWPORT)
+                        page.add_init_script(FAKE_GAMEPAD)
+                        say("browser: consent, instructions, start ...")
+                        _open_trial(page, link)
+                        row = _wait_running(client, study_id, min_frames=10)
+                        first = sample_from_row(row, time.monotonic())
+                        last, run, clients = first, row["run"], row.get("viewer_clients")
+                        say(f"measuring for {seconds:g} s ...")
+                        end = first.t + seconds
+                        while time.monotonic() < end:
+                            time.sleep(min(1.0, max(0.0, end - time.monotonic())))
+                            row = live_row(client, study_id) or {}
+                            if (row.get("run") or {}).get("phase") != "running":
+                                break
+                            last = sample_from_row(row, time.monotonic())
+                            run, clients = row["run"], row.get("viewer_clients")
+                        if last.t <= first.t:
+                            raise BenchError("the trial stopped before a second sample")
+                        memory.sample()
+                    finally:
+                        browser.close()
+        finally:
+            stop_sampling.set()
+            sampler.join(5)
+            serve.stop()
+    settings = {
+        "seconds": float(seconds),
+        "task": "intersection",
+        "condition": "No Copilot",
+        "corruption": "none",
+        "control_period_ms": 100.0,
+        "trial_time_limit_s": time_limit_s,
+        "view_origin": "second port (split origins)",
+        "input": "fake gamepad (init script), page sends at 100 Hz",
+        "browser": chromium_path(),
+        "browser_args": list(CHROMIUM_ARGS),
+        "viewport": f"{VIEWPORT['width']}x{VIEWPORT['height']}",
+        "cpus": os.cpu_count(),
+        "load_avg_1m": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+    }
+    return summarize(first, last, run, memory.peak_mb, settings, viewer_clients=clients)

@@ -111,6 +111,12 @@ def evaluate(
     rho: Annotated[float | None, typer.Option(help="inpainting ratio ρ (DiSCo)")] = None,
     beta: Annotated[float | None, typer.Option(help="blending ratio β (1 = user only)")] = None,
     seeding: Annotated[str | None, typer.Option(help="user | hybrid (DiSCo)")] = None,
+    delay: Annotated[
+        int | None, typer.Option(help="virtual-clock inference delay D in frames (DiSCo)")
+    ] = None,
+    replan: Annotated[
+        int | None, typer.Option(help="frames between plan requests (DiSCo; default: preset)")
+    ] = None,
     checkpoint: Annotated[
         Path | None, typer.Option(help="policy checkpoint (default: the shipped one)")
     ] = None,
@@ -121,7 +127,16 @@ def evaluate(
     from study.evaluation import copilot_config
     from study.evaluation import evaluate as run_evaluation
 
-    config = copilot_config(task, copilot, gamma=gamma, rho=rho, beta=beta, seeding=seeding)
+    config = copilot_config(
+        task,
+        copilot,
+        gamma=gamma,
+        rho=rho,
+        beta=beta,
+        seeding=seeding,
+        inference_delay=delay,
+        replan_interval=replan,
+    )
     result = run_evaluation(
         task,
         pilot=pilot,

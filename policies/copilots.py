@@ -74,6 +74,13 @@ COPILOT_KINDS: tuple[str, ...] = ("none", "state-based", "disco")
 SEEDINGS: tuple[str, ...] = ("user", "hybrid")
 CLOCKS: tuple[str, ...] = ("virtual", "wall")
 
+#: Real-time settings of our copilots, by measurement rather than the paper's: a plan takes
+#: 15 ms (γ = 0.3) to 60 ms (γ = 1) here, so it is ready one frame after it is requested
+#: (D = 1; the paper's D = 4 bounds its 356 ms inference) and a new one can be requested every
+#: frame. On the intersection with the paper's D = 4 and a replan every O = 6 frames each plan
+#: executes the user's action 4–9 frames late: DiSCo (0.3, 0.5, β = 0.3) drove a corrupted
+#: pilot to 0.047 success, against 0.620 with D = 1 and a replan every frame (README).
+REAL_TIME_PRESET: dict[str, Any] = {"inference_delay": 1, "replan_interval": 1}
 #: The paper's settings per task (Methods; Block Choice / Drawers: user-centric anchoring).
 TASK_PRESETS: dict[str, dict[str, Any]] = {
     "block-choice": {"gamma": 0.3, "rho": 1.0, "beta": 0.3, "seeding": "user"},
@@ -184,7 +191,7 @@ class CopilotConfig:
                 f"no copilot preset for task {task!r}; have {list(TASK_PRESETS)}"
             )
         if kind == "disco":
-            base = dict(TASK_PRESETS[task])
+            base = {**REAL_TIME_PRESET, **TASK_PRESETS[task]}
         elif kind == "state-based":
             base = dict(STATE_BASED_PRESET)
         elif kind == "none":

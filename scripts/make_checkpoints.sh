@@ -2,17 +2,20 @@
 # Rebuild the shipped demos and checkpoints (policies/checkpoints/) exactly as committed.
 # Demos are not committed (they are large and reproducible); each checkpoint records the
 # sha256 of the demo file it was trained on, the seed, the steps and the final loss.
+# Learning rate: the config default (1e-3 since the (32, 64) U-Net; see configuration.py).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DISCO=${DISCO:-.venv/bin/disco}
-DIFFUSION_STEPS=${DIFFUSION_STEPS:-6000}
+declare -A EPISODES=([intersection]=400 [block-choice]=800 [drawers]=320)
+declare -A DIFFUSION_STEPS=([intersection]=8000 [block-choice]=20000 [drawers]=10000)
 STATE_STEPS=${STATE_STEPS:-4000}
 for task in intersection block-choice drawers; do
-  [ -f "demos/$task.npz" ] || "$DISCO" demos "$task" --noise 0.1 --seed 0 --out "demos/$task.npz"
+  [ -f "demos/$task.npz" ] || "$DISCO" demos "$task" --episodes "${EPISODES[$task]}" \
+    --noise 0.1 --seed 0 --out "demos/$task.npz"
 done
 for task in intersection block-choice drawers; do
-  "$DISCO" train "$task" --policy diffusion --demos "demos/$task.npz" --steps "$DIFFUSION_STEPS" \
-    --seed 0 --threads 1 --out policies/checkpoints/
+  "$DISCO" train "$task" --policy diffusion --demos "demos/$task.npz" \
+    --steps "${DIFFUSION_STEPS[$task]}" --seed 0 --threads 1 --out policies/checkpoints/
   "$DISCO" train "$task" --policy state-based --demos "demos/$task.npz" --steps "$STATE_STEPS" \
     --seed 0 --threads 1 --out policies/checkpoints/
 done

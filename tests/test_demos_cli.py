@@ -99,6 +99,27 @@ def test_cli_demos_and_evaluate_json(tmp_path: Path) -> None:
     assert result["success_rate"] == 1.0
 
 
+def test_cli_evaluate_takes_the_real_time_settings() -> None:
+    out = disco(
+        "evaluate",
+        "intersection",
+        "--copilot",
+        "disco",
+        "--pilot",
+        "clean",
+        "--episodes",
+        "2",
+        "--delay",
+        "2",
+        "--replan",
+        "3",
+        "--json",
+    )
+    assert out.returncode == 0, out.stderr
+    cfg = json.loads(out.stdout)["copilot_config"]
+    assert (cfg["inference_delay"], cfg["replan_interval"]) == (2, 3)
+
+
 @pytest.mark.parametrize(
     "args, message",
     [
@@ -106,6 +127,8 @@ def test_cli_demos_and_evaluate_json(tmp_path: Path) -> None:
         (("evaluate", "intersection", "--pilot", "drunk"), "unknown pilot 'drunk'"),
         (("evaluate", "intersection", "--episodes", "0"), "episodes and repeats must be >= 1"),
         (("demos", "block-choice", "--noise", "-1"), "noise must be in [0, 1]"),
+        (("evaluate", "intersection", "--copilot", "disco", "--replan", "0"), "replan_interval"),
+        (("evaluate", "intersection", "--copilot", "disco", "--delay", "-1"), "inference_delay"),
         (("serve", "--port", "-5"), "port"),
     ],
 )

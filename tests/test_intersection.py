@@ -23,7 +23,7 @@ from sim.intersection import (
     VehicleConfig,
     bench_intersection,
 )
-from sim.intersection.geometry import polygon_area
+from sim.intersection.geometry import RANGE_MAX_M, polygon_area
 from sim.outcome import Outcome
 from sim.scene import SceneDescription
 
@@ -484,3 +484,39 @@ def test_bench_reports_a_rate() -> None:
     result = bench_intersection(n=16, steps=5, repeats=2)
     assert result["n"] == 16 and result["steps"] == 5 and result["actions"] == "expert"
     assert result["vehicle_steps_per_s"] > 0 and result["running_at_end"] == 16
+
+
+def test_range_sensor_reads_distances_to_the_solid_lines() -> None:
+    """In the right lane heading north: 1.75 m to the road edge, 5.25 m to the centre line."""
+    w = IntersectionWorld(1)
+    w.reset("straight", seed=0)
+    w.place(0, 1.5 * 3.5, -40.0, math.pi / 2, speed=0.0)
+    obs = w.step(np.array([[0.0, -1.0]])).obs[0]
+    reading = dict(zip(OBS_FIELDS, obs, strict=True))
+    assert reading["range_r90"] == pytest.approx(1.75)
+    assert reading["range_l90"] == pytest.approx(5.25)
+    assert reading["range_r30"] == pytest.approx(1.75 / math.sin(math.radians(30)))
+    assert reading["range_0"] == pytest.approx(RANGE_MAX_M)  # nothing ahead within reach
+    # 0.3 m of drift to the right is 0.3 m less on the right ray
+    w.place(0, 1.5 * 3.5 + 0.3, -40.0, math.pi / 2, speed=0.0)
+    obs = w.step(np.array([[0.0, -1.0]])).obs[0]
+    assert obs[OBS_FIELDS.index("range_r90")] == pytest.approx(1.45)
+    # heading east along the centre of the east road's outbound right lane: edge at 1.75 m
+    w.place(0, GEO.box_half + 10.0, -5.25, 0.0, speed=0.0)
+    obs = w.step(np.array([[0.0, -1.0]])).obs[0]
+    assert obs[OBS_FIELDS.index("range_r90")] == pytest.approx(1.75)
+    assert obs[OBS_FIELDS.index("range_l90")] == pytest.approx(5.25)
+    # a ray straight at a kerb arc: from the box centre towards the south-east kerb's centre
+    b, r = GEO.box_half, GEO.kerb_radius
+    d = GEO.ranges(
+        np.zeros(1), np.zeros(1), np.array([math.sqrt(0.5)]), np.array([-math.sqrt(0.5)])
+    )
+    assert d[0, OBS_FIELDS.index("range_0") - 6] == pytest.approx(b * math.sqrt(2) - r, abs=0.01)
+
+
+def test_observation_space_holds_the_range_readings() -> None:
+    env = IntersectionEnv()
+    obs, _ = env.reset(seed=0, options={"goal": "left"})
+    assert obs.shape == (len(OBS_FIELDS),)
+    assert env.observation_space.contains(obs)
+    assert (obs[6:] > 0).all() and (obs[6:] <= RANGE_MAX_M).all()

@@ -114,6 +114,10 @@ def test_paper_presets() -> None:
     sb = CopilotConfig.preset("drawers", "state-based")
     assert (sb.kind, sb.gamma, sb.beta) == ("state-based", 0.3, 0.0)
     assert CopilotConfig.preset("intersection", seeding="hybrid").seeding == "hybrid"
+    # real time by measurement: plans are ready the next frame and requested every frame
+    assert (c.inference_delay, c.replan_interval) == (1, 1)
+    paper = CopilotConfig.preset("intersection", inference_delay=None, replan_interval=None)
+    assert (paper.inference_delay, paper.replan_interval) == (None, None)  # D, O of the ckpt
     with pytest.raises(CopilotConfigError, match="preset"):
         CopilotConfig.preset("chess")
 

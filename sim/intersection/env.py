@@ -20,7 +20,7 @@ from sim.actions import sanitize_action
 from sim.outcome import Outcome
 from sim.scene import Poses, SceneDescription
 
-from .geometry import GOALS, goal_index
+from .geometry import GOALS, RANGE_ANGLES_DEG, RANGE_MAX_M, goal_index
 from .world import ACTION_DIM, OBS_DIM, IntersectionConfig, IntersectionWorld
 
 _GOAL_STREAM = 0x60A1  # spawn key of the goal draw, apart from the start-pose jitter
@@ -38,9 +38,11 @@ class IntersectionEnv(gym.Env):
         self.world = IntersectionWorld(1, self.config)
         g = self.world.geometry
         reach = g.box_half + max(g.road_lengths.values()) + 20.0
-        low = np.array([-reach, -reach, -1.0, -1.0, 0.0, -1.0], dtype=np.float32)
+        n_rays = len(RANGE_ANGLES_DEG)
+        low = np.array([-reach, -reach, -1.0, -1.0, 0.0, -1.0] + [0.0] * n_rays, np.float32)
         high = np.array(
-            [reach, reach, 1.0, 1.0, self.config.vehicle.max_speed, 1.0], dtype=np.float32
+            [reach, reach, 1.0, 1.0, self.config.vehicle.max_speed, 1.0] + [RANGE_MAX_M] * n_rays,
+            dtype=np.float32,
         )
         self.observation_space = gym.spaces.Box(low, high, (OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)

@@ -38,6 +38,9 @@ import numpy as np
 
 GOALS: tuple[str, ...] = ("u-turn", "left", "right", "straight")
 ROADS: tuple[str, ...] = ("south", "east", "north", "west")
+#: The range sensor's rays, degrees from the heading (right to left), and its reach in metres.
+RANGE_ANGLES_DEG: tuple[float, ...] = (-90.0, -60.0, -30.0, -15.0, 0.0, 15.0, 30.0, 60.0, 90.0)
+RANGE_MAX_M = 20.0
 # Unit vector pointing from the box out along each road.
 _ROAD_DIR: dict[str, tuple[float, float]] = {
     "south": (0.0, -1.0),
@@ -254,6 +257,7 @@ class IntersectionGeometry:
     forbidden_boxes: np.ndarray = field(repr=False)  # (M, 4) xmin, xmax, ymin, ymax
     forbidden_discs: np.ndarray = field(repr=False)  # (4, 3) cx, cy, r
     exit_bounds: np.ndarray = field(repr=False)  # (G, 4) exit regions in GOALS order
+    line_segments: np.ndarray = field(repr=False)  # (S, 2, 2) the solid lines as segments
 
     @classmethod
     def build(cls, config: RoadConfig | None = None) -> IntersectionGeometry:
@@ -351,6 +355,9 @@ class IntersectionGeometry:
             forbidden_boxes=np.array(fb, dtype=np.float64),
             forbidden_discs=np.array(discs, dtype=np.float64),
             exit_bounds=np.array([exits[g].bounds for g in GOALS], dtype=np.float64),
+            line_segments=np.concatenate(
+                [np.stack([v[:-1], v[1:]], axis=1) for v in solid.values()]
+            ),
         )
 
     @staticmethod
@@ -499,6 +506,41 @@ class IntersectionGeometry:
         dist2 = np.maximum(qx, 0.0) ** 2 + np.maximum(qy, 0.0) ** 2
         hit_disc = (dist2 < d[:, 2] ** 2).any(axis=1)
         return hit_box | hit_disc
+
+    def ranges(
+        self,
+        x: np.ndarray,
+        y: np.ndarray,
+        cos_yaw: np.ndarray,
+        sin_yaw: np.ndarray,
+        angles_deg: Sequence[float] = RANGE_ANGLES_DEG,
+        max_range: float = RANGE_MAX_M,
+    ) -> np.ndarray:
+        """Distances (m) from each point along rays at ``angles_deg`` from its heading to the
+        nearest solid line (road edge, kerb or centre line), capped at ``max_range``.
+
+        A MetaDrive-style side detector: with positions normalized over the whole map, a 0.3 m
+        drift in the lane is invisible to a policy; these readings resolve it. ``(N, R)``.
+        """
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        yaw = np.arctan2(sin_yaw, cos_yaw)
+        th = yaw[:, None] + np.radians(np.asarray(angles_deg, np.float64))[None]
+        dx, dy = np.cos(th)[:, :, None], np.sin(th)[:, :, None]  # (N, R, 1)
+        seg = self.line_segments
+        ex, ey = seg[:, 1, 0] - seg[:, 0, 0], seg[:, 1, 1] - seg[:, 0, 1]  # (S,)
+        out = np.empty(th.shape)
+        for lo in range(0, len(x), 256):  # bounded temporaries: (256, R, S)
+            hi = lo + 256
+            ax = (seg[:, 0, 0] - x[lo:hi, None])[:, None, :]  # (n, 1, S)
+            ay = (seg[:, 0, 1] - y[lo:hi, None])[:, None, :]
+            ddx, ddy = dx[lo:hi], dy[lo:hi]
+            den = ddx * ey - ddy * ex
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (ax * ey - ay * ex) / den  # distance along the ray
+                u = (ax * ddy - ay * ddx) / den  # position along the segment
+            ok = (np.abs(den) > 1e-12) & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
+            out[lo:hi] = np.where(ok, t, np.inf).min(axis=2)
+        return np.minimum(out, max_range)
 
     def exit_reached(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Index into :data:`GOALS` of the exit region each point is in, -1 for none."""

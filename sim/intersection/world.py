@@ -20,7 +20,13 @@ Observation (goal-free, fixed order, :data:`OBS_FIELDS`): centre-of-mass positio
 (m, intersection frame: x east, y north, origin at the centre of the box), ``cos_yaw``,
 ``sin_yaw`` (heading, 0 = east), ``speed`` (m/s, >= 0) and ``steer`` (the current wheel angle as
 a fraction of the 40° limit, in [-1, 1]: the steering last applied, as in MetaDrive's state
-observation; with a rate limit it is the lagging wheel angle).
+observation; with a rate limit it is the lagging wheel angle), then a range sensor like
+MetaDrive's side detector: ``range_r90 … range_l90``, the distance (m, capped at
+``RANGE_MAX_M`` = 20 m) from the centre of mass along rays at
+-90° … +90° from the heading to the nearest solid line (road edge, kerb or solid centre line).
+Why: positions span ±60 m, so after min/max normalization a 0.3 m drift in a 3.5 m lane is
+0.5 % of the range and a learned policy does not see it; without the ranges the shipped
+diffusion policy drifted off the road in every autonomous episode.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from sim.scene import Body, Geom, Poses, SceneDescription
 
 from .geometry import (
     GOALS,
+    RANGE_ANGLES_DEG,
     IntersectionConfigError,
     IntersectionError,
     IntersectionGeometry,
@@ -45,7 +52,15 @@ from .geometry import (
     goal_indices,
 )
 
-OBS_FIELDS: tuple[str, ...] = ("x", "y", "cos_yaw", "sin_yaw", "speed", "steer")
+
+def _range_field(angle: float) -> str:
+    side = "r" if angle < 0 else "l" if angle > 0 else ""
+    return f"range_{side}{abs(int(angle))}"
+
+
+CAR_FIELDS: tuple[str, ...] = ("x", "y", "cos_yaw", "sin_yaw", "speed", "steer")
+RANGE_FIELDS: tuple[str, ...] = tuple(_range_field(a) for a in RANGE_ANGLES_DEG)
+OBS_FIELDS: tuple[str, ...] = CAR_FIELDS + RANGE_FIELDS
 ACTION_FIELDS: tuple[str, ...] = ("steer", "throttle")
 OBS_DIM = len(OBS_FIELDS)
 ACTION_DIM = len(ACTION_FIELDS)
@@ -316,9 +331,10 @@ class IntersectionWorld:
 
     # ------------------------------------------------------------------ views
     def _obs(self, c: np.ndarray, s: np.ndarray) -> np.ndarray:
-        return np.stack(
+        car = np.stack(
             [self.x, self.y, c, s, self.speed, self.steer / self.config.vehicle.max_steer], axis=1
         )
+        return np.concatenate([car, self.geometry.ranges(self.x, self.y, c, s)], axis=1)
 
     def observation(self) -> np.ndarray:
         """Current ``(n, OBS_DIM)`` observations, fields in :data:`OBS_FIELDS` order."""

@@ -25,8 +25,11 @@ Car ``(steer, throttle)``, positive steer = left:
   (RT − LT) → throttle / brake; SpaceMouse: push right/left → steer, push forward/back →
   throttle / brake; keyboard: W / ↑ throttle, S / ↓ brake, A / ← left, D / → right.
 
-Arm ``(dx, dy, dz, droll, dpitch, dyaw, dgripper)`` in the world frame as the fixed camera shows
-it (+x away from you, +y to your left, +z up; dgripper > 0 closes):
+Arm ``(dx, dy, dz, droll, dpitch, dyaw, dgripper)``: each device gives motion in the view's frame
+(forward = away from you, left, up; roll about the forward axis, tip about the left axis;
+dgripper > 0 closes), turned about +z into the world frame by the fixed camera's heading
+(``heading_deg``: 0 when the camera looks along +x; the Panda view looks along +y, so forward is
++y and left is −x):
   gamepad: left stick → x / y, right stick y → z, right stick x → yaw, D-pad ←/→ roll, D-pad ↑/↓
   tip the gripper forward / back, RT close, LT open (also A close, B open);
   SpaceMouse: translate the cap → x / y / z, tilt / twist → roll / pitch / yaw, left button
@@ -448,12 +451,29 @@ def car_action(sample: InputSample | None) -> np.ndarray:
     return sanitize_action([steer, throttle], 2)
 
 
-def arm_action(sample: InputSample | None) -> np.ndarray:
-    """``(dx, dy, dz, droll, dpitch, dyaw, dgripper)`` (zeros for ``None``); see the module
-    docstring."""
+def arm_action(sample: InputSample | None, heading_deg: float = 0.0) -> np.ndarray:
+    """``(dx, dy, dz, droll, dpitch, dyaw, dgripper)`` in the world frame (zeros for ``None``)
+    for a view heading ``heading_deg``; see the module docstring."""
     if sample is None:
         return np.zeros(7)
-    s = sample
+    a = sanitize_action(_arm_view_action(sample), 7)
+    return view_to_world(a, heading_deg) if heading_deg else a
+
+
+def view_to_world(action: np.ndarray, heading_deg: float) -> np.ndarray:
+    """An arm action in the view's frame turned about +z by ``heading_deg`` into the world
+    frame: (dx, dy) and (droll, dpitch) rotate, the rest is unchanged."""
+    h = math.radians(float(heading_deg))
+    c, s = round(math.cos(h), 12), round(math.sin(h), 12)  # exact at multiples of 90°
+    out = np.array(action, dtype=np.float64)
+    for i, j in ((0, 1), (3, 4)):
+        x, y = out[i], out[j]
+        out[i], out[j] = c * x - s * y, s * x + c * y
+    return sanitize_action(out, 7)
+
+
+def _arm_view_action(s: InputSample) -> list[float]:
+    """The arm action in the view's frame (module docstring)."""
     if s.device == "gamepad":
         d = GAMEPAD_DEADZONE
         a = [
@@ -480,15 +500,16 @@ def arm_action(sample: InputSample | None) -> np.ndarray:
             k(s, "KeyQ") - k(s, "KeyE"),
             k(s, "Space") - k(s, "ShiftLeft", "ShiftRight"),
         ]
-    return sanitize_action(a, 7)
+    return a
 
 
-def action_for(action_dim: int, sample: InputSample | None) -> np.ndarray:
-    """The task action for ``sample``: 2 → :func:`car_action`, 7 → :func:`arm_action`."""
+def action_for(action_dim: int, sample: InputSample | None, heading_deg: float = 0.0) -> np.ndarray:
+    """The task action for ``sample``: 2 → :func:`car_action`, 7 → :func:`arm_action` (with
+    the view heading ``heading_deg``)."""
     if action_dim == 2:
         return car_action(sample)
     if action_dim == 7:
-        return arm_action(sample)
+        return arm_action(sample, heading_deg)
     raise ValueError(f"no input map for a {action_dim}-D action (known: 2 car, 7 arm)")
 
 
@@ -501,8 +522,9 @@ def held_bits(sample: InputSample | None) -> int:
 
 class BrowserInput:
     """The study runner's input source (``study.runner.InputSource``) over an
-    :class:`InputChannel`: the newest sample mapped to the task action; zeros when the input is
-    older than ``max_age_s``; disconnected once no socket has been open for ``grace_s``."""
+    :class:`InputChannel`: the newest sample mapped to the task action (the arm's for the view
+    heading ``heading_deg``); zeros when the input is older than ``max_age_s``; disconnected
+    once no socket has been open for ``grace_s``."""
 
     def __init__(
         self,
@@ -511,6 +533,7 @@ class BrowserInput:
         *,
         max_age_s: float = 0.5,
         grace_s: float = 3.0,
+        heading_deg: float = 0.0,
     ) -> None:
         from study.runner import InputSample as RunnerSample
 
@@ -519,6 +542,7 @@ class BrowserInput:
         self.action_dim = action_dim
         self.max_age_s = max_age_s
         self.grace_s = grace_s
+        self.heading_deg = float(heading_deg)
         self._sample_cls = RunnerSample
         self._t_begin = channel.clock()
 
@@ -531,7 +555,7 @@ class BrowserInput:
         """The runner's ``InputSample`` for now."""
         s = self.channel.latest(self.max_age_s)
         return self._sample_cls(
-            action=action_for(self.action_dim, s),
+            action=action_for(self.action_dim, s, self.heading_deg),
             seq=s.seq if s else 0,
             t=s.t if s else 0.0,
             keys=held_bits(s),

@@ -12,7 +12,10 @@ started. It owns
 :meth:`LiveManager.begin` prepares the session's next trial (practice or main), shows its start
 configuration in the viewer, waits the countdown and runs :func:`study.pages.run_next_trial`
 with a :class:`~study.runner.WallClock` (10 Hz), a :class:`~app.input.BrowserInput` and the
-runner's ``on_frame`` hook pushing ``env.poses()`` to the viewer. Nothing a client does runs on
+runner's ``on_frame`` hook pushing ``env.poses()`` to the viewer and the copilot's per-frame
+report into the run's :class:`CopilotStats` (plan latency, stutters, warm-up frames, for the
+admin's live list). The arm's input map follows the viewer's camera heading
+(:meth:`app.viewer.SceneView.heading_deg`). Nothing a client does runs on
 that thread: input frames are validated on the server's event loop and only replace the
 channel's newest sample; page and status requests read counters. Practice trials chain on their
 own until the practice time is used, then practice ends.
@@ -27,9 +30,11 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+import numpy as np
 from sqlalchemy import select
 
 from app.input import BrowserInput, InputChannel
@@ -39,13 +44,89 @@ from study.db import transaction
 from study.errors import CopilotUnavailableError, NotFoundError, StateError, StudyError
 from study.models import Participant, Study, Trial
 from study.pages import Flow, SessionView, run_next_trial
-from study.runner import TickStats, TrialControl, TrialPlan, WallClock, make_trial_env
+from study.runner import (
+    CopilotFrame,
+    TickStats,
+    TrialControl,
+    TrialPlan,
+    WallClock,
+    make_trial_env,
+)
 from study.store import hash_token
 
 log = logging.getLogger(__name__)
 
 MAX_INPUT_CONNECTIONS = 4  # per session: a second tab is fine, a socket flood is not
 VIEW_CACHE_S = 0.2  # status polls within this reuse the last database read
+
+
+class CopilotStats:
+    """The copilot of one trial as the admin list sees it: fed once per control period by the
+    runner's frame hook (:meth:`record`), read by request threads (:meth:`summary`).
+
+    A plan's latency is recorded once, when a new plan first plays (a new ``plan_frame``;
+    State-Based: every frame); the last ``window`` latencies give p50 / p99. Stutter, warm-up
+    and plan counts are the copilot's own running totals (counted from the per-frame flags for
+    a copilot that reports none).
+    """
+
+    def __init__(self, window: int = 600) -> None:
+        self._latencies: deque[float] = deque(maxlen=window)
+        self._lock = threading.Lock()
+        self._plan_frame: int | None = None
+        self.latest_ms: float | None = None
+        self.frames = 0
+        self.stutters = 0
+        self.warmup_frames = 0
+        self.plans_requested = 0
+        self.plans_used = 0
+
+    @property
+    def plans(self) -> int:
+        """Plan latencies in the window."""
+        return len(self._latencies)
+
+    def record(self, frame: CopilotFrame) -> None:
+        """One control period's report (cheap: a few attribute writes, one append per plan)."""
+        with self._lock:
+            self.frames += 1
+            new_plan = frame.plan_frame is None or frame.plan_frame != self._plan_frame
+            if frame.latency_ms is not None and new_plan:
+                self._latencies.append(frame.latency_ms)
+                self.latest_ms = frame.latency_ms
+                self._plan_frame = frame.plan_frame
+            c = frame.counters
+            if c:
+                self.stutters = int(c.get("stutters", self.stutters))
+                self.warmup_frames = int(c.get("warmup_frames", self.warmup_frames))
+                self.plans_requested = int(c.get("plans_requested", self.plans_requested))
+                self.plans_used = int(c.get("plans_used", self.plans_used))
+            else:
+                self.stutters += frame.stutter
+                self.warmup_frames += frame.warmup
+
+    def summary(self) -> dict[str, Any]:
+        """``latency_ms`` (the newest plan's), ``latency_p50_ms`` / ``latency_p99_ms`` over the
+        window (``None`` before the first plan), ``plans`` (latencies in the window), and the
+        ``frames`` / ``stutters`` / ``warmup_frames`` / ``plans_requested`` / ``plans_used``
+        counts of the trial."""
+        with self._lock:
+            lat = np.fromiter(self._latencies, dtype=np.float64, count=len(self._latencies))
+            out: dict[str, Any] = {
+                "latency_ms": _round(self.latest_ms, 3),
+                "latency_p50_ms": None,
+                "latency_p99_ms": None,
+                "plans": int(len(lat)),
+                "frames": self.frames,
+                "stutters": self.stutters,
+                "warmup_frames": self.warmup_frames,
+                "plans_requested": self.plans_requested,
+                "plans_used": self.plans_used,
+            }
+        if len(lat):
+            out["latency_p50_ms"] = round(float(np.percentile(lat, 50.0)), 3)
+            out["latency_p99_ms"] = round(float(np.percentile(lat, 99.0)), 3)
+        return out
 
 
 @dataclass
@@ -75,6 +156,7 @@ class TrialRun:
     message: str = ""  # for the participant
     detail: str = ""  # for the experimenter
     ticks: TickStats = field(default_factory=TickStats, repr=False)  # period start times
+    copilot_stats: CopilotStats = field(default_factory=CopilotStats, repr=False)
 
     def time_left_s(self, now: float) -> float | None:
         if self.phase != "running" or self.started is None:
@@ -369,8 +451,12 @@ class LiveManager:
             holder["env"] = env
             return env
 
-        def on_frame(frame: int, obs: Any, executed: Any, info: dict[str, Any]) -> None:
+        def on_frame(
+            frame: int, obs: Any, executed: Any, info: dict[str, Any], copilot: CopilotFrame
+        ) -> None:
             now = time.monotonic()
+            run.copilot_stats.record(copilot)
+            run.stutters = run.copilot_stats.stutters
             if run.started is None:
                 run.started, run.phase = now, "running"
             elif run.last_frame is not None:
@@ -387,7 +473,10 @@ class LiveManager:
                     if run.viewer_errors == 1:
                         log.exception("viewer update failed (session %s)", live.session_id)
 
-        source = BrowserInput(live.channel, live.action_dim, grace_s=self.grace_s)
+        heading = viewer.view.heading_deg() if viewer is not None else 0.0
+        source = BrowserInput(
+            live.channel, live.action_dim, grace_s=self.grace_s, heading_deg=heading
+        )
         run.phase = "starting"  # "running" from the first control period on
         run.started = None
         result = run_next_trial(
@@ -507,7 +596,8 @@ class LiveManager:
     def snapshot(self, live: LiveSession) -> dict[str, Any]:
         """One row of the admin's live list (condition labels included), with the counters
         ``disco bench web`` reads: ``input_received``, ``viewer_updates`` and, for the trial,
-        ``ticks`` (:meth:`study.runner.TickStats.summary` of its control periods)."""
+        ``ticks`` (:meth:`study.runner.TickStats.summary` of its control periods) and
+        ``copilot_stats`` (:meth:`CopilotStats.summary`: plan latency, stutters, warm-up)."""
         stats = live.channel.stats()
         run = live.run
         try:
@@ -536,9 +626,10 @@ class LiveManager:
             "run": None,
         }
         if run is not None:
-            hidden = ("countdown_until", "started", "last_frame", "ended", "ticks")
+            hidden = ("countdown_until", "started", "last_frame", "ended", "ticks", "copilot_stats")
             r = {f.name: getattr(run, f.name) for f in fields(run) if f.name not in hidden}
             r["ticks"] = run.ticks.summary(run.control_dt)
+            r["copilot_stats"] = run.copilot_stats.summary()
             r["loop_hz"] = _round(run.loop_hz())
             r["time_left_s"] = _round(run.time_left_s(time.monotonic()))
             r["max_gap_s"] = round(run.max_gap_s, 3)

@@ -11,7 +11,8 @@ run, participants and their session state, new participant links — shown once,
 hashes are stored —, the trials that ran with a Replay link each, the long-table CSV, the
 analysis, pilot bots); a trial replay (:mod:`app.replay`, a viser view with Play / Pause and a
 frame slider); live sessions (step, trial, condition, input rate, loop rate, late control
-periods, copilot stutters; pause / resume, abort the trial with a reason, end the session).
+periods, copilot plan latency — newest, p50 / p99 — and stutters; pause / resume, abort the
+trial with a reason, end the session).
 The live rows of the API also carry the counters ``disco bench web`` reads (accepted input
 messages, viewer pose updates, the control loop's tick jitter).
 """
@@ -324,6 +325,26 @@ def session_action(request: Request, session_id: int, action: str, reason: str) 
     raise HTTPException(404, f"unknown action {action!r}")
 
 
+def _copilot_texts(row: dict[str, Any]) -> tuple[str, str]:
+    """The live table's copilot cell (latest plan latency, p50 / p99) and stutters cell (this
+    trial's stutters and warm-up frames, then the finished trials' total)."""
+    run = row.get("run") or {}
+    stats = run.get("copilot_stats") or {}
+    latest = stats.get("latency_ms")
+    if latest is None:
+        latency = "–"
+    else:
+        latency = (
+            f"{latest:.1f} ms (p50 {stats['latency_p50_ms']:.1f} · "
+            f"p99 {stats['latency_p99_ms']:.1f})"
+        )
+    total = f"{row.get('stutters_total', 0)} in finished trials"
+    if not stats:
+        return latency, total
+    trial = f"{stats['stutters']} (warm-up {stats['warmup_frames']})"
+    return latency, f"{trial} · {total}"
+
+
 def _live_rows(request: Request) -> list[dict[str, Any]]:
     manager = _server(request).manager
     rows = []
@@ -343,6 +364,7 @@ def _live_rows(request: Request) -> list[dict[str, Any]]:
         )
     for r in rows:
         r["stutters_total"] = int(last.get(r["session_id"]) or 0)
+        r["copilot_text"], r["stutters_text"] = _copilot_texts(r)
     return rows
 
 
@@ -695,7 +717,8 @@ def admin_api_router() -> APIRouter:
     @router.get("/live")
     def api_live(request: Request) -> list[dict[str, Any]]:
         """Live sessions: step, trial in flight, condition, input rate and count, viewer pose
-        updates, loop rate, tick jitter (``run.ticks``), stutters."""
+        updates, loop rate, tick jitter (``run.ticks``), copilot plan latency, stutters and
+        warm-up frames (``run.copilot_stats``), stutters of finished trials."""
         return _live_rows(request)
 
     @router.get("/trials/{trial_id}/replay")

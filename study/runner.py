@@ -253,9 +253,12 @@ class _AdaptedCopilot:
 
     def step(self, obs: np.ndarray, user_action: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
         action, info = self.inner.step(obs, user_action)
-        return action, {
+        return action, {  # no plan array: the frame hook gets this dict's contents every frame
             "latency_ms": getattr(info, "latency_ms", None),
             "stutter": bool(getattr(info, "stutter", False)),
+            "warmup": bool(getattr(info, "warmup", False)),
+            "plan_frame": getattr(info, "plan_frame", None),
+            "counters": getattr(info, "counters", None) or {},
         }
 
     def close(self) -> None:
@@ -434,7 +437,39 @@ def make_trial_env(task: str, time_limit_s: float | None = None) -> Any:
     return env
 
 
-FrameCallback = Callable[[int, np.ndarray, np.ndarray, dict[str, Any]], None]
+@dataclass(frozen=True)
+class CopilotFrame:
+    """What the copilot did at one frame, as the frame hook sees it (no plan array).
+
+    ``latency_ms``: compute time of the plan that produced this frame's action (DiSCo: the same
+    plan's for every frame it plays; ``None`` before the first plan and for No Copilot);
+    ``plan_frame``: the frame that plan was requested at (a new value = a new plan);
+    ``counters``: the copilot's running totals (``frames``, ``plans_requested``, ``plans_used``,
+    ``stutters``, ``warmup_frames``; empty for a stub).
+    """
+
+    latency_ms: float | None = None
+    stutter: bool = False
+    warmup: bool = False
+    plan_frame: int | None = None
+    counters: dict[str, int] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, info: dict[str, Any]) -> CopilotFrame:
+        """From a copilot's per-frame info dict (missing keys take the defaults)."""
+        latency = info.get("latency_ms")
+        plan_frame = info.get("plan_frame")
+        return cls(
+            latency_ms=None if latency is None else float(latency),
+            stutter=bool(info.get("stutter", False)),
+            warmup=bool(info.get("warmup", False)),
+            plan_frame=None if plan_frame is None else int(plan_frame),
+            counters=info.get("counters") or {},
+        )
+
+
+# (frame, obs after the step, executed action, env info, what the copilot did)
+FrameCallback = Callable[[int, np.ndarray, np.ndarray, dict[str, Any], CopilotFrame], None]
 
 
 def run_trial(
@@ -446,7 +481,10 @@ def run_trial(
     env_factory: EnvFactory = make_env,
     on_frame: FrameCallback | None = None,
 ) -> TrialResult:
-    """Run one trial to its end; returns the result (does not touch the database)."""
+    """Run one trial to its end; returns the result (does not touch the database).
+
+    ``on_frame(frame, obs, executed, info, copilot)`` runs after every simulator step, on the
+    loop's thread (``copilot``: a :class:`CopilotFrame`); keep it cheap."""
     clock = clock or VirtualClock()
     control = control or TrialControl()
     copilot = copilot or make_copilot(plan.condition, plan.task, plan.seeds.copilot, clock.kind)
@@ -516,7 +554,7 @@ def _loop(
         obs = np.asarray(obs, dtype=np.float64)
         metrics = dict(info.get("metrics", {}))
         if on_frame is not None:
-            on_frame(frame, obs, executed, info)
+            on_frame(frame, obs, executed, info, CopilotFrame.of(cinfo))
         if terminated or truncated:
             outcome = str(info.get("outcome", metrics.get("outcome", "timeout")))
             break

@@ -325,6 +325,14 @@ def _pixels(page: Any) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.float64)
 
 
+def _block_pixels(img: np.ndarray) -> tuple[int, int]:
+    """How many pixels show the red and the blue block's colour."""
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    red = int(((r > 140) & (g < 90) & (b < 90)).sum())
+    blue = int(((b > 140) & (r < 90) & (g < 140)).sum())
+    return red, blue
+
+
 def test_block_choice_view_shows_the_robot(app: App, browser: Any, tmp_path: Path) -> None:
     study_id = app.study(
         task="block-choice", trials_per_condition=1, time_limit_s=60.0, demographics=[]
@@ -341,15 +349,18 @@ def test_block_choice_view_shows_the_robot(app: App, browser: Any, tmp_path: Pat
         _wait(page, "#hud:not([hidden])", app)
         live = app.server.manager.by_session(_session(app, study_id).id)
         assert live is not None and live.viewer is not None
-        # software WebGL compiles shaders and draws slowly: poll until the scene shows
+        # software WebGL compiles shaders and draws (fading in) slowly: poll until the scene
+        # shows, both blocks included — the camera beside the arm does not hide either
         deadline = time.monotonic() + WAIT_MS / 1000
         while True:
             img = _pixels(page)
-            if img.std() > 20 or time.monotonic() > deadline:
+            red, blue = _block_pixels(img)
+            if (img.std() > 20 and red > 20 and blue > 20) or time.monotonic() > deadline:
                 break
             time.sleep(0.5)
         (tmp_path / "block-choice.png").write_bytes(page.locator("#viewer").screenshot())
         assert img.std() > 20, f"the view looks blank (pixel std {img.std():.1f})"
+        assert red > 20 and blue > 20, f"block pixels in view: red {red}, blue {blue}"
         robot = [b for name, b in live.viewer.view.bodies.items() if name.startswith("panda")]
         assert robot, "no robot bodies in the scene"
         for b in robot:

@@ -413,6 +413,81 @@ def test_admin_sees_live_sessions_and_can_pause_abort_and_end(
     assert "aborted" in statuses
 
 
+def test_admin_live_shows_the_copilots_latency_and_stutters(
+    client: TestClient, server: DiscoServer
+) -> None:
+    _login(client)
+    disco = {"label": "DiSCo", "copilot": "disco", "gamma": 0.3, "rho": 0.5, "beta": 0.0}
+    study_id = _study(server, conditions=[disco], time_limit_s=30.0)
+    token = add_participant(server.engine, study_id).token
+    p = f"/p/{token}"
+    client.post(f"{p}/consent", data={"agree": "yes"})
+    client.post(f"{p}/demographics", data={"age": ""})
+    client.post(f"{p}/instructions")
+    live = server.manager.lookup(token)
+    assert live is not None
+    sid = live.session_id
+    with client.websocket_connect(f"/input/{token}") as ws:
+        ws.send_text(_frame(0, axes=[0.0, 0.0, 0.0, -0.5]))
+        assert client.post(f"{p}/api/begin").status_code == 200
+        deadline = time.monotonic() + WAIT_S
+        seq, row = 1, None
+        while time.monotonic() < deadline:  # until a plan has played for a few frames
+            ws.send_text(_frame(seq, axes=[0.0, 0.0, 0.0, -0.5]))
+            seq += 1
+            if live.run is not None and live.run.copilot_stats.plans >= 2:
+                row = next(
+                    r for r in client.get("/api/admin/live").json() if r["session_id"] == sid
+                )
+                break
+            time.sleep(0.05)
+        assert row is not None, live.run
+        run = row["run"]
+        assert run["condition"] == "DiSCo" and run["copilot"] == "disco"
+        stats = run["copilot_stats"]
+        assert stats["latency_ms"] > 0 and stats["plans"] >= 2
+        assert 0 < stats["latency_p50_ms"] <= stats["latency_p99_ms"]
+        assert stats["stutters"] >= 0 and stats["warmup_frames"] >= 1  # D frames before a plan
+        assert stats["plans_used"] >= 2 and stats["frames"] >= stats["warmup_frames"]
+        assert row["copilot_text"].endswith(")") and " ms (p50 " in row["copilot_text"]
+        page = client.get("/admin/live").text
+        assert "<th>copilot</th>" in page and " ms (p50 " in page and "warm-up" in page
+        r = client.post(
+            f"/api/admin/sessions/{sid}/abort",
+            json={"reason": "test over"},
+            headers={"x-csrf-token": _login(client)},
+        )
+        assert r.status_code == 200
+        deadline = time.monotonic() + WAIT_S
+        while live.busy and time.monotonic() < deadline:
+            ws.send_text(_frame(seq))
+            seq += 1
+            time.sleep(0.02)
+    assert live.run.status == "aborted"
+    assert live.run.stutters == live.run.copilot_stats.stutters
+
+
+def test_copilot_stats_count_each_plan_once() -> None:
+    from app.live import CopilotStats
+    from study.runner import CopilotFrame
+
+    stats = CopilotStats(window=3)
+    assert stats.summary()["latency_ms"] is None and stats.summary()["latency_p50_ms"] is None
+    stats.record(CopilotFrame(warmup=True, counters={"warmup_frames": 1, "stutters": 0}))
+    for frame, (latency, plan) in enumerate([(10.0, 0), (10.0, 0), (30.0, 6), (20.0, 12)]):
+        counters = {"warmup_frames": 1, "stutters": frame // 3, "plans_used": plan // 6 + 1}
+        stats.record(CopilotFrame(latency_ms=latency, plan_frame=plan, counters=counters))
+    s = stats.summary()
+    assert s["plans"] == 3 and s["latency_ms"] == 20.0 and s["latency_p50_ms"] == 20.0
+    assert s["frames"] == 5 and s["warmup_frames"] == 1 and s["stutters"] == 1
+    stats.record(CopilotFrame(latency_ms=40.0, plan_frame=18))  # the window keeps 3
+    assert stats.summary()["latency_p50_ms"] == 30.0
+    bare = CopilotStats()  # a copilot without counters: the flags are counted
+    for stutter in (True, False, True):
+        bare.record(CopilotFrame(latency_ms=1.0, stutter=stutter))
+    assert bare.summary()["stutters"] == 2 and bare.summary()["plans"] == 3
+
+
 # ----------------------------------------------------------------------------- flood
 class _Uvicorn:
     def __init__(self, app: Any) -> None:

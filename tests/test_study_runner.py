@@ -11,6 +11,7 @@ from study.config import ConditionConfig
 from study.corruption import CorruptionConfig, Corruptor
 from study.errors import CopilotUnavailableError
 from study.runner import (
+    CopilotFrame,
     ScriptedInput,
     SurrogateInput,
     TrialControl,
@@ -134,6 +135,38 @@ def test_the_executed_action_is_the_copilots() -> None:
     np.testing.assert_allclose(f.executed, 2 * f.corrupted)
     assert result.stutters == 10 and f.stutter.sum() == 10
     np.testing.assert_allclose(f.latency_ms, 5.0)
+
+
+def test_the_frame_hook_gets_the_copilots_report() -> None:
+    seen: list[CopilotFrame] = []
+    run_trial(
+        _plan(),
+        ScriptedInput([[0.25, 0.1]]),
+        copilot=Doubler(),
+        env_factory=_line(),
+        on_frame=lambda frame, obs, executed, info, copilot: seen.append(copilot),
+    )
+    assert len(seen) == 20 and [c.stutter for c in seen[:4]] == [False, True, False, True]
+    assert all(c.latency_ms == 5.0 and c.counters == {} for c in seen)
+
+
+def test_a_disco_trial_reports_latency_warmup_and_counters_per_frame(one_thread: None) -> None:
+    disco = ConditionConfig(label="DiSCo", copilot="disco", gamma=0.3, rho=0.5, beta=0.0)
+    seen: list[CopilotFrame] = []
+    result = run_trial(
+        _plan(condition=disco, time_limit_s=1.5),
+        ScriptedInput([[0.0, 0.5]]),
+        on_frame=lambda frame, obs, executed, info, copilot: seen.append(copilot),
+    )
+    assert len(seen) == result.frames.n == 15
+    warm = [c for c in seen if c.warmup]
+    assert warm and all(c.latency_ms is None for c in warm)  # before the first plan
+    planned = [c for c in seen if not c.warmup and not c.stutter]
+    assert planned and all(c.latency_ms > 0 and c.plan_frame is not None for c in planned)
+    last = seen[-1].counters
+    assert last["frames"] == 15 and last["warmup_frames"] == len(warm)
+    assert last["stutters"] == result.stutters and last["plans_used"] >= 1
+    assert not any(hasattr(c, "plan") for c in seen)  # the plan array is not passed on
 
 
 def test_intersection_trials_are_reproducible_from_the_seed() -> None:

@@ -217,6 +217,20 @@ def test_keyboard_maps() -> None:
         keyboard_buttons(["KeyZ"])
 
 
+def test_arm_maps_turn_with_the_view() -> None:
+    # the Panda view looks along +y: forward is +y, left is -x; yaw, z and gripper stay
+    side = 90.0
+    np.testing.assert_array_equal(arm_action(keys("KeyW"), side), [0, 1, 0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(arm_action(keys("KeyA", "KeyR"), side), [-1, 0, 1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(
+        arm_action(keys("ArrowRight", "KeyQ", "Space"), side), [0, 0, 0, 0, 1, 1, 1]
+    )
+    np.testing.assert_array_equal(action_for(7, keys("KeyW"), side), [0, 1, 0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(action_for(2, keys("KeyW"), side), [0, 1])  # the car: as is
+    diagonal = arm_action(keys("KeyW"), 45.0)
+    np.testing.assert_allclose(diagonal[:2], [np.sqrt(0.5), np.sqrt(0.5)])
+
+
 def test_gamepad_maps() -> None:
     # left stick pushed right, right stick pushed up, RT half
     buttons = [0.0] * 17
@@ -263,6 +277,14 @@ def test_browser_input_feeds_the_runner(clock: FakeClock, chan: InputChannel) ->
     assert src.connected()
     clock.t += 5.0
     assert not src.connected()
+
+
+def test_browser_input_maps_the_arm_for_the_view_heading(chan: InputChannel) -> None:
+    src = BrowserInput(chan, 7, heading_deg=90.0)
+    src.begin(None, np.zeros(3))
+    conn = chan.connect()
+    chan.submit(frame(0, device="keyboard", axes=[], buttons=keyboard_buttons(["KeyW"])), conn)
+    np.testing.assert_array_equal(src.latest(np.zeros(3)).action, [0, 1, 0, 0, 0, 0, 0])
 
 
 def test_keyboard_keys_match_input_js() -> None:

@@ -18,8 +18,11 @@ from app.viewer import (
     LiveViewer,
     SceneBuildError,
     SceneView,
+    TableCamera,
     capsule_mesh,
+    table_top,
     triangulate_polygon,
+    view_heading_deg,
 )
 from sim.intersection import GOALS
 from sim.scene import Body, Geom, SceneDescription
@@ -144,6 +147,66 @@ def test_panda_scenes_build(server: viser.ViserServer, task: str) -> None:
     moved = view.update(env.poses())
     assert 1 <= moved < len(scene.bodies)  # the arm moved, the table did not
     assert view.camera_pose()[0].shape == (3,)
+
+
+@pytest.mark.parametrize("task", ["block-choice", "drawers"])
+def test_panda_camera_sees_the_whole_table_from_beside_the_arm(
+    server: viser.ViserServer, task: str
+) -> None:
+    env = make_env(task)
+    env.reset(seed=0)
+    scene = env.scene()
+    view = SceneView(server, scene)
+    lo, hi = table_top(scene)
+    np.testing.assert_allclose([*lo[:2], *hi[:2], hi[2]], [-0.3, -0.8, 1.0, 0.8, 0.0], atol=1e-9)
+    cam, look = view.camera_pose()
+    assert view.camera["mode"] == "fixed" and not np.allclose(cam, scene.camera["position"])
+    # it looks at the workspace: above the table top, inside its bounds
+    assert np.all(lo[:2] < look[:2]) and np.all(look[:2] < hi[:2])
+    assert hi[2] <= look[2] <= hi[2] + 0.5
+    # from the robot's right side, about 40-45° down, well outside the robot's base footprint
+    base = env.poses()["panda0_link0"][0]
+    assert np.linalg.norm(cam[:2] - base[:2]) > 1.0 and cam[1] < lo[1]
+    elevation = np.degrees(np.arctan2(cam[2] - look[2], np.linalg.norm(cam[:2] - look[:2])))
+    assert 35.0 <= elevation <= 50.0
+    assert view.heading_deg() == pytest.approx(90.0)  # the arm's input map turns with it
+    # the whole table top is in a 1.2:1 view, and so is every prop and the gripper, every episode
+    camera = TableCamera()
+    corners = np.array([[x, y, hi[2]] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+    assert camera.fits(cam, look, corners)
+    for seed in range(20):
+        obs, _ = env.reset(seed=seed)
+        poses = env.poses()
+        props = np.array([p for n, (p, _) in poses.items() if not n.startswith("panda")])
+        assert camera.fits(cam, look, np.vstack([props, obs[None, :3]]))
+        # no link of the arm's start pose lies on the line of sight to a prop
+        arm = np.array([p for n, (p, _) in poses.items() if n.startswith("panda0_link")][1:])
+        arm = np.vstack([arm, obs[None, :3]])  # links 1-7 and the gripper's centre
+        for p in props:
+            d = p - cam
+            t = np.clip((arm - cam) @ d / (d @ d), 0.0, 1.0)
+            miss = np.linalg.norm(cam + t[:, None] * d - arm, axis=1)
+            assert miss.min() > 0.03, (seed, p, miss.min())
+    # the scene's own camera when asked for
+    own = SceneView(server, scene, table_camera=None)
+    np.testing.assert_allclose(own.camera_pose()[0], scene.camera["position"])
+
+
+def test_table_camera_is_only_for_fixed_cameras_over_a_table(
+    server: viser.ViserServer, intersection: Any
+) -> None:
+    assert table_top(intersection.scene()) is None
+    assert TableCamera().camera(intersection.scene()) is None
+    view = SceneView(server, intersection.scene())
+    assert view.camera["mode"] == "chase" and view.heading_deg() == 0.0
+    top = Geom("box", size=(1.0, 0.5, 0.02), pos=(2.0, 0.0, -0.02), name="table")
+    scene = SceneDescription("t", [Body("world", [top], static=True)])
+    cam = TableCamera(azimuth_deg=0.0, elevation_deg=45.0).camera(scene)
+    assert cam is not None and cam["look_at"][:2] == (2.0, 0.0)
+    assert view_heading_deg(cam) == pytest.approx(0.0)
+    assert cam["position"][0] < 1.0 and cam["position"][2] > 0.5  # behind the table, above it
+    with pytest.raises(ValueError, match="elevation"):
+        TableCamera(elevation_deg=90.0)
 
 
 def _geom_scene(geom: Geom, camera: dict | None = None) -> SceneDescription:

@@ -53,7 +53,8 @@
       7: String(r.input_hz),
       8: run && run.loop_hz !== null ? String(run.loop_hz) : "",
       9: run ? String(run.late_frames) : "",
-      10: String(r.stutters_total),
+      10: r.copilot_text,
+      11: r.stutters_text,
     };
   }
   function refresh() {

@@ -14,6 +14,7 @@ from scipy import stats as sps
 
 from policies.copilots import CopilotConfig, make_batch_copilot, make_copilot
 from policies.sampler import PlanNoise, SamplerError
+from sim.intersection.world import OBS_DIM
 from study.evaluation import episode_seeds
 from study.simeval.compare import compare, condition_statistics, disco_lead, to_markdown
 from study.simeval.conditions import Condition, paper_conditions, run_condition
@@ -45,7 +46,7 @@ def test_batch_row_with_its_seed_equals_a_single_episode_copilot(
     rng = np.random.default_rng(0)
     n, frames = 5, 20
     seeds = episode_seeds(0, 0, n)
-    obs = rng.uniform(-1, 1, (frames, n, 6)).astype(np.float32)
+    obs = rng.uniform(-1, 1, (frames, n, OBS_DIM)).astype(np.float32)
     user = rng.uniform(-1, 1, (frames, n, 2))
     batch = make_batch_copilot(config, path, task="intersection")
     batch.reset(obs[0], seeds=seeds)
@@ -65,7 +66,7 @@ def test_seed_and_seeds_are_exclusive(ckpts: dict[str, Path]) -> None:
     cop = make_batch_copilot(
         CopilotConfig.preset("intersection", "disco"), ckpts["diffusion"], task="intersection"
     )
-    obs = np.zeros((2, 6), np.float32)
+    obs = np.zeros((2, OBS_DIM), np.float32)
     with pytest.raises(ValueError, match="not both"):
         cop.reset(obs, seed=1, seeds=[1, 2])
     with pytest.raises(ValueError, match="one seed per episode"):

@@ -30,6 +30,7 @@ import pytest
 import uvicorn
 from sqlalchemy import func, select
 
+from app.bench_web import CHROMIUM_ARGS, browser_problems, chromium_path
 from app.server import DiscoServer, ServerSettings, build_server, create_app
 from study.config import StudyConfig
 from study.db import transaction
@@ -37,15 +38,7 @@ from study.models import Response, StudySession, Trajectory, Trial
 from study.store import add_participant, create_study
 from study.trajectory import Frames
 
-CHROMIUM = os.environ.get("DISCO_TEST_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+CHROMIUM = chromium_path()  # the one lookup, shared with `disco bench web`
 WAIT_MS = 90_000  # generous: software WebGL on two busy cores
 
 # A standard-mapping gamepad with the right stick pushed a little up (throttle) and nothing else.
@@ -61,21 +54,14 @@ FAKE_GAMEPAD = """
 
 
 def _playwright() -> Any:
-    problems = []
-    if not (Path(CHROMIUM).is_file() and os.access(CHROMIUM, os.X_OK)):
-        problems.append(
-            f"{CHROMIUM} is missing: install Debian's chromium (apt-get install -y chromium)"
-        )
-    try:
-        from playwright.sync_api import sync_playwright
-    except ImportError:
-        problems.append("the playwright package is missing: pip install playwright")
-        sync_playwright = None
+    problems = browser_problems()
     if problems:
         why = "; ".join(problems)
         if os.environ.get("CI", "").lower() == "true":
             pytest.fail(f"browser test cannot run under CI=true: {why}", pytrace=False)
         pytest.skip(why)
+    from playwright.sync_api import sync_playwright
+
     return sync_playwright
 
 
@@ -143,7 +129,7 @@ def app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[App]:
 def browser() -> Iterator[Any]:
     sync_playwright = _playwright()
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        b = p.chromium.launch(executable_path=CHROMIUM, args=list(CHROMIUM_ARGS))
         try:
             yield b
         finally:

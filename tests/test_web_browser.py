@@ -27,20 +27,13 @@ import uvicorn
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
+from app.bench_web import CHROMIUM_ARGS, browser_problems, chromium_path
 from app.input import InputChannel, car_action, input_router
 from app.proxy import viser_proxy_router
 from app.viewer import LiveViewer
 from sim.tasks import make_env
 
-CHROMIUM = os.environ.get("DISCO_TEST_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+CHROMIUM = chromium_path()  # the one lookup, shared with `disco bench web`
 STATIC = Path(__file__).resolve().parents[1] / "app" / "static"
 WAIT_S = 60.0  # bounds for things to happen; nothing asserts on how fast
 
@@ -62,25 +55,14 @@ FAKE_GAMEPAD = """
 
 
 def _require_browser() -> Any:
-    in_ci = os.environ.get("CI", "").lower() == "true"
-    problems = []
-    if not (Path(CHROMIUM).is_file() and os.access(CHROMIUM, os.X_OK)):
-        problems.append(
-            f"{CHROMIUM} is missing: install Debian's chromium "
-            "(scripts/install_chromium.sh, or as root: apt-get install -y chromium)"
-        )
-    try:
-        from playwright.sync_api import sync_playwright
-    except ImportError:
-        problems.append(
-            "the playwright package is missing: pip install playwright (no browser download)"
-        )
-        sync_playwright = None
+    problems = browser_problems()
     if problems:
-        msg = "; ".join(problems)
-        if in_ci:
-            pytest.fail(f"browser test cannot run under CI=true: {msg}", pytrace=False)
-        pytest.skip(msg)
+        why = "; ".join(problems)
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"browser test cannot run under CI=true: {why}", pytrace=False)
+        pytest.skip(why)
+    from playwright.sync_api import sync_playwright
+
     return sync_playwright
 
 
@@ -177,7 +159,7 @@ def session() -> Iterator[Session]:
 def browser() -> Iterator[Any]:
     sync_playwright = _require_browser()
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        b = p.chromium.launch(executable_path=CHROMIUM, args=list(CHROMIUM_ARGS))
         try:
             yield b
         finally:

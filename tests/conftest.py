@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -42,3 +44,31 @@ def run_cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., tuple[int, str,
         return code, out, err
 
     return run
+
+
+@pytest.fixture(scope="session")
+def needs_browser() -> None:
+    """Skip — fail under CI=true — naming what is missing when Chromium or Playwright is absent."""
+    from app.bench_web import browser_problems
+
+    problems = browser_problems()
+    if problems:
+        why = "; ".join(problems)
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"browser test cannot run under CI=true: {why}", pytrace=False)
+        pytest.skip(why)
+
+
+@pytest.fixture(scope="module")
+def browser(needs_browser: None) -> Iterator[Any]:
+    """Debian's Chromium through Playwright (the path and flags `disco bench web` uses)."""
+    from playwright.sync_api import sync_playwright
+
+    from app.bench_web import CHROMIUM_ARGS, chromium_path
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=chromium_path(), args=list(CHROMIUM_ARGS))
+        try:
+            yield b
+        finally:
+            b.close()

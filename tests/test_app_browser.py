@@ -17,7 +17,6 @@ where they fail and say how to fix it. Bounds below are generous waits, never sp
 from __future__ import annotations
 
 import io
-import os
 import socket
 import threading
 import time
@@ -30,7 +29,6 @@ import pytest
 import uvicorn
 from sqlalchemy import func, select
 
-from app.bench_web import CHROMIUM_ARGS, browser_problems, chromium_path
 from app.server import DiscoServer, ServerSettings, build_server, create_app
 from study.config import StudyConfig
 from study.db import transaction
@@ -38,7 +36,6 @@ from study.models import Response, StudySession, Trajectory, Trial
 from study.store import add_participant, create_study
 from study.trajectory import Frames
 
-CHROMIUM = chromium_path()  # the one lookup, shared with `disco bench web`
 WAIT_MS = 90_000  # generous: software WebGL on two busy cores
 
 # A standard-mapping gamepad with the right stick pushed a little up (throttle) and nothing else.
@@ -51,18 +48,6 @@ FAKE_GAMEPAD = """
   };
 })();
 """
-
-
-def _playwright() -> Any:
-    problems = browser_problems()
-    if problems:
-        why = "; ".join(problems)
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(f"browser test cannot run under CI=true: {why}", pytrace=False)
-        pytest.skip(why)
-    from playwright.sync_api import sync_playwright
-
-    return sync_playwright
 
 
 class App:
@@ -123,17 +108,6 @@ def app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[App]:
     a = App(tmp_path_factory.mktemp("browser-app"))
     yield a
     a.stop()
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Any]:
-    sync_playwright = _playwright()
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=list(CHROMIUM_ARGS))
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 def _new_page(browser: Any, gamepad: bool) -> tuple[Any, list[str]]:

@@ -20,7 +20,6 @@ from app.bench_web import (
     PeakMemory,
     Sample,
     bench_web,
-    browser_problems,
     sample_from_row,
     study_toml,
     summarize,
@@ -124,13 +123,7 @@ def test_bad_seconds_are_refused() -> None:
         bench_web(1e9)
 
 
-def test_disco_bench_web_end_to_end() -> None:
-    problems = browser_problems()
-    if problems:
-        why = "; ".join(problems)
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(f"browser test cannot run under CI=true: {why}", pytrace=False)
-        pytest.skip(why)
+def test_disco_bench_web_end_to_end(needs_browser: None) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "app.cli", "bench", "web", "--seconds", "3", "--json"],
         capture_output=True,

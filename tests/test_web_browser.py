@@ -13,7 +13,6 @@ where they fail with the fix in the message.
 from __future__ import annotations
 
 import io
-import os
 import socket
 import threading
 import time
@@ -27,13 +26,11 @@ import uvicorn
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
-from app.bench_web import CHROMIUM_ARGS, browser_problems, chromium_path
 from app.input import InputChannel, car_action, input_router
 from app.proxy import viser_proxy_router
 from app.viewer import LiveViewer
 from sim.tasks import make_env
 
-CHROMIUM = chromium_path()  # the one lookup, shared with `disco bench web`
 STATIC = Path(__file__).resolve().parents[1] / "app" / "static"
 WAIT_S = 60.0  # bounds for things to happen; nothing asserts on how fast
 
@@ -52,18 +49,6 @@ FAKE_GAMEPAD = """
   };
 })();
 """
-
-
-def _require_browser() -> Any:
-    problems = browser_problems()
-    if problems:
-        why = "; ".join(problems)
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(f"browser test cannot run under CI=true: {why}", pytrace=False)
-        pytest.skip(why)
-    from playwright.sync_api import sync_playwright
-
-    return sync_playwright
 
 
 class _Uvicorn:
@@ -153,17 +138,6 @@ def session() -> Iterator[Session]:
     s = Session()
     yield s
     s.close()
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Any]:
-    sync_playwright = _require_browser()
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=list(CHROMIUM_ARGS))
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 @pytest.fixture(scope="module")

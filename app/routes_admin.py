@@ -345,6 +345,17 @@ def _copilot_texts(row: dict[str, Any]) -> tuple[str, str]:
     return latency, f"{trial} · {total}"
 
 
+def _form_count(form: Form, most: int) -> int:
+    """The form's ``n`` (default 1) as a count in 1…``most``; 400 with the reason otherwise."""
+    try:
+        n = int(form.get("n", "1"))
+    except ValueError:
+        raise HTTPException(400, "n must be a whole number") from None
+    if not 1 <= n <= most:
+        raise HTTPException(400, f"n must be 1-{most}")
+    return n
+
+
 def _live_rows(request: Request) -> list[dict[str, Any]]:
     manager = _server(request).manager
     rows = []
@@ -585,12 +596,7 @@ def admin_router() -> APIRouter:
     ) -> Response:
         check_csrf(request, admin, form)
         server = _server(request)
-        try:
-            n = int(form.get("n", "1"))
-        except ValueError:
-            raise HTTPException(400, "n must be a whole number") from None
-        if not 1 <= n <= MAX_PARTICIPANTS_PER_REQUEST:
-            raise HTTPException(400, f"n must be 1-{MAX_PARTICIPANTS_PER_REQUEST}")
+        n = _form_count(form, MAX_PARTICIPANTS_PER_REQUEST)
         code = form.get("code", "").strip() or None
         if code is not None and n != 1:
             raise HTTPException(400, "a code can be given for one participant at a time")
@@ -668,12 +674,7 @@ def admin_router() -> APIRouter:
     ) -> Response:
         check_csrf(request, admin, form)
         server = _server(request)
-        try:
-            n = int(form.get("n", "1"))
-        except ValueError:
-            raise HTTPException(400, "n must be a whole number") from None
-        if not 1 <= n <= MAX_BOTS_PER_JOB:
-            raise HTTPException(400, f"n must be 1-{MAX_BOTS_PER_JOB}")
+        n = _form_count(form, MAX_BOTS_PER_JOB)
         with transaction(server.engine) as db:
             get_study(db, study_id)
         server.jobs.start(study_id, n)

@@ -25,8 +25,9 @@ MetaDrive's side detector: ``range_r90 … range_l90``, the distance (m, capped 
 ``RANGE_MAX_M`` = 20 m) from the centre of mass along rays at
 -90° … +90° from the heading to the nearest solid line (road edge, kerb or solid centre line).
 Why: positions span ±60 m, so after min/max normalization a 0.3 m drift in a 3.5 m lane is
-0.5 % of the range and a learned policy does not see it; without the ranges the shipped
-diffusion policy drifted off the road in every autonomous episode.
+0.5 % of the range and a learned policy hardly sees it. (The policy trained without the
+ranges drifted off the road in every autonomous episode, but it also had a lower learning
+rate and fewer steps; the sensor's own share of the fix was not isolated.)
 """
 
 from __future__ import annotations

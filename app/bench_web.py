@@ -17,8 +17,11 @@ What it reports (one JSON object), measured between two reads of the admin API
 * ``control_loop_jitter_p50_ms`` / ``_p99_ms`` / ``_max_ms``: ``|Δt − 100 ms|`` over the trial's
   control periods (:class:`study.runner.TickStats`, recorded by the loop's clock), and
   ``control_loop_late_p99_ms``: how late periods began behind their schedule;
-* ``serve_peak_rss_mb``: the kernel's peak resident set (``VmHWM``) of the serve process plus
-  that of every child process seen while it ran;
+* ``serve_peak_rss_mb``: the peak memory of the serve process tree (the server, the trial
+  processes' fork server and the trial process), each page counted once: the largest sampled
+  sum of the processes' proportional set sizes; ``serve_rss_hwm_sum_mb``: the sum of each
+  process's own peak (``VmHWM``), which counts the libraries they share once per process;
+* ``control_loop``: where the loop ran (``process`` / ``thread``), its pid and scheduling;
 * ``targets`` / ``meets_targets`` (input ≥ 60 Hz, jitter p99 ≤ 2 ms, RSS ≤ 1 GB) and the settings.
 """
 
@@ -107,6 +110,18 @@ def _status_kib(pid: int, key: str) -> int:
     return 0
 
 
+def _pss_kib(pid: int) -> int:
+    """The process's proportional set size (``/proc/PID/smaps_rollup``), 0 if unreadable."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0
+
+
 def descendants(pid: int) -> list[int]:
     """Every live descendant of ``pid`` (from ``/proc/*/stat``; empty off Linux)."""
     parents: dict[int, int] = {}
@@ -140,21 +155,34 @@ class PeakMemory:
     pid: int
     hwm_kib: dict[int, int] = field(default_factory=dict)
     peak_rss_sum_kib: int = 0
+    peak_pss_sum_kib: int = 0
+    processes: int = 0
 
     def sample(self) -> None:
         """Read the tree once (cheap: a few small /proc files)."""
         pids = [self.pid, *descendants(self.pid)]
-        rss = 0
+        self.processes = max(self.processes, len(pids))
+        rss = pss = 0
         for p in pids:
             hwm = _status_kib(p, "VmHWM")
             if hwm:
                 self.hwm_kib[p] = max(self.hwm_kib.get(p, 0), hwm)
             rss += _status_kib(p, "VmRSS")
+            pss += _pss_kib(p)
         self.peak_rss_sum_kib = max(self.peak_rss_sum_kib, rss)
+        self.peak_pss_sum_kib = max(self.peak_pss_sum_kib, pss)
 
     @property
     def peak_mb(self) -> float:
-        """Sum of the peaks (≥ the true simultaneous peak), in MiB."""
+        """The tree's peak memory, each page counted once: the largest sampled sum of the
+        processes' proportional set sizes (a page shared by k processes counts 1/k in each —
+        the fork server and the trial processes share the imported libraries), in MiB."""
+        return round(self.peak_pss_sum_kib / 1024.0, 1)
+
+    @property
+    def hwm_sum_mb(self) -> float:
+        """Sum of the processes' own peaks (``VmHWM``; shared pages counted once per process:
+        an upper bound), in MiB."""
         return round(max(sum(self.hwm_kib.values()), self.peak_rss_sum_kib) / 1024.0, 1)
 
 
@@ -194,6 +222,7 @@ def summarize(
     peak_mb: float,
     settings: dict[str, Any],
     viewer_clients: int | None = None,
+    memory: PeakMemory | None = None,
 ) -> dict[str, Any]:
     """The benchmark's JSON object from two samples, the last live-row ``run`` and the peak."""
     ticks = run.get("ticks") or {}
@@ -209,6 +238,9 @@ def summarize(
         "late_frames": run.get("late_frames"),
         "viewer_clients": viewer_clients,
         "serve_peak_rss_mb": peak_mb,
+        "serve_rss_hwm_sum_mb": memory.hwm_sum_mb if memory is not None else None,
+        "serve_processes": memory.processes if memory is not None else None,
+        "control_loop": run.get("loop"),
         "measured_s": round(last.t - first.t, 2),
     }
     out["targets"] = {
@@ -235,8 +267,18 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def study_toml(time_limit_s: float) -> str:
-    """The benchmark's study: intersection, one No Copilot trial, no practice or demographics."""
+BENCH_CONDITIONS = {
+    "none": 'label = "No Copilot"\ncopilot = "none"\n',
+    "state-based": 'label = "State-Based"\ncopilot = "state-based"\n',
+    "disco": 'label = "DiSCo"\ncopilot = "disco"\n',
+}
+
+
+def study_toml(time_limit_s: float, copilot: str = "none") -> str:
+    """The benchmark's study: intersection, one trial of ``copilot`` (the study's defaults for
+    its settings), no practice or demographics."""
+    if copilot not in BENCH_CONDITIONS:
+        raise BenchError(f"--copilot must be one of {sorted(BENCH_CONDITIONS)}, got {copilot!r}")
     return (
         'task = "intersection"\n'
         'name = "disco bench web"\n'
@@ -245,14 +287,14 @@ def study_toml(time_limit_s: float) -> str:
         "demographics = []\n"
         "[practice]\nduration_s = 0\n"
         '[corruption]\nkind = "none"\n'
-        '[[conditions]]\nlabel = "No Copilot"\ncopilot = "none"\n'
+        "[[conditions]]\n" + BENCH_CONDITIONS[copilot]
     )
 
 
 class ServeProcess:
     """``disco serve`` in a child process on free ports with a fresh database."""
 
-    def __init__(self, workdir: Path) -> None:
+    def __init__(self, workdir: Path, loop_process: bool = True) -> None:
         self.workdir = workdir
         self.port, self.view_port = free_port(), free_port()
         while self.view_port == self.port:
@@ -276,6 +318,7 @@ class ServeProcess:
             "--view-port",
             str(self.view_port),
             "--no-demo",
+            "--loop-process" if loop_process else "--no-loop-process",
         ]
         self._log = open(self.log_path, "w")  # noqa: SIM115 (closed in stop)
         self.proc = subprocess.Popen(
@@ -331,9 +374,12 @@ def admin_login(client: Any, password: str) -> str:
     return m.group(1)
 
 
-def create_link(client: Any, csrf: str, time_limit_s: float) -> tuple[int, str]:
+def create_link(
+    client: Any, csrf: str, time_limit_s: float, copilot: str = "none"
+) -> tuple[int, str]:
     """Create the study and one participant through the admin forms: (study id, link)."""
-    r = client.post("/admin/studies", data={"csrf": csrf, "toml": study_toml(time_limit_s)})
+    toml = study_toml(time_limit_s, copilot)
+    r = client.post("/admin/studies", data={"csrf": csrf, "toml": toml})
     if r.status_code != 303:
         raise BenchError(f"creating the study failed ({r.status_code}): {r.text[:300]}")
     study_id = int(r.headers["location"].rstrip("/").rsplit("/", 1)[1])
@@ -375,10 +421,17 @@ def _wait_running(client: Any, study_id: int, min_frames: int) -> dict[str, Any]
     raise BenchError("the trial never started running")
 
 
-def bench_web(seconds: float = 20.0, progress: bool = False) -> dict[str, Any]:
-    """Run the benchmark (see the module docstring); returns the JSON object."""
+def bench_web(
+    seconds: float = 20.0,
+    progress: bool = False,
+    copilot: str = "none",
+    loop_process: bool = True,
+) -> dict[str, Any]:
+    """Run the benchmark (see the module docstring); returns the JSON object. ``copilot``: the
+    trial's condition; ``loop_process``: ``disco serve --loop-process`` or not."""
     if not (0 < seconds <= MAX_SECONDS):
         raise BenchError(f"--seconds must be in (0, {MAX_SECONDS:g}], got {seconds:g}")
+    study_toml(1.0, copilot)  # refuses an unknown copilot before anything starts
     problems = browser_problems()
     if problems:
         raise BenchError("; ".join(problems))
@@ -391,7 +444,7 @@ def bench_web(seconds: float = 20.0, progress: bool = False) -> dict[str, Any]:
 
     time_limit_s = float(seconds) + 15.0  # the car waits braked until the measurement is over
     with tempfile.TemporaryDirectory(prefix="disco-bench-web-") as tmp:
-        serve = ServeProcess(Path(tmp))
+        serve = ServeProcess(Path(tmp), loop_process=loop_process)
         memory = PeakMemory(serve.proc.pid)
         stop_sampling = threading.Event()
 
@@ -407,7 +460,7 @@ def bench_web(seconds: float = 20.0, progress: bool = False) -> dict[str, Any]:
                 say(f"starting disco serve on ports {serve.port} / {serve.view_port} ...")
                 serve.wait_ready(client)
                 csrf = admin_login(client, serve.password)
-                study_id, link = create_link(client, csrf, time_limit_s)
+                study_id, link = create_link(client, csrf, time_limit_s, copilot)
                 with sync_playwright() as pw:
                     browser = pw.chromium.launch(
                         executable_path=chromium_path(), args=list(CHROMIUM_ARGS)
@@ -430,7 +483,10 @@ def bench_web(seconds: float = 20.0, progress: bool = False) -> dict[str, Any]:
                             last = sample_from_row(row, time.monotonic())
                             run, clients = row["run"], row.get("viewer_clients")
                         if last.t <= first.t:
-                            raise BenchError("the trial stopped before a second sample")
+                            raise BenchError(
+                                "the trial ended before a second sample (with a copilot, the "
+                                "car may crash early: try --copilot none or fewer --seconds)"
+                            )
                         memory.sample()
                     finally:
                         browser.close()
@@ -441,7 +497,8 @@ def bench_web(seconds: float = 20.0, progress: bool = False) -> dict[str, Any]:
     settings = {
         "seconds": float(seconds),
         "task": "intersection",
-        "condition": "No Copilot",
+        "copilot": copilot,
+        "loop_process": loop_process,
         "corruption": "none",
         "control_period_ms": 100.0,
         "trial_time_limit_s": time_limit_s,
@@ -453,4 +510,6 @@ def bench_web(seconds: float = 20.0, progress: bool = False) -> dict[str, Any]:
         "cpus": os.cpu_count(),
         "load_avg_1m": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
     }
-    return summarize(first, last, run, memory.peak_mb, settings, viewer_clients=clients)
+    return summarize(
+        first, last, run, memory.peak_mb, settings, viewer_clients=clients, memory=memory
+    )

@@ -242,11 +242,18 @@ def bench_sim(
 def bench_web(
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     seconds: Annotated[float, typer.Option(help="seconds of live trial measured")] = 20.0,
+    copilot: Annotated[
+        str, typer.Option(help="the trial's copilot: none, state-based or disco")
+    ] = "none",
+    loop_process: Annotated[
+        bool, typer.Option(help="serve with --loop-process (default) or --no-loop-process")
+    ] = True,
 ) -> None:
     """The study app with a live headless Chromium: input Hz, scene updates/s, loop jitter, RSS."""
     from app.bench_web import bench_web as run
 
-    _emit(run(seconds=seconds, progress=not as_json), as_json)
+    out = run(seconds=seconds, progress=not as_json, copilot=copilot, loop_process=loop_process)
+    _emit(out, as_json)
 
 
 def _checkpoints(diffusion: Path | None, state_based: Path | None) -> dict[str, Any]:
@@ -470,8 +477,25 @@ def serve(
     demo: Annotated[
         bool, typer.Option(help="create a demo study per task on an empty database")
     ] = True,
+    loop_process: Annotated[
+        bool,
+        typer.Option(
+            help="run each trial's 10 Hz control loop in its own process, at real-time "
+            "priority where allowed (--no-loop-process: on a thread of the server)"
+        ),
+    ] = True,
+    loop_priority: Annotated[
+        int | None,
+        typer.Option(
+            min=0,
+            max=99,
+            help="SCHED_FIFO priority of that loop (default 10; needs root, CAP_SYS_NICE or an "
+            "rtprio limit, else it runs at normal priority; 0 = normal scheduling)",
+        ),
+    ] = None,
 ) -> None:
-    """Run the study web app: participant pages, admin pages, API, 3-D views (one process)."""
+    """Run the study web app: participant pages, admin pages, API, 3-D views (one server
+    process; each live trial's control loop in a child process of it)."""
     import logging
 
     from app.server import ServerSettings
@@ -481,7 +505,13 @@ def serve(
         level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     settings = ServerSettings(
-        host=host, port=port, view_port=view_port, database_url=db, demo_studies=demo
+        host=host,
+        port=port,
+        view_port=view_port,
+        database_url=db,
+        demo_studies=demo,
+        loop_process=loop_process,
+        **({} if loop_priority is None else {"loop_priority": loop_priority}),
     )
     run_server(settings, echo=typer.echo)
 

@@ -216,6 +216,7 @@ class InputChannel:
         self._next_id = 0
         self._open: set[int] = set()
         self.last_disconnect: float | None = None
+        self.on_sample: Callable[[], None] | None = None  # called after each accepted sample
 
     # --- connections
     def connect(self) -> Connection:
@@ -301,6 +302,9 @@ class InputChannel:
             self._trim(now)
             self._history.append(sample)
         self._latest = sample  # one reference store: what latest() reads without a lock
+        hook = self.on_sample
+        if hook is not None:
+            hook()  # (an exception is caught by submit and counted)
         return None
 
     def _drop(self, reason: DropReason, why: str) -> DropReason:

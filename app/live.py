@@ -1,4 +1,4 @@
-"""Live sessions: each participant's trials run in their own thread at 10 Hz, fed by the browser.
+"""Live sessions: each participant's trials run at 10 Hz in their own process, fed by the browser.
 
 A :class:`LiveSession` exists for every participant whose page was opened since the server
 started. It owns
@@ -7,16 +7,18 @@ started. It owns
   it; the control loop reads its newest sample without a lock),
 * one :class:`~app.viewer.LiveViewer` (viser on 127.0.0.1, reached through ``/view/{token}/``),
   built from the task's scene on the first trial and reused for every later one,
-* at most one trial thread at a time.
+* at most one trial at a time: a thread here that drives it, and (``loop_process``, the
+  default) the trial's own process running the control loop (:mod:`study.trial_process`).
 
 :meth:`LiveManager.begin` prepares the session's next trial (practice or main), shows its start
 configuration in the viewer, waits the countdown and runs :func:`study.pages.run_next_trial`
-with a :class:`~study.runner.WallClock` (10 Hz), a :class:`~app.input.BrowserInput` and the
-runner's ``on_frame`` hook pushing ``env.poses()`` to the viewer and the copilot's per-frame
+with a :class:`~study.runner.WallClock` (10 Hz), a :class:`~app.input.BrowserInput` (mirrored
+into the trial process on every accepted frame) and the runner's ``on_frame`` hook pushing the
+bodies' poses to the viewer and the copilot's per-frame
 report into the run's :class:`CopilotStats` (plan latency, stutters, warm-up frames, for the
 admin's live list). The arm's input map follows the viewer's camera heading
 (:meth:`app.viewer.SceneView.heading_deg`). Nothing a client does runs on
-that thread: input frames are validated on the server's event loop and only replace the
+the loop: input frames are validated on the server's event loop and only replace the
 channel's newest sample; page and status requests read counters. Practice trials chain on their
 own until the practice time is used, then practice ends.
 
@@ -28,6 +30,7 @@ database after a restart.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -53,6 +56,7 @@ from study.runner import (
     make_trial_env,
 )
 from study.store import hash_token
+from study.trial_process import REALTIME_PRIORITY, TrialProcess
 
 log = logging.getLogger(__name__)
 
@@ -157,6 +161,14 @@ class TrialRun:
     detail: str = ""  # for the experimenter
     ticks: TickStats = field(default_factory=TickStats, repr=False)  # period start times
     copilot_stats: CopilotStats = field(default_factory=CopilotStats, repr=False)
+    process: TrialProcess | None = field(default=None, repr=False)  # the loop's, if isolated
+
+    @property
+    def loop(self) -> dict[str, Any]:
+        """Where the control loop runs: ``process`` (its pid and scheduling) or ``thread``."""
+        if self.process is None:
+            return {"where": "thread", "pid": os.getpid(), "priority": "normal"}
+        return {"where": "process", "pid": self.process.pid, "priority": self.process.priority}
 
     def time_left_s(self, now: float) -> float | None:
         if self.phase != "running" or self.started is None:
@@ -216,6 +228,9 @@ class LiveManager:
         grace_s: a trial is aborted (``disconnect``) once no input socket was open this long.
         viewer_options: passed to :meth:`LiveViewer.start` (``shadows`` off by default: cheap
             for software WebGL).
+        loop_process: run each trial's control loop in its own process at real-time priority
+            where allowed (:mod:`study.trial_process`); off, it runs on a thread of this one.
+        loop_priority: the ``SCHED_FIFO`` priority that process's loop asks for (0: normal).
     """
 
     def __init__(
@@ -225,8 +240,12 @@ class LiveManager:
         countdown_s: float = 3.0,
         grace_s: float = 3.0,
         viewer_options: dict[str, Any] | None = None,
+        loop_process: bool = True,
+        loop_priority: int = REALTIME_PRIORITY,
     ) -> None:
         self.flow = flow
+        self.loop_process = bool(loop_process)
+        self.loop_priority = int(loop_priority)
         self.engine = flow.engine
         self.countdown_s = float(countdown_s)
         self.grace_s = float(grace_s)
@@ -467,7 +486,8 @@ class LiveManager:
             run.frames += 1
             if viewer is not None:
                 try:
-                    viewer.update(holder["env"].poses())
+                    poses = info["poses"] if "poses" in info else holder["env"].poses()
+                    viewer.update(poses)
                 except Exception:
                     run.viewer_errors += 1
                     if run.viewer_errors == 1:
@@ -479,15 +499,25 @@ class LiveManager:
         )
         run.phase = "starting"  # "running" from the first control period on
         run.started = None
-        result = run_next_trial(
-            self.flow,
-            live.session_id,
-            source,
-            clock=WallClock(run.ticks),
-            control=control,
-            env_factory=factory,
-            on_frame=on_frame,
-        )
+
+        def isolate(proc: TrialProcess) -> None:
+            run.process = proc
+            proc.realtime_priority = self.loop_priority
+            live.channel.on_sample = proc.publish
+
+        try:
+            result = run_next_trial(
+                self.flow,
+                live.session_id,
+                source,
+                clock=WallClock(run.ticks),
+                control=control,
+                env_factory=factory,
+                on_frame=on_frame,
+                isolate=isolate if self.loop_process else None,
+            )
+        finally:
+            live.channel.on_sample = None
         live.preview_key = None  # the view now shows the end of this trial
         live.trials_run += 1
         run.status, run.outcome = result.status, result.outcome
@@ -626,8 +656,17 @@ class LiveManager:
             "run": None,
         }
         if run is not None:
-            hidden = ("countdown_until", "started", "last_frame", "ended", "ticks", "copilot_stats")
+            hidden = (
+                "countdown_until",
+                "started",
+                "last_frame",
+                "ended",
+                "ticks",
+                "copilot_stats",
+                "process",
+            )
             r = {f.name: getattr(run, f.name) for f in fields(run) if f.name not in hidden}
+            r["loop"] = run.loop
             r["ticks"] = run.ticks.summary(run.control_dt)
             r["copilot_stats"] = run.copilot_stats.summary()
             r["loop_hz"] = _round(run.loop_hz())

@@ -20,6 +20,7 @@ import gc
 import logging
 import re
 import socket
+import threading
 from collections.abc import Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
@@ -51,6 +52,7 @@ from study.errors import (
 )
 from study.models import Study
 from study.pages import Flow, server_start
+from study.trial_process import REALTIME_PRIORITY
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +79,8 @@ class ServerSettings:
     countdown_s: float = 3.0
     input_grace_s: float = 3.0
     demo_studies: bool = True
+    loop_process: bool = True  # each trial's control loop in its own process (study.trial_process)
+    loop_priority: int = REALTIME_PRIORITY  # its SCHED_FIFO priority where allowed (0: normal)
 
     @property
     def split_origins(self) -> bool:
@@ -133,10 +137,16 @@ def build_server(settings: ServerSettings) -> DiscoServer:
     """Open and upgrade the database, recover interrupted trials, set up the admin password."""
     url = database_url(settings.database_url)
     engine, flow, recovered = server_start(url)
-    warm_up()
+    warm_up(settings.loop_process)
     admin_file = settings.admin_file or admin_file_for(url)
     password = setup_password(admin_file, settings.admin_password)
-    manager = LiveManager(flow, countdown_s=settings.countdown_s, grace_s=settings.input_grace_s)
+    manager = LiveManager(
+        flow,
+        countdown_s=settings.countdown_s,
+        grace_s=settings.input_grace_s,
+        loop_process=settings.loop_process,
+        loop_priority=settings.loop_priority,
+    )
     server = DiscoServer(
         settings=settings,
         engine=engine,
@@ -453,10 +463,19 @@ def bind_sockets(settings: ServerSettings) -> list[socket.socket]:
     return [page, view]
 
 
-def warm_up() -> None:
-    """Import the copilot and simulator stacks now, so the first trial does not wait for them."""
-    import policies.copilots  # noqa: F401  (torch)
-    import sim.panda  # noqa: F401  (MuJoCo, mink)
+def warm_up(loop_process: bool = True) -> None:
+    """Import the simulator stack now, so the first trial does not wait for it. With
+    ``loop_process`` the copilots (torch) are imported by the trial processes' fork server,
+    started here in the background, and not by this process (a bot run from the admin page
+    imports them when it starts); without, they are imported here."""
+    import sim.panda  # noqa: F401  (MuJoCo, mink: the viewer's meshes)
+
+    if loop_process:
+        from study.trial_process import warm_up as start_fork_server
+
+        threading.Thread(target=start_fork_server, name="fork-server", daemon=True).start()
+    else:
+        import policies.copilots  # noqa: F401  (torch)
 
 
 def freeze_heap() -> None:

@@ -30,9 +30,9 @@ from __future__ import annotations
 import hashlib
 import os
 import socket
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from sqlalchemy import Engine, func, select, update
@@ -77,6 +77,9 @@ from study.runner import (
     run_trial,
 )
 from study.trajectory import ENCODING
+
+if TYPE_CHECKING:
+    from study.trial_process import TrialProcess
 
 # --- seeds ---------------------------------------------------------------------------------
 
@@ -920,20 +923,46 @@ def run_next_trial(
     env_factory: EnvFactory | None = None,
     on_frame: FrameCallback | None = None,
     actor: str = "participant",
+    isolate: Callable[[TrialProcess], None] | None = None,
 ) -> TrialResult:
     """Prepare, start, run and commit the session's next trial (practice or main).
 
     A copilot that is not available fails before anything is written. An exception while the
     trial runs records it as aborted (``error: ...``) and is re-raised.
+
+    ``isolate``: run the loop in its own process at real-time priority
+    (:mod:`study.trial_process`; wall clock only, ``env_factory`` is not used). The callable
+    gets the :class:`~study.trial_process.TrialProcess` before the trial starts, so the caller
+    can have its input channel call ``publish`` on every sample; ``clock`` supplies the
+    :class:`~study.runner.TickStats` the periods are recorded in.
     """
     clock = clock or VirtualClock()
     plan = flow.prepare(session_id)
-    copilot = make_copilot(plan.condition, plan.task, plan.seeds.copilot, clock.kind)
-    plan = flow.start(session_id, plan)
+    proc: TrialProcess | None = None
+    if isolate is not None:
+        from sim.tasks import task_spec
+        from study.trial_process import TrialProcess
+
+        proc = TrialProcess(plan, source, task_spec(plan.task).action_dim)
+        proc.wait_ready()  # CopilotUnavailableError before anything is written
+        copilot = None
+    else:
+        copilot = make_copilot(plan.condition, plan.task, plan.seeds.copilot, clock.kind)
+    try:
+        plan = flow.start(session_id, plan)
+    except BaseException:
+        if proc is not None:
+            proc.cancel()
+        raise
     assert plan.trial_id is not None
     factory = env_factory or (lambda task: make_trial_env(task, plan.time_limit_s))
     try:
-        result = run_trial(plan, source, clock, copilot, control, factory, on_frame)
+        if proc is not None and isolate is not None:
+            isolate(proc)
+            ticks = getattr(clock, "ticks", None)
+            result = proc.run(plan, control or TrialControl(), on_frame, ticks)
+        else:
+            result = run_trial(plan, source, clock, copilot, control, factory, on_frame)
     except BaseException as exc:
         flow.abort_trial(plan.trial_id, f"error: {type(exc).__name__}: {exc}", actor="system")
         raise

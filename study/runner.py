@@ -339,13 +339,19 @@ class TickStats:
         return out
 
 
+class TickRecorder(Protocol):
+    """Where a wall clock reports each period's start (:class:`TickStats`, or a forwarder)."""
+
+    def record(self, scheduled: float, actual: float) -> None: ...
+
+
 class WallClock:
     """Real time: ``wait_until`` sleeps; the deadline is wall time. With ``ticks``, each
     ``wait_until`` (one per control period) records when the period really began."""
 
     kind = "wall"
 
-    def __init__(self, ticks: TickStats | None = None) -> None:
+    def __init__(self, ticks: TickRecorder | None = None) -> None:
         self.ticks = ticks
 
     def now(self) -> float:

@@ -98,6 +98,11 @@ def test_the_bench_study_is_a_valid_intersection_study() -> None:
     assert cfg.task == "intersection" and cfg.time_limit_s == 35.0
     assert cfg.demographics == () and cfg.practice.duration_s == 0
     assert [c.copilot for c in cfg.conditions] == ["none"]
+    for copilot in ("state-based", "disco"):
+        cfg = StudyConfig.parse(tomllib.loads(study_toml(35.0, copilot)))
+        assert [c.copilot for c in cfg.conditions] == [copilot]
+    with pytest.raises(BenchError, match="--copilot"):
+        study_toml(35.0, "autopilot")
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
@@ -110,7 +115,7 @@ def test_peak_memory_reads_the_process_tree() -> None:
             mem.sample()
             deadline -= 1
         assert child.pid in mem.hwm_kib
-        assert mem.peak_mb > 10 and mem.peak_rss_sum_kib > 0
+        assert 10 < mem.peak_mb <= mem.hwm_sum_mb and mem.peak_rss_sum_kib > 0
     finally:
         child.kill()
         child.wait()

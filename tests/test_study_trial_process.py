@@ -1,0 +1,177 @@
+"""A live trial's loop in its own process: input through shared memory, frames and ticks back,
+abort, a missing copilot before anything starts, a dying child, the stored result."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from study.config import ConditionConfig
+from study.corruption import CorruptionConfig
+from study.db import open_database, transaction
+from study.errors import CopilotUnavailableError
+from study.models import Trial
+from study.pages import Flow, run_next_trial
+from study.runner import LiveInput, TickStats, TrialControl, TrialPlan, WallClock
+from study.store import add_participant, create_study
+from study.testing import quick_study
+from study.trial_process import (
+    InputMirror,
+    MirroredInput,
+    TrialProcess,
+    TrialProcessError,
+    context,
+    raise_priority,
+)
+
+pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="needs a fork server")
+
+
+def _plan(time_limit_s: float = 0.6, **kw: Any) -> TrialPlan:
+    base: dict[str, Any] = dict(
+        trial_id=None,
+        task="intersection",
+        goal="left",
+        seed=5,
+        condition=ConditionConfig(label="No Copilot"),
+        corruption=CorruptionConfig.preset("none"),
+        time_limit_s=time_limit_s,
+        control_dt=0.1,
+    )
+    base.update(kw)
+    return TrialPlan(**base)
+
+
+def test_the_mirror_carries_the_newest_sample_and_the_link_state() -> None:
+    source = LiveInput(2, stale_after_s=None)
+    mirror = InputMirror(context(), 2)
+    child = MirroredInput(mirror.array, 2)
+    assert child.connected() and np.array_equal(child.latest(np.zeros(0)).action, [0.0, 0.0])
+    source.push([0.25, -1.0], seq=7, t=1.5, keys=3)
+    mirror.publish(source)
+    s = child.latest(np.zeros(0))
+    assert s.seq == 7 and s.t == 1.5 and s.keys == 3 and np.array_equal(s.action, [0.25, -1.0])
+    source.disconnect()
+    mirror.publish(source)
+    assert not child.connected()
+
+
+def test_a_trial_runs_in_the_child_with_the_parents_input() -> None:
+    source = LiveInput(2, stale_after_s=None)
+    source.push([0.0, 0.5], seq=1, t=0.0)
+    proc = TrialProcess(_plan(), source, 2)
+    assert proc.pid is not None and proc.pid != os.getpid()
+    proc.wait_ready()
+    frames: list[tuple[int, dict[str, Any]]] = []
+    ticks = TickStats()
+    result = proc.run(
+        _plan(), TrialControl(), lambda f, o, e, info, c: frames.append((f, info)), ticks
+    )
+    assert result.status == "completed" and result.outcome == "timeout"
+    assert result.frames.n == 6 and [f for f, _ in frames] == list(range(6))
+    assert np.allclose(result.frames.raw, [[0.0, 0.5]] * 6)  # the parent's sample, every frame
+    assert all("poses" in info for _, info in frames)  # the viewer's poses come with each frame
+    assert len(ticks) == 6 and ticks.summary(0.1)["jitter_p99_ms"] < 100.0
+    assert proc.priority.startswith(("SCHED_FIFO", "normal"))
+    assert proc.stats.frames == 6 and proc.stats.hook_errors == 0
+
+
+def test_the_parents_abort_stops_the_child_with_the_parents_reason() -> None:
+    source = LiveInput(2, stale_after_s=None)
+    proc = TrialProcess(_plan(time_limit_s=30.0), source, 2)
+    proc.wait_ready()
+    control = TrialControl()
+
+    def on_frame(frame: int, *_: Any) -> None:
+        if frame == 2:
+            control.abort("experimenter: wrong participant")
+
+    result = proc.run(_plan(time_limit_s=30.0), control, on_frame)
+    assert result.status == "aborted" and result.abort_reason == "experimenter: wrong participant"
+    assert 3 <= result.frames.n < 20
+
+
+def test_a_hook_that_raises_is_counted_and_the_trial_goes_on() -> None:
+    proc = TrialProcess(_plan(time_limit_s=0.3), LiveInput(2, stale_after_s=None), 2)
+    proc.wait_ready()
+
+    def bad_hook(*_: Any) -> None:
+        raise RuntimeError("viewer gone")
+
+    result = proc.run(_plan(time_limit_s=0.3), TrialControl(), bad_hook)
+    assert result.status == "completed" and proc.stats.hook_errors == 3
+
+
+def test_a_missing_checkpoint_fails_before_the_trial_starts() -> None:
+    disco = ConditionConfig(label="DiSCo", copilot="disco", checkpoint="/nonexistent/d.pt")
+    proc = TrialProcess(_plan(condition=disco), LiveInput(2), 2)
+    with pytest.raises(CopilotUnavailableError, match="condition 'DiSCo'"):
+        proc.wait_ready()
+
+
+def test_a_child_that_dies_is_an_error_not_a_hang() -> None:
+    proc = TrialProcess(_plan(time_limit_s=30.0), LiveInput(2, stale_after_s=None), 2)
+    proc.wait_ready()
+    assert proc.pid is not None
+    killer = threading.Timer(0.5, os.kill, args=(proc.pid, 9))
+    killer.start()
+    t0 = time.monotonic()
+    with pytest.raises(TrialProcessError, match="exited with code -9"):
+        proc.run(_plan(time_limit_s=30.0), TrialControl())
+    assert time.monotonic() - t0 < 10.0
+
+
+def test_raise_priority_reports_what_the_thread_got() -> None:
+    out: dict[str, Any] = {}
+
+    def probe() -> None:
+        out["got"] = raise_priority(10)
+        out["policy"] = os.sched_getscheduler(0)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    if out["got"] == "SCHED_FIFO 10":
+        assert out["policy"] == os.SCHED_FIFO
+    else:
+        assert out["got"].startswith("normal") and out["policy"] == os.SCHED_OTHER
+    assert raise_priority(0) == "normal"
+
+
+def test_run_next_trial_isolated_stores_the_trial(tmp_path: Path) -> None:
+    engine = open_database(f"sqlite:///{tmp_path / 'study.db'}")
+    study_id = create_study(engine, quick_study(corruption={"kind": "none"}, time_limit_s=0.5))
+    cred = add_participant(engine, study_id)
+    flow = Flow(engine)
+    sid = flow.open_session(cred.participant_id).session_id
+    flow.consent(sid, True)
+    if flow.view(sid).state == "demographics":
+        flow.submit_demographics(sid, {})
+    flow.acknowledge_instructions(sid)
+    source = LiveInput(2, stale_after_s=None)
+    source.push([0.0, 1.0], seq=1, t=0.0)
+    seen: list[TrialProcess] = []
+    ticks = TickStats()
+    result = run_next_trial(flow, sid, source, clock=WallClock(ticks), isolate=seen.append)
+    assert len(seen) == 1 and result.status == "completed" and result.frames.n == 5
+    assert len(ticks) == 5
+    with transaction(engine) as db:
+        trial = db.scalar(select(Trial).where(Trial.session_id == sid, Trial.status == "completed"))
+        assert trial is not None and trial.outcome == "timeout"
+
+
+def test_the_child_stops_when_the_parent_is_gone() -> None:
+    proc = TrialProcess(_plan(time_limit_s=30.0), LiveInput(2, stale_after_s=None), 2)
+    proc.wait_ready()
+    proc._go.send((_plan(time_limit_s=30.0), 0))  # started, then the parent's end closes
+    proc._started = True
+    proc._go.close()
+    proc._proc.join(10)
+    assert proc._proc.exitcode == 0

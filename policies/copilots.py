@@ -336,6 +336,7 @@ class BatchCopilot:
         else:
             self._row_gens = None
         self._n = obs.shape[0]
+        self._rows: torch.Tensor | None = None
         if self.policy is not None:
             self.policy.sampler.warmup(self._n)
         self._first_obs = obs
@@ -349,6 +350,7 @@ class BatchCopilot:
         self._counters = {
             "frames": 0,
             "plans_requested": 0,
+            "plan_rows": 0,  # batch rows the network planned, summed over plans
             "plans_used": 0,
             "stutters": 0,
             "warmup_frames": 0,
@@ -385,13 +387,22 @@ class BatchCopilot:
         return o
 
     # ------------------------------------------------------------------------- stepping
-    def step(self, obs: np.ndarray, user: np.ndarray) -> tuple[np.ndarray, CopilotInfo]:
-        """The executed actions (N, A) for this frame, and what the copilot did."""
+    def step(
+        self, obs: np.ndarray, user: np.ndarray, active: np.ndarray | None = None
+    ) -> tuple[np.ndarray, CopilotInfo]:
+        """The executed actions (N, A) for this frame, and what the copilot did.
+
+        ``active`` (N bools; None: all): the episodes still running. The network runs only
+        for those rows — a finished episode costs nothing more — and the others get the
+        user's action back. With per-episode noise (``reset(seeds=...)``) an active
+        episode's actions do not depend on which others are still running.
+        """
         if self._n is None:
             raise CopilotInputError("call reset(first_obs) before step()")
         o = self._check_obs(obs)
         if o.shape[0] != self._n:
             raise CopilotInputError(f"reset with N = {self._n} episodes, got {o.shape[0]}")
+        self._rows = self._active_rows(active)
         dim = self.action_dim if self.action_dim is not None else np.asarray(user).shape[-1]
         # The user's action stays float64 end to end, so β = 1 returns it exactly; the network
         # paths take float32 copies.
@@ -404,10 +415,61 @@ class BatchCopilot:
             action, info = self._step_state_based(o, u)
         else:
             action, info = self._step_disco(o, u)
+        if self._rows is not None:  # finished episodes: the user's action, nothing planned
+            idle = np.ones(self._n, dtype=bool)
+            idle[self._rows.numpy()] = False
+            action = action.copy()
+            action[idle] = u[idle]
         self._frame += 1
         self._counters["frames"] += 1
         info.counters = dict(self._counters)
         return action, info
+
+    def _active_rows(self, active: np.ndarray | None) -> torch.Tensor | None:
+        """The indices of the active rows (None: every row is active)."""
+        if active is None:
+            return None
+        a = np.asarray(active)
+        if a.shape != (self._n,) or a.dtype != np.bool_:
+            raise CopilotInputError(f"active must be {self._n} booleans, got {a.dtype} {a.shape}")
+        if a.all():
+            return None
+        return torch.from_numpy(np.flatnonzero(a))
+
+    def _n_rows(self) -> int:
+        """Rows the network plans this frame."""
+        assert self._n is not None
+        return self._n if self._rows is None else int(self._rows.numel())
+
+    def _sample(
+        self,
+        cond: torch.Tensor,
+        seed: torch.Tensor,
+        rows: torch.Tensor | None,
+        k_ip: int,
+        n_known: int,
+    ) -> torch.Tensor:
+        """The sampler's plan for ``rows`` of the batch (None: all); other rows keep ``seed``."""
+        pol = self.policy
+        assert pol is not None
+        if rows is not None and rows.numel() == 0:
+            return seed.clone()
+        sub_cond = cond if rows is None else cond[rows]
+        sub_seed = seed if rows is None else seed[rows]
+        norm = pol.sampler.plan(
+            sub_cond,
+            sub_seed,
+            k_sw=self.k_sw,
+            k_ip=k_ip,
+            n_known=n_known,
+            generator=self._gen,
+            noise=self._noise(sub_seed, rows),
+        )
+        if rows is None:
+            return norm
+        out = seed.clone()
+        out[rows] = norm
+        return out
 
     def _info(
         self,
@@ -432,13 +494,12 @@ class BatchCopilot:
             cond = pol.normalizer.obs.normalize(torch.from_numpy(o))
             seed = pol.normalizer.action.normalize(torch.from_numpy(u.astype(np.float32)))
             seed = seed[:, None, :]
-            norm = pol.sampler.plan(
-                cond, seed, k_sw=self.k_sw, k_ip=0, generator=self._gen, noise=self._noise(seed)
-            )
+            norm = self._sample(cond, seed, self._rows, k_ip=0, n_known=0)
             raw = pol.normalizer.action.unnormalize(norm).numpy()
         latency = (time.perf_counter() - t0) * 1e3
         self._counters["plans_requested"] += 1
         self._counters["plans_used"] += 1
+        self._counters["plan_rows"] += self._n_rows()
         info = self._info(raw, self._frame, 0, latency, False, False)
         return self._blend(u, raw[:, 0]), info
 
@@ -464,24 +525,20 @@ class BatchCopilot:
         pol = self.policy
         assert pol is not None
         with torch.inference_mode():
-            norm = pol.sampler.plan(
-                request.global_cond,
-                request.seed,
-                k_sw=self.k_sw,
-                k_ip=self.k_ip,
-                n_known=self.n_obs_steps,
-                generator=self._gen,
-                noise=self._noise(request.seed),
+            norm = self._sample(
+                request.global_cond, request.seed, request.rows, self.k_ip, self.n_obs_steps
             )
             raw = pol.normalizer.action.unnormalize(norm).numpy()
         return _Plan(norm, raw, request.epoch)
 
-    def _noise(self, seed: torch.Tensor) -> PlanNoise | None:
-        """Per-episode noise for a plan from ``seed`` (None: the shared generator draws it)."""
+    def _noise(self, seed: torch.Tensor, rows: torch.Tensor | None = None) -> PlanNoise | None:
+        """Per-episode noise for a plan from ``seed`` (the batch's ``rows``, None: all), or
+        None when the shared generator draws it."""
         if self._row_gens is None or self.k_sw == 0:
             return None
+        gens = self._row_gens if rows is None else [self._row_gens[int(i)] for i in rows]
         shape = (int(seed.shape[0]), int(seed.shape[1]), int(seed.shape[2]))
-        return PlanNoise.draw_rows(shape, self.k_sw, self.k_ip, self._row_gens)
+        return PlanNoise.draw_rows(shape, self.k_sw, self.k_ip, gens)
 
     def _adopt(self) -> None:
         assert self._scheduler is not None
@@ -505,9 +562,11 @@ class BatchCopilot:
                     global_cond=pol.normalized_obs_history(self._obs_hist),
                     seed=self.seed_actions(t),
                     epoch=self._epoch,
+                    rows=self._rows,
                 )
             self._scheduler.submit(request)
             self._counters["plans_requested"] += 1
+            self._counters["plan_rows"] += self._n_rows()
             self._adopt()
         plan = self._plan
         row = None if plan is None else self.n_obs_steps - 1 + (t - plan.frame)

@@ -38,6 +38,7 @@ class PlanRequest:
     global_cond: torch.Tensor
     seed: torch.Tensor
     epoch: int = 0  # the copilot's episode counter, so stale plans can be told apart
+    rows: torch.Tensor | None = None  # the batch rows to plan (None: all); the rest keep the seed
 
 
 @dataclass

@@ -103,7 +103,7 @@ def run_episodes(
         if batch.done.all():
             break
         _, user = pilots.act(obs)
-        action, info = copilot.step(obs, user)
+        action, info = copilot.step(obs, user, active=~batch.done)
         obs = batch.step(action)
         if info is not None:
             if info.latency_ms is not None and info.plan_frame != last_plan:

@@ -321,6 +321,33 @@ def test_a_batch_plans_all_episodes_in_one_network_call_per_step(disco_ckpt: Che
     assert not np.allclose(acts[-1, 0], acts[-1, 1])
 
 
+@pytest.mark.parametrize("kind", ["disco", "state-based"])
+def test_finished_episodes_leave_the_batch_and_the_rest_do_not_notice(
+    kind: str, disco_ckpt: Checkpoint, sb_ckpt: Checkpoint
+) -> None:
+    ckpt = disco_ckpt if kind == "disco" else sb_ckpt
+    cfg = CopilotConfig(kind=kind, gamma=0.5, rho=0.5, seed=3)
+    obs, user = _inputs(14, n=4)
+    seeds = [10, 11, 12, 13]
+    full = make_batch_copilot(cfg, ckpt)
+    full.reset(obs[0], seeds=seeds)
+    masked = make_batch_copilot(cfg, ckpt)
+    masked.reset(obs[0], seeds=seeds)
+    for f in range(14):
+        active = np.array([True, f < 5, True, f < 9])
+        a, full_info = full.step(obs[f], user[f])
+        b, info = masked.step(obs[f], user[f], active=active)
+        # the running episodes get exactly what they get in the full batch
+        assert np.allclose(a[active], b[active], atol=1e-5), f
+        # a finished one gets the user's action back and costs no network rows
+        assert np.array_equal(b[~active], user[f][~active].astype(np.float64))
+    planned = info.counters["plans_requested"]
+    assert full_info.counters["plan_rows"] == 4 * planned  # every row, every plan
+    assert info.counters["plan_rows"] < 4 * planned  # the finished ones were left out
+    with pytest.raises(CopilotInputError, match="active"):
+        masked.step(obs[0], user[0], active=np.ones(3, dtype=bool))
+
+
 def test_single_episode_copilot_has_one_dimensional_arrays(disco_ckpt: Checkpoint) -> None:
     cop = make_copilot(CopilotConfig(kind="disco", fast=False), disco_ckpt)
     obs, user = _inputs(6)

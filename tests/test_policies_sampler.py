@@ -302,3 +302,19 @@ def test_bad_plan_arguments_raise(eager: Sampler) -> None:
         eager.plan(cond[:, :4], seed, k_sw=10, n_known=N_OBS)
     with pytest.raises(SamplerError, match="need a seed"):
         eager.plan(cond, None, k_sw=10, k_ip=5, n_known=N_OBS)
+
+
+def test_inference_mish_equals_torchs_and_training_keeps_the_autograd_one() -> None:
+    import torch.nn.functional as F
+
+    from policies.diffusion.modeling import mish
+
+    x = torch.cat((torch.linspace(-60.0, 60.0, 20001), torch.randn(5000) * 3))
+    with torch.inference_mode():
+        fast = mish(x.clone())
+    assert torch.allclose(fast, F.mish(x), rtol=1e-6, atol=2e-6)
+    assert torch.isfinite(fast).all()
+    y = x.clone().requires_grad_(True)
+    out = mish(y)
+    out.sum().backward()  # the autograd path: F.mish, not in place
+    assert torch.equal(out.detach(), F.mish(x)) and y.grad is not None

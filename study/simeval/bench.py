@@ -2,17 +2,18 @@
 
 For N = 50 and N = 500 episodes stepped together (one condition, one repeat, one thread):
 episodes per second, the denoiser FLOPs per episode (:func:`policies.bench.forward_flops` per
-batch row × the denoiser calls, counting every row of the batch until the batch ends), the FLOPs
+batch row × the rows the denoiser ran: a finished episode leaves the batch), the FLOPs
 done per second, and that as a fraction of the bound: a float32 matmul's FLOP/s measured in the
 same run on the same thread count. The denoiser alone (plans at the same batch size, no
 simulation) is timed too, and the plans' share of the rollout time (median plan latency × plans).
 
-Projection: a cell of ``E`` episodes costs about ``F × base + (F / O) × k_sw × step`` seconds,
-with ``F`` the frames a batch runs (measured), ``base`` the per-frame rest of the rollout
-(simulation, pilots, copilot bookkeeping) at that batch size, and ``step`` the cost of one
-denoiser step for the batch, both from the measured run. Summed over the paper's full grid
-(γ, ρ ∈ {0, 0.1, …, 1}, 50 × 10 episodes per cell) for one worker, and for W workers as the
-makespan of a longest-first schedule of the cells.
+Projection: a cell of ``E`` episodes costs about ``F × base + plans × k_sw × step`` seconds,
+with ``F`` the frames a batch runs and ``plans`` the plans it made (measured), ``base`` the
+per-frame rest of the rollout (simulation, pilots, copilot bookkeeping) at that batch size, and
+``step`` the cost of one denoiser step averaged over the run's plans (finished episodes leave
+the batch, so later plans are smaller), both from the measured run. Summed over the paper's
+full grid (γ, ρ ∈ {0, 0.1, …, 1}, 50 × 10 episodes per cell) for one worker, and for W workers
+as the makespan of a longest-first schedule of the cells.
 """
 
 from __future__ import annotations
@@ -154,6 +155,7 @@ def bench_sweep(
                     "denoiser_only_gflops": flops_row * n / step_s / 1e9,
                     "denoiser_only_fraction": flops_row * n / step_s / 1e9 / peak,
                     "network_share_of_time": min(net_s / run.seconds, 1.0),
+                    "plans": run.network_calls // max(k_sw, 1),
                     "plan_ms": net_s / max(run.network_calls // max(k_sw, 1), 1) * 1e3,
                     "base_ms_per_frame": base_s * 1e3,
                     "denoiser_step_ms": step_s * 1e3,
@@ -195,8 +197,8 @@ def _project(
     n_batches = -(-episodes_per_cell // batch)
     frames = measured["frames"]  # frames one batch ran
     base = measured["base_ms_per_frame"] / 1e3
-    step = measured["plan_ms"] / 1e3 / max(measured["k_sw"], 1)
-    plans = -(-frames // cfg.n_obs_steps)
+    step = measured["plan_ms"] / 1e3 / max(measured["k_sw"], 1)  # per step, averaged over plans
+    plans = measured["plans"]  # as many plans per batch as the measured run made
     costs = []
     for g in FULL_GRID:
         k_sw, _ = diffusion_levels(g, 0.0, cfg.num_train_timesteps)

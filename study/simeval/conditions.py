@@ -189,8 +189,10 @@ class _PerEpisodeNoise:
     def reset(self, first_obs: np.ndarray, seed: int | None = None) -> None:
         self.copilot.reset(first_obs, seeds=self.seeds)
 
-    def step(self, obs: np.ndarray, user: np.ndarray) -> tuple[np.ndarray, Any]:
-        return self.copilot.step(obs, user)
+    def step(
+        self, obs: np.ndarray, user: np.ndarray, active: np.ndarray | None = None
+    ) -> tuple[np.ndarray, Any]:
+        return self.copilot.step(obs, user, active)
 
     def close(self) -> None:
         self.copilot.close()
@@ -204,7 +206,7 @@ class ConditionRun:
     repeats: list[list[EpisodeRecord]]
     seconds: float
     network_calls: int = 0  # denoiser body calls (each for a whole batch)
-    network_rows: int = 0  # denoiser body calls × batch rows
+    network_rows: int = 0  # denoiser body calls × the active rows each planned
     frames: int = 0  # batch frames stepped
     stats: list[dict[str, Any]] = field(default_factory=list)
 
@@ -285,7 +287,7 @@ def run_condition(
             calls = engine.k_sw * int(counters.get("plans_requested", 0))
             run.frames += frames
             run.network_calls += calls
-            run.network_rows += calls * len(chunk)
+            run.network_rows += engine.k_sw * int(counters.get("plan_rows", 0))
             run.stats.append(stats)
     finally:
         engine.close()

@@ -116,6 +116,7 @@ def run_episodes(
     if latencies:
         stats["plan_latency_ms_p50"] = float(np.percentile(latencies, 50))
         stats["plan_latency_ms_p99"] = float(np.percentile(latencies, 99))
+        stats["plan_latency_ms_sum"] = float(np.sum(latencies))
     return batch.records, stats
 
 

@@ -311,9 +311,10 @@ def test_inference_mish_equals_torchs_and_training_keeps_the_autograd_one() -> N
 
     x = torch.cat((torch.linspace(-60.0, 60.0, 20001), torch.randn(5000) * 3))
     with torch.inference_mode():
-        fast = mish(x.clone())
+        fast = mish(x.clone())  # the one-exp path (a large tensor)
+        small = mish(x[:1000].clone())  # ATen's kernel
     assert torch.allclose(fast, F.mish(x), rtol=1e-6, atol=2e-6)
-    assert torch.isfinite(fast).all()
+    assert torch.isfinite(fast).all() and torch.equal(small, F.mish(x[:1000]))
     y = x.clone().requires_grad_(True)
     out = mish(y)
     out.sum().backward()  # the autograd path: F.mish, not in place

@@ -52,16 +52,22 @@ class SinusoidalPosEmb(nn.Module):
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
-    """Mish, ``x · tanh(softplus(x))``; without autograd, in place and in one exponential.
+    """Mish, ``x · tanh(softplus(x))``; without autograd, in place, for large tensors in one
+    exponential.
 
     ``tanh(log(1 + eˣ)) = n / (n + 2)`` with ``n = eˣ (eˣ + 2)``, so inference needs one
     ``exp`` and three vectorised arithmetic passes instead of ATen's scalar-loop Mish kernel:
     measured 1.2 vs 2.1 ms on a (500, 64, 16) tensor, one thread — Mish had been 35 % of the
-    denoiser's time. It agrees with ``F.mish`` to 1e-6 (tested); ``x`` is clamped at 20 inside
-    the exponential (``n / (n + 2)`` is 1 in float32 there) so nothing overflows.
+    denoiser's time in batched evaluation. It agrees with ``F.mish`` to 1e-6 (tested); ``x`` is
+    clamped at 20 inside the exponential (``n / (n + 2)`` is 1 in float32 there) so nothing
+    overflows. Below 4,096 elements (a live plan, batch 1) ATen's in-place kernel is faster and
+    is used (measured: 1,024 elements 11.0 vs 5.0 µs — five small ops cost more than one; 8,192:
+    19 vs 35 µs). TorchScript compiles this function, so the threshold is a literal.
     """
     if torch.is_grad_enabled():
         return F.mish(x)
+    if x.numel() < 4096:
+        return F.mish(x, inplace=True)
     e = torch.clamp(x, max=20.0).exp_()
     n = e.add(2.0).mul_(e)
     return x.mul_(n.div_(n + 2.0))

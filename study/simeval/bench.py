@@ -5,7 +5,7 @@ episodes per second, the denoiser FLOPs per episode (:func:`policies.bench.forwa
 batch row × the rows the denoiser ran: a finished episode leaves the batch), the FLOPs
 done per second, and that as a fraction of the bound: a float32 matmul's FLOP/s measured in the
 same run on the same thread count. The denoiser alone (plans at the same batch size, no
-simulation) is timed too, and the plans' share of the rollout time (median plan latency × plans).
+simulation) is timed too, and the plans' share of the rollout time (the sum of their latencies).
 
 Projection: a cell of ``E`` episodes costs about ``F × base + plans × k_sw × step`` seconds,
 with ``F`` the frames a batch runs and ``plans`` the plans it made (measured), ``base`` the
@@ -136,11 +136,8 @@ def bench_sweep(
             run = run_condition(task, pilot, config, n, 1, seed, path, batch_size=n, progress=False)
             step_s = _denoiser_step_s(policy, n, max(k_sw, 1), min(k_ip, max(k_sw, 1)))
             flops = run.network_rows * flops_row
-            # the plans' own compute time in this run (median plan latency x plans)
-            net_s = sum(
-                st.get("plan_latency_ms_p50", 0.0) / 1e3 * st["counters"].get("plans_requested", 0)
-                for st in run.stats
-            )
+            # the plans' own compute time in this run (the sum of their latencies)
+            net_s = sum(st.get("plan_latency_ms_sum", 0.0) / 1e3 for st in run.stats)
             base_s = max(run.seconds - net_s, 0.0) / max(run.frames, 1)
             rows.append(
                 {

@@ -267,16 +267,20 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+#: The trial's condition per ``--copilot``. DiSCo plans at its task defaults (a plan every
+#: frame) but blends with β = 1 — the executed action is the pad's — so the braked car waits out
+#: the measurement instead of being driven into a crash. State-Based has no β in a study (the
+#: paper's): it drives, and the trial may end before ``seconds`` (``measured_s`` says so).
 BENCH_CONDITIONS = {
     "none": 'label = "No Copilot"\ncopilot = "none"\n',
     "state-based": 'label = "State-Based"\ncopilot = "state-based"\n',
-    "disco": 'label = "DiSCo"\ncopilot = "disco"\n',
+    "disco": 'label = "DiSCo"\ncopilot = "disco"\nbeta = 1.0\n',
 }
 
 
 def study_toml(time_limit_s: float, copilot: str = "none") -> str:
-    """The benchmark's study: intersection, one trial of ``copilot`` (the study's defaults for
-    its settings), no practice or demographics."""
+    """The benchmark's study: intersection, one trial of ``copilot`` (:data:`BENCH_CONDITIONS`),
+    no practice or demographics."""
     if copilot not in BENCH_CONDITIONS:
         raise BenchError(f"--copilot must be one of {sorted(BENCH_CONDITIONS)}, got {copilot!r}")
     return (
@@ -484,8 +488,7 @@ def bench_web(
                             run, clients = row["run"], row.get("viewer_clients")
                         if last.t <= first.t:
                             raise BenchError(
-                                "the trial ended before a second sample (with a copilot, the "
-                                "car may crash early: try --copilot none or fewer --seconds)"
+                                "the trial ended before a second sample"
                             )
                         memory.sample()
                     finally:

@@ -101,6 +101,8 @@ def test_the_bench_study_is_a_valid_intersection_study() -> None:
     for copilot in ("state-based", "disco"):
         cfg = StudyConfig.parse(tomllib.loads(study_toml(35.0, copilot)))
         assert [c.copilot for c in cfg.conditions] == [copilot]
+        if copilot == "disco":
+            assert cfg.conditions[0].beta == 1.0  # plans run, the braking pad is what executes
     with pytest.raises(BenchError, match="--copilot"):
         study_toml(35.0, "autopilot")
 

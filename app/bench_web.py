@@ -487,9 +487,7 @@ def bench_web(
                             last = sample_from_row(row, time.monotonic())
                             run, clients = row["run"], row.get("viewer_clients")
                         if last.t <= first.t:
-                            raise BenchError(
-                                "the trial ended before a second sample"
-                            )
+                            raise BenchError("the trial ended before a second sample")
                         memory.sample()
                     finally:
                         browser.close()

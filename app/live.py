@@ -57,6 +57,7 @@ from study.runner import (
 )
 from study.store import hash_token
 from study.trial_process import REALTIME_PRIORITY, TrialProcess
+from study.trial_process import available as trial_process_available
 
 log = logging.getLogger(__name__)
 
@@ -244,7 +245,9 @@ class LiveManager:
         loop_priority: int = REALTIME_PRIORITY,
     ) -> None:
         self.flow = flow
-        self.loop_process = bool(loop_process)
+        self.loop_process = bool(loop_process) and trial_process_available()
+        if loop_process and not self.loop_process:
+            log.warning("no forkserver on this platform: trial loops run on server threads")
         self.loop_priority = int(loop_priority)
         self.engine = flow.engine
         self.countdown_s = float(countdown_s)

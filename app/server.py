@@ -53,6 +53,7 @@ from study.errors import (
 from study.models import Study
 from study.pages import Flow, server_start
 from study.trial_process import REALTIME_PRIORITY
+from study.trial_process import available as trial_process_available
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +138,7 @@ def build_server(settings: ServerSettings) -> DiscoServer:
     """Open and upgrade the database, recover interrupted trials, set up the admin password."""
     url = database_url(settings.database_url)
     engine, flow, recovered = server_start(url)
-    warm_up(settings.loop_process)
+    warm_up(settings.loop_process and trial_process_available())
     admin_file = settings.admin_file or admin_file_for(url)
     password = setup_password(admin_file, settings.admin_password)
     manager = LiveManager(

@@ -260,6 +260,11 @@ _ctx_lock = threading.Lock()
 _ctx: Any = None
 
 
+def available() -> bool:
+    """Whether this platform can run trial processes (a ``forkserver``: Linux, macOS)."""
+    return "forkserver" in mp.get_all_start_methods()
+
+
 def context() -> Any:
     """The ``forkserver`` context, its server preloaded with the heavy imports (made once)."""
     global _ctx

@@ -937,6 +937,8 @@ def run_next_trial(
     :class:`~study.runner.TickStats` the periods are recorded in.
     """
     clock = clock or VirtualClock()
+    if isolate is not None and clock.kind != "wall":
+        raise ValueError("a trial in its own process runs on the wall clock: pass a WallClock")
     plan = flow.prepare(session_id)
     proc: TrialProcess | None = None
     if isolate is not None:
@@ -958,7 +960,11 @@ def run_next_trial(
     factory = env_factory or (lambda task: make_trial_env(task, plan.time_limit_s))
     try:
         if proc is not None and isolate is not None:
-            isolate(proc)
+            try:
+                isolate(proc)
+            except BaseException:
+                proc.cancel()
+                raise
             ticks = getattr(clock, "ticks", None)
             result = proc.run(plan, control or TrialControl(), on_frame, ticks)
         else:

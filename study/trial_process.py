@@ -32,6 +32,7 @@ import logging
 import multiprocessing as mp
 import os
 import queue
+import signal
 import threading
 import time
 import traceback
@@ -61,10 +62,21 @@ log = logging.getLogger(__name__)
 
 PUBLISH_PERIOD_S = 0.02  # input staleness and disconnects reach the child within this
 READY_TIMEOUT_S = 60.0  # building the copilot (checkpoint load, warm-up) in the child
+ABORT_GRACE_S = 3.0  # after an abort, how long the child may take to send its result
+RUN_MARGIN_S = 30.0  # beyond the trial's time limit before a silent child is killed
+STALE_MIRROR_S = 0.5  # a mirror not refreshed this long reads as zero input
 REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the loop thread (1–99; low is enough)
-PRELOAD = ["numpy", "torch", "mujoco", "sim.tasks", "policies.copilots", "study.runner"]
+PRELOAD = [
+    "numpy",
+    "torch",
+    "mujoco",
+    "sim.tasks",
+    "sim.panda",
+    "policies.copilots",
+    "study.runner",
+]
 
-_HEADER = 5  # version, seq, t, keys, connected — then the action
+_HEADER = 6  # version, seq, t, keys, connected, written at — then the action
 
 
 class TrialProcessError(RuntimeError):
@@ -78,7 +90,9 @@ class InputMirror:
     """The parent's side: copies an input source's newest sample into shared memory.
 
     A seqlock (an even/odd version around each write) lets the child read without a lock that
-    the parent could hold while descheduled. Writers are serialised by a thread lock.
+    the parent could hold while descheduled. Writers are serialised by a thread lock (the source
+    is read inside it, so an older sample never overwrites a newer one); each write stamps the
+    time, so the child can tell a mirror the parent stopped refreshing.
     """
 
     def __init__(self, ctx: Any, dim: int) -> None:
@@ -89,32 +103,38 @@ class InputMirror:
 
     def publish(self, source: InputSource) -> None:
         """Write ``source.latest`` and ``source.connected`` (never raises)."""
-        try:
-            sample = source.latest(np.zeros(0))
-            connected = bool(source.connected())
-            action = np.asarray(sample.action, dtype=np.float64).reshape(-1)[: self.dim]
-        except Exception:
-            log.exception("input mirror: reading the source failed")
-            return
         with self._lock:
+            try:
+                sample = source.latest(np.zeros(0))
+                connected = bool(source.connected())
+                action = np.zeros(self.dim)
+                given = np.asarray(sample.action, dtype=np.float64).reshape(-1)[: self.dim]
+                action[: given.size] = given
+            except Exception:
+                log.exception("input mirror: reading the source failed")
+                return
             a = self.array
             self._version += 1
             a[0] = self._version * 2 - 1  # odd: writing
             a[1], a[2], a[3] = float(sample.seq), float(sample.t), float(sample.keys)
-            a[4] = float(connected)
-            a[_HEADER : _HEADER + action.size] = action.tolist()
+            a[4], a[5] = float(connected), time.monotonic()
+            a[_HEADER : _HEADER + self.dim] = action.tolist()
             a[0] = self._version * 2
 
 
 class MirroredInput:
-    """The child's side: an :class:`~study.runner.InputSource` over an :class:`InputMirror`."""
+    """The child's side: an :class:`~study.runner.InputSource` over an :class:`InputMirror`.
 
-    def __init__(self, array: Any, dim: int) -> None:
+    A mirror not refreshed for ``max_age_s`` (the parent stalled) reads as zero input.
+    """
+
+    def __init__(self, array: Any, dim: int, max_age_s: float = STALE_MIRROR_S) -> None:
         self.array = array
         self.dim = int(dim)
-        self._last = (InputSample(action=np.zeros(self.dim)), True)
+        self.max_age_s = float(max_age_s)
+        self._last = (InputSample(action=np.zeros(self.dim)), True, 0.0)
 
-    def _read(self) -> tuple[InputSample, bool]:
+    def _read(self) -> tuple[InputSample, bool, float]:
         a = self.array
         for _ in range(1000):
             v0 = a[0]
@@ -130,7 +150,7 @@ class MirroredInput:
                     t=float(values[2]),
                     keys=int(values[3]),
                 )
-                self._last = (sample, bool(values[4]))
+                self._last = (sample, bool(values[4]), float(values[5]))
                 return self._last
         return self._last  # a writer kept the block busy: the previous sample stands
 
@@ -138,7 +158,10 @@ class MirroredInput:
         """The parent began its source before starting the child."""
 
     def latest(self, obs: np.ndarray) -> InputSample:
-        return self._read()[0]
+        sample, _, stamp = self._read()
+        if stamp and time.monotonic() - stamp > self.max_age_s:
+            return InputSample(action=np.zeros(self.dim), seq=sample.seq, t=sample.t)
+        return sample
 
     def connected(self) -> bool:
         return self._read()[1]
@@ -161,7 +184,8 @@ class RealtimeWallClock(WallClock):
     """A wall clock whose first wait raises the calling thread to ``SCHED_FIFO`` (if allowed).
 
     The first wait comes after the copilot's reset, so the planner thread and torch's pool
-    were started at normal priority and do not inherit the real-time policy.
+    were started at normal priority; threads started later get normal priority too
+    (``SCHED_RESET_ON_FORK``).
     """
 
     def __init__(
@@ -178,25 +202,67 @@ class RealtimeWallClock(WallClock):
 
 
 def raise_priority(priority: int) -> str:
-    """Put the calling thread under ``SCHED_FIFO`` at ``priority``; returns what it got."""
+    """Put the calling thread under ``SCHED_FIFO`` at ``priority`` (threads it starts later
+    begin at normal priority); returns what it got."""
     if priority <= 0 or not hasattr(os, "sched_setscheduler"):
         return "normal"
+    policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
         return f"SCHED_FIFO {priority}"
     except (PermissionError, OSError):
         return "normal (no permission for SCHED_FIFO)"
 
 
-def _child(
-    plan: TrialPlan,
-    array: Any,
-    dim: int,
-    out: Any,
-    go: Any,
-    abort: Any,
-) -> None:
+class _Outbox:
+    """The child's sending side: a local queue and a sender thread, so a frame never waits on
+    the pipe; a parent that is gone makes the send fail (the child holds no read end)."""
+
+    def __init__(self, conn: Any) -> None:
+        self.conn = conn
+        self.broken = False
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._send, name="trial-outbox", daemon=True)
+        self._thread.start()
+
+    def _send(self) -> None:
+        while True:
+            msg = self._queue.get()
+            if msg is None:
+                return
+            if self.broken:
+                continue
+            try:
+                self.conn.send(msg)
+            except (OSError, ValueError):  # the parent is gone
+                self.broken = True
+
+    def put(self, msg: Any) -> None:
+        self._queue.put(msg)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Send what is queued (at most ``timeout`` s), then close the pipe."""
+        self._queue.put(None)
+        self._thread.join(timeout)
+        self.conn.close()
+
+
+class _Stop:
+    """SIGTERM in the child: end the trial at the next period (the result is still sent)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        self.requested = True
+
+
+def _child(plan: TrialPlan, array: Any, dim: int, conn: Any, go: Any, abort: Any) -> None:
     """Build the copilot and environment, say ready, wait for the go, run, send the result."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the server's to handle
+    stop = _Stop()
+    signal.signal(signal.SIGTERM, stop)
+    out = _Outbox(conn)
     try:
         try:
             copilot = make_copilot(plan.condition, plan.task, plan.seeds.copilot, "wall")
@@ -204,6 +270,9 @@ def _child(
             out.put(("unavailable", str(exc)))
             return
         env = make_trial_env(plan.task, plan.time_limit_s)
+        has_poses = hasattr(env, "poses")
+        if has_poses:
+            env.poses()  # builds and caches the scene now, not at frame 0
         out.put(("ready", None))
         message = go.recv()
         if message is None:  # the parent called it off
@@ -215,8 +284,7 @@ def _child(
         started, priority = message
         ticks = _ForwardTicks()
         clock = RealtimeWallClock(ticks, priority)
-        control = _FlagControl(abort, go)
-        has_poses = hasattr(env, "poses")
+        control = _FlagControl(abort, go, stop)
 
         def on_frame(
             frame: int, obs: Any, executed: Any, info: dict[str, Any], cframe: CopilotFrame
@@ -228,25 +296,28 @@ def _child(
         source = MirroredInput(array, dim)
         result = run_trial(started, source, clock, copilot, control, lambda _t: env, on_frame)
         out.put(("result", result))
+    except (EOFError, OSError) as exc:  # the parent went away before the go
+        log.info("trial process: parent gone (%s)", exc)
     except BaseException as exc:
         out.put(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
     finally:
         out.close()
-        out.join_thread()
 
 
 class _FlagControl(TrialControl):
-    """The child's abort switch: the parent's flag (the reason stays with the parent), or the
-    parent gone — it sends nothing after the go, so a readable go pipe means its end closed."""
+    """The child's abort switch: the parent's flag (the reason stays with the parent), a
+    SIGTERM, or the parent gone — it sends nothing after the go, so a readable go pipe means
+    its end closed."""
 
-    def __init__(self, flag: Any, go: Any) -> None:
+    def __init__(self, flag: Any, go: Any, stop: _Stop) -> None:
         super().__init__()
         self._flag = flag
         self._go = go
+        self._stop = stop
 
     @property
     def aborted(self) -> bool:
-        if self._flag.is_set():
+        if self._flag.is_set() or self._stop.requested:
             return True
         try:
             return bool(self._go.poll())
@@ -292,13 +363,15 @@ class FrameHookStats:
 
 
 class TrialProcess:
-    """One trial in a child process: :meth:`start` it, :meth:`wait_ready`, then :meth:`run`.
+    """One trial in a child process: construct it, :meth:`wait_ready`, then :meth:`run` (or
+    :meth:`cancel`).
 
     ``source`` stays in the parent (its ``begin`` is called here); ``publish`` is what the
     parent's input channel should call on every accepted sample (between calls, :meth:`run`
     republishes every :data:`PUBLISH_PERIOD_S` so staleness and disconnects get through).
     ``realtime_priority`` (set before :meth:`run`) is the ``SCHED_FIFO`` priority the loop
-    thread asks for; 0 keeps normal scheduling.
+    thread asks for; 0 keeps normal scheduling. Messages come on a one-way pipe whose only
+    writer is the child, so a child that dies, even mid-message, is an end of file here.
     """
 
     def __init__(self, plan: TrialPlan, source: InputSource, dim: int) -> None:
@@ -309,68 +382,88 @@ class TrialProcess:
         self.priority = "not started"  # what the loop thread got (reported by the child)
         self.realtime_priority = REALTIME_PRIORITY  # what it asks for (0: normal scheduling)
         self.stats = FrameHookStats()
-        self._out = ctx.Queue()
-        self._go_recv, self._go = ctx.Pipe(duplex=False)
+        self._in, child_out = ctx.Pipe(duplex=False)
+        child_go, self._go = ctx.Pipe(duplex=False)
         self._abort = ctx.Event()
         self._proc = ctx.Process(
             target=_child,
-            args=(plan, self.mirror.array, dim, self._out, self._go_recv, self._abort),
+            args=(plan, self.mirror.array, dim, child_out, child_go, self._abort),
             name=f"trial-{plan.trial_id or 'next'}",
             daemon=True,
         )
         self._proc.start()
-        self._go_recv.close()
+        self._pid = self._proc.pid  # kept: the process object is closed after the trial
+        child_out.close()  # the child is the only writer: its death is EOF here
+        child_go.close()
         self._started = False
+        self._closed = False
 
     @property
     def pid(self) -> int | None:
-        return self._proc.pid
+        return self._pid
 
     def publish(self) -> None:
         """Copy the source's newest sample to the child (cheap; any thread)."""
         self.mirror.publish(self.source)
 
     def _get(self, timeout: float) -> Any:
+        """The child's next message, None after ``timeout``; its death raises."""
         try:
-            return self._out.get(timeout=timeout)
-        except queue.Empty:
-            if not self._proc.is_alive():
-                try:  # the last message may have arrived just before the exit
-                    return self._out.get(timeout=0.5)
-                except queue.Empty:
-                    raise TrialProcessError(
-                        f"the trial process exited with code {self._proc.exitcode}"
-                    ) from None
-            return None
+            if not self._in.poll(timeout):
+                return None
+            return self._in.recv()
+        except (EOFError, OSError):
+            self._proc.join(2)
+            code = self._proc.exitcode
+            raise TrialProcessError(f"the trial process exited with code {code}") from None
 
     def wait_ready(self, timeout: float = READY_TIMEOUT_S) -> None:
         """Block until the child has its copilot and environment; raises
         :class:`CopilotUnavailableError` (nothing was started) or :class:`TrialProcessError`."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            msg = self._get(0.2)
-            if msg is None:
-                continue
-            if msg[0] == "ready":
-                return
+        try:
+            while time.monotonic() < deadline:
+                msg = self._get(0.2)
+                if msg is None:
+                    continue
+                if msg[0] == "ready":
+                    return
+                if msg[0] == "unavailable":
+                    raise CopilotUnavailableError(msg[1])
+                self._child_error(msg)
+            raise TrialProcessError(f"the trial process was not ready within {timeout:g} s")
+        except BaseException:
             self.cancel()
-            if msg[0] == "unavailable":
-                raise CopilotUnavailableError(msg[1])
-            raise TrialProcessError(msg[1])
-        self.cancel()
-        raise TrialProcessError(f"the trial process was not ready within {timeout:g} s")
+            raise
+
+    def _child_error(self, msg: tuple) -> None:
+        if len(msg) > 2:
+            log.error("trial process of trial %s failed:\n%s", self.plan.trial_id, msg[2])
+        raise TrialProcessError(msg[1])
 
     def cancel(self) -> None:
-        """Call the trial off before :meth:`run` (the child exits)."""
+        """Call the trial off before :meth:`run` (the child exits); idempotent."""
         if not self._started:
             try:
                 self._go.send(None)
             except (OSError, ValueError):
                 pass
-        self._proc.join(5)
+        self._abort.set()
+        self._end(5.0)
+
+    def _end(self, grace_s: float) -> None:
+        """Wait for the child to exit (kill it after ``grace_s``), then free the pipes."""
+        if self._closed:
+            return
+        self._proc.join(grace_s)
         if self._proc.is_alive():
+            log.warning("trial process %s did not exit; killing it", self._proc.pid)
             self._proc.kill()
             self._proc.join(5)
+        for conn in (self._in, self._go):
+            conn.close()
+        self._proc.close()
+        self._closed = True
 
     def run(
         self,
@@ -382,16 +475,25 @@ class TrialProcess:
         """Run ``plan`` (the started one, with its trial id) to its end; returns the result.
 
         Frames reach ``on_frame`` with ``info["poses"]`` set to the environment's poses (when it
-        has them); a hook that raises is counted and does not stop the trial.
+        has them); a hook that raises is counted and does not stop the trial. A child that
+        sends nothing for :data:`ABORT_GRACE_S` after an abort, or runs
+        :data:`RUN_MARGIN_S` past the trial's time limit, is killed (:class:`TrialProcessError`).
         """
-        self.source.begin(plan, np.zeros(0))
-        self.publish()
-        self._started = True
-        self._go.send((plan, int(self.realtime_priority)))
         try:
+            self.source.begin(plan, np.zeros(0))
+            self.publish()
+            self._started = True
+            self._go.send((plan, int(self.realtime_priority)))
+            deadline = time.monotonic() + plan.time_limit_s + RUN_MARGIN_S
+            aborted_at: float | None = None
             while True:
-                if control.aborted and not self._abort.is_set():
+                now = time.monotonic()
+                if control.aborted and aborted_at is None:
                     self._abort.set()
+                    aborted_at = now
+                if now > deadline or (aborted_at is not None and now - aborted_at > ABORT_GRACE_S):
+                    why = "after the abort" if aborted_at is not None else "past its time limit"
+                    raise TrialProcessError(f"the trial process did not finish {why}")
                 msg = self._get(PUBLISH_PERIOD_S)
                 self.publish()
                 if msg is None:
@@ -399,18 +501,18 @@ class TrialProcess:
                 kind = msg[0]
                 if kind == "frame":
                     self._frame(msg, on_frame, ticks)
+                    if aborted_at is not None:
+                        aborted_at = time.monotonic()  # still alive and sending
                 elif kind == "result":
                     result: TrialResult = msg[1]
                     if result.status == "aborted" and result.abort_reason == "aborted":
                         result.abort_reason = control.reason or "aborted"
                     return result
                 else:
-                    raise TrialProcessError(msg[1])
+                    self._child_error(msg)
         finally:
-            self._proc.join(5)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join(5)
+            self._abort.set()  # a child still running (the parent failed) stops at once
+            self._end(5.0)
 
     def _frame(self, msg: tuple, on_frame: FrameCallback | None, ticks: TickStats | None) -> None:
         _, frame, obs, executed, info, cframe, tick, poses, priority = msg

@@ -333,6 +333,14 @@ def test_finished_episodes_leave_the_batch_and_the_rest_do_not_notice(
     full.reset(obs[0], seeds=seeds)
     masked = make_batch_copilot(cfg, ckpt)
     masked.reset(obs[0], seeds=seeds)
+    planned_rows: list[int] = []
+    plan = masked.policy.sampler.plan
+
+    def counting_plan(cond: torch.Tensor, seed: torch.Tensor, **kw: object) -> torch.Tensor:
+        planned_rows.append(int(cond.shape[0]))
+        return plan(cond, seed, **kw)
+
+    masked.policy.sampler.plan = counting_plan  # type: ignore[method-assign]
     for f in range(14):
         active = np.array([True, f < 5, True, f < 9])
         a, full_info = full.step(obs[f], user[f])
@@ -344,6 +352,8 @@ def test_finished_episodes_leave_the_batch_and_the_rest_do_not_notice(
     planned = info.counters["plans_requested"]
     assert full_info.counters["plan_rows"] == 4 * planned  # every row, every plan
     assert info.counters["plan_rows"] < 4 * planned  # the finished ones were left out
+    assert sum(planned_rows) == info.counters["plan_rows"]  # ... and the network saw only those
+    assert min(planned_rows) == 2 and max(planned_rows) <= 4
     with pytest.raises(CopilotInputError, match="active"):
         masked.step(obs[0], user[0], active=np.ones(3, dtype=bool))
 

@@ -4,6 +4,8 @@ abort, a missing copilot before anything starts, a dying child, the stored resul
 from __future__ import annotations
 
 import os
+import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -131,15 +133,24 @@ def test_a_child_that_dies_is_an_error_not_a_hang() -> None:
 def test_raise_priority_reports_what_the_thread_got() -> None:
     out: dict[str, Any] = {}
 
+    reset_flag = getattr(os, "SCHED_RESET_ON_FORK", 0)
+
+    def later() -> None:
+        out["later"] = os.sched_getscheduler(0) & ~reset_flag
+
     def probe() -> None:
         out["got"] = raise_priority(10)
-        out["policy"] = os.sched_getscheduler(0)
+        out["policy"] = os.sched_getscheduler(0) & ~reset_flag
+        t = threading.Thread(target=later)  # started by the real-time thread
+        t.start()
+        t.join()
 
     t = threading.Thread(target=probe)
     t.start()
     t.join()
     if out["got"] == "SCHED_FIFO 10":
         assert out["policy"] == os.SCHED_FIFO
+        assert out["later"] == os.SCHED_OTHER  # does not inherit the real-time policy
     else:
         assert out["got"].startswith("normal") and out["policy"] == os.SCHED_OTHER
     assert raise_priority(0) == "normal"
@@ -170,8 +181,77 @@ def test_run_next_trial_isolated_stores_the_trial(tmp_path: Path) -> None:
 def test_the_child_stops_when_the_parent_is_gone() -> None:
     proc = TrialProcess(_plan(time_limit_s=30.0), LiveInput(2, stale_after_s=None), 2)
     proc.wait_ready()
-    proc._go.send((_plan(time_limit_s=30.0), 0))  # started, then the parent's end closes
+    proc._go.send((_plan(time_limit_s=30.0), 0))  # started ...
     proc._started = True
-    proc._go.close()
+    time.sleep(1.0)  # ... frames pile up unread ...
+    proc._go.close()  # ... and the parent's ends close, as when it dies
+    proc._in.close()
     proc._proc.join(10)
     assert proc._proc.exitcode == 0
+
+
+def test_ctrl_c_is_the_servers_and_sigterm_ends_the_trial_with_its_frames() -> None:
+    proc = TrialProcess(_plan(time_limit_s=30.0), LiveInput(2, stale_after_s=None), 2)
+    proc.wait_ready()
+    assert proc.pid is not None
+    pid = proc.pid
+    signals = [
+        threading.Timer(0.4, os.kill, args=(pid, signal.SIGINT)),
+        threading.Timer(0.9, os.kill, args=(pid, signal.SIGTERM)),
+    ]
+    for t in signals:
+        t.start()
+    result = proc.run(_plan(time_limit_s=30.0), TrialControl())
+    assert result.status == "aborted" and result.abort_reason == "aborted"
+    assert 7 <= result.frames.n <= 15  # SIGINT ignored, SIGTERM stopped it at the next period
+
+
+def test_a_stale_mirror_reads_as_no_input() -> None:
+    source = LiveInput(2, stale_after_s=None)
+    source.push([1.0, 1.0], seq=1, t=0.0)
+    mirror = InputMirror(context(), 2)
+    child = MirroredInput(mirror.array, 2, max_age_s=0.05)
+    mirror.publish(source)
+    assert np.array_equal(child.latest(np.zeros(0)).action, [1.0, 1.0])
+    time.sleep(0.1)  # the parent stopped refreshing
+    assert np.array_equal(child.latest(np.zeros(0)).action, [0.0, 0.0])
+
+
+def test_the_seqlock_never_hands_out_half_a_write() -> None:
+    mirror = InputMirror(context(), 64)
+    child = MirroredInput(mirror.array, 64)
+
+    class Flip:
+        seq = 0
+
+        def latest(self, obs: Any) -> Any:
+            from study.runner import InputSample
+
+            self.seq += 1
+            return InputSample(action=np.full(64, 1.0 if self.seq % 2 else -1.0), seq=self.seq)
+
+        def connected(self) -> bool:
+            return True
+
+    flip, stop = Flip(), threading.Event()
+
+    def write() -> None:
+        while not stop.is_set():
+            mirror.publish(flip)
+
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    writer = threading.Thread(target=write)
+    writer.start()
+    try:
+        seen = 0
+        for _ in range(3000):
+            s = child.latest(np.zeros(0))
+            if s.seq:
+                seen += 1
+                assert np.all(s.action == (1.0 if s.seq % 2 else -1.0)), s.seq
+    finally:
+        stop.set()
+        writer.join()
+        sys.setswitchinterval(before)
+    assert seen > 0

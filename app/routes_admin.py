@@ -345,6 +345,19 @@ def _copilot_texts(row: dict[str, Any]) -> tuple[str, str]:
     return latency, f"{trial} · {total}"
 
 
+def _loop_text(row: dict[str, Any]) -> str:
+    """The live table's loop cell: periods per second, and where the loop runs at what
+    scheduling (``10.0 · process, real-time``) — a loop without real-time priority shows it."""
+    run = row.get("run")
+    if not run:
+        return ""
+    hz = run.get("loop_hz")
+    loop = run.get("loop") or {}
+    priority = str(loop.get("priority", ""))
+    sched = "real-time" if priority.startswith("SCHED_FIFO") else "normal priority"
+    return f"{'–' if hz is None else hz} · {loop.get('where', 'thread')}, {sched}"
+
+
 def _form_count(form: Form, most: int) -> int:
     """The form's ``n`` (default 1) as a count in 1…``most``; 400 with the reason otherwise."""
     try:
@@ -376,6 +389,7 @@ def _live_rows(request: Request) -> list[dict[str, Any]]:
     for r in rows:
         r["stutters_total"] = int(last.get(r["session_id"]) or 0)
         r["copilot_text"], r["stutters_text"] = _copilot_texts(r)
+        r["loop_text"] = _loop_text(r)
     return rows
 
 

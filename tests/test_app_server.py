@@ -6,6 +6,7 @@ and flooded input over real websockets."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import socket
 import threading
@@ -380,6 +381,9 @@ def test_admin_sees_live_sessions_and_can_pause_abort_and_end(
         rows = client.get("/api/admin/live").json()
         row = next(r for r in rows if r["session_id"] == sid)
         assert row["run"]["condition"] == "No Copilot" and row["run"]["phase"] == "running"
+        loop = row["run"]["loop"]  # the loop runs in its own process, and says how scheduled
+        assert loop["where"] == "process" and loop["pid"] != os.getpid()
+        assert row["loop_text"].endswith(("process, real-time", "process, normal priority"))
         assert "input_hz" in row and row["state"] == "trial"
         assert "No Copilot" in client.get("/admin/live").text
         # abort needs a reason

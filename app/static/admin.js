@@ -51,7 +51,7 @@
       5: run ? run.condition : "",
       6: phase,
       7: String(r.input_hz),
-      8: run && run.loop_hz !== null ? String(run.loop_hz) : "",
+      8: r.loop_text,
       9: run ? String(run.late_frames) : "",
       10: r.copilot_text,
       11: r.stutters_text,

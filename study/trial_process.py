@@ -221,15 +221,22 @@ class _Outbox:
     def __init__(self, conn: Any) -> None:
         self.conn = conn
         self.broken = False
+        self.priority = 0  # set before the go: the sender raises itself to it at its next send
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._send, name="trial-outbox", daemon=True)
         self._thread.start()
 
     def _send(self) -> None:
+        raised = False
         while True:
             msg = self._queue.get()
             if msg is None:
                 return
+            if self.priority > 0 and not raised:
+                # Just below the loop: a sender preempted by other programs while it holds
+                # the interpreter lock would make the loop wait for it.
+                raise_priority(self.priority)
+                raised = True
             if self.broken:
                 continue
             try:
@@ -282,6 +289,7 @@ def _child(plan: TrialPlan, array: Any, dim: int, conn: Any, go: Any, abort: Any
                 copilot_close()
             return
         started, priority = message
+        out.priority = max(priority - 1, 0)
         ticks = _ForwardTicks()
         clock = RealtimeWallClock(ticks, priority)
         control = _FlagControl(abort, go, stop)

@@ -277,6 +277,18 @@ def _frame(seq: int, **kw: Any) -> str:
     return json.dumps(msg)
 
 
+def _at_trial(client: TestClient, server: DiscoServer, study_id: int) -> tuple[str, str, Any]:
+    """A new participant of ``study_id`` walked to the trial step: (token, page, live session)."""
+    token = add_participant(server.engine, study_id).token
+    p = f"/p/{token}"
+    client.post(f"{p}/consent", data={"agree": "yes"})
+    client.post(f"{p}/demographics", data={"age": ""})
+    client.post(f"{p}/instructions")
+    live = server.manager.lookup(token)
+    assert live is not None
+    return token, p, live
+
+
 def _wait_state(c: TestClient, token: str, state: str) -> dict[str, Any]:
     deadline = time.monotonic() + WAIT_S
     while time.monotonic() < deadline:
@@ -359,13 +371,7 @@ def test_admin_sees_live_sessions_and_can_pause_abort_and_end(
 ) -> None:
     csrf = _login(client)
     study_id = _study(server, time_limit_s=30.0, trials_per_condition=2)
-    token = add_participant(server.engine, study_id).token
-    p = f"/p/{token}"
-    client.post(f"{p}/consent", data={"agree": "yes"})
-    client.post(f"{p}/demographics", data={"age": ""})
-    client.post(f"{p}/instructions")
-    live = server.manager.lookup(token)
-    assert live is not None
+    token, p, live = _at_trial(client, server, study_id)
     sid = live.session_id
     with client.websocket_connect(f"/input/{token}") as ws:
         ws.send_text(_frame(0))
@@ -423,13 +429,7 @@ def test_admin_live_shows_the_copilots_latency_and_stutters(
     _login(client)
     disco = {"label": "DiSCo", "copilot": "disco", "gamma": 0.3, "rho": 0.5, "beta": 0.0}
     study_id = _study(server, conditions=[disco], time_limit_s=30.0)
-    token = add_participant(server.engine, study_id).token
-    p = f"/p/{token}"
-    client.post(f"{p}/consent", data={"agree": "yes"})
-    client.post(f"{p}/demographics", data={"age": ""})
-    client.post(f"{p}/instructions")
-    live = server.manager.lookup(token)
-    assert live is not None
+    token, p, live = _at_trial(client, server, study_id)
     sid = live.session_id
     with client.websocket_connect(f"/input/{token}") as ws:
         ws.send_text(_frame(0, axes=[0.0, 0.0, 0.0, -0.5]))
@@ -604,12 +604,7 @@ def test_a_lost_connection_aborts_the_trial_and_it_is_rerun_later(
     client: TestClient, server: DiscoServer
 ) -> None:
     study_id = _study(server, time_limit_s=30.0)
-    token = add_participant(server.engine, study_id).token
-    p = f"/p/{token}"
-    client.post(f"{p}/consent", data={"agree": "yes"})
-    client.post(f"{p}/demographics", data={"age": ""})
-    client.post(f"{p}/instructions")
-    live = server.manager.lookup(token)
+    token, p, live = _at_trial(client, server, study_id)
     first = client.get(f"{p}/api/status").json()["trial_id"]
     with client.websocket_connect(f"/input/{token}") as ws:
         ws.send_text(_frame(0))

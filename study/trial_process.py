@@ -3,12 +3,13 @@
 Why: in the web server the loop thread shares one interpreter lock with uvicorn, the viser
 servers and the websocket proxy, and on a small machine the participant's headless browser
 competes for the cores. Measured on our 2-core machine with the browser running, a 10 Hz
-``time.sleep`` loop missed its period by up to 98 ms at p99 in a normal process, 74 ms at nice
--10 and 0.08 ms under ``SCHED_FIFO``; a ``SCHED_FIFO`` thread *inside* the server still waited up
-to 22 ms for the lock. So the loop runs in a child process (its own interpreter lock) and, once
-the copilot's planner thread and torch's worker pool exist at normal priority, raises its own
-thread to ``SCHED_FIFO`` (needs root or ``CAP_SYS_NICE``; otherwise it stays at normal
-priority and says so in :attr:`TrialProcess.priority`).
+``time.sleep`` loop missed its period by 36–274 ms at p99 in a normal process, 74 ms at nice
+-10 and 0.08 ms under ``SCHED_FIFO``; a ``SCHED_FIFO`` thread *inside* the server still reached
+1.6–5.6 ms at p99 (max 22 ms) waiting for the lock. So the loop runs in a child process (its
+own interpreter lock) and, once the copilot's planner thread and torch's worker pool exist at
+normal priority, raises its own thread to ``SCHED_FIFO`` (needs root, ``CAP_SYS_NICE`` or an
+rtprio limit; otherwise it stays at normal priority and says so in
+:attr:`TrialProcess.priority`).
 
 The parent keeps everything else: the database, the session state machine, the input channel and
 the viewer. The child gets the :class:`~study.runner.TrialPlan`, builds the copilot and the
@@ -17,13 +18,15 @@ environment, and runs :func:`study.runner.run_trial` with
 * input from shared memory (:class:`InputMirror` in the parent publishes the parent's input
   source — its ``latest`` and ``connected`` — on every accepted sample and every
   :data:`PUBLISH_PERIOD_S`; :class:`MirroredInput` reads it in the child without a lock);
-* each frame's ``(frame, obs, executed, info, copilot frame, tick, poses)`` sent back on a queue
-  that never blocks the loop, where the parent calls the usual frame hook and records the tick;
+* each frame's ``(frame, obs, executed, info, copilot frame, tick, poses)`` sent back on a
+  one-way pipe by a sender thread (just below the loop's priority), so the loop never waits on
+  it; the parent calls the usual frame hook and records the tick;
 * an abort flag the parent sets from the :class:`~study.runner.TrialControl`.
 
 Children fork from a ``forkserver`` that has imported the simulator, torch and the copilots once,
-so a trial starts in well under a second. A child that dies mid-trial is a
-:class:`TrialProcessError` (the trial is then recorded as aborted with that error).
+so a trial's child is ready in ~0.3 s for No Copilot (~1.6 s with DiSCo's checkpoint and
+warm-up). A child that dies mid-trial is a :class:`TrialProcessError` (the trial is then
+recorded as aborted with that error).
 """
 
 from __future__ import annotations

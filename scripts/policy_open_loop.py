@@ -8,35 +8,43 @@ For Block Choice it also samples many plans from each of the first demos' start 
 reports how the first action splits between the two blocks, and how far each plan would move
 the arm in its first 8 frames (a plan that commits to a block moves ~0.1-0.2 m).
 
-    .venv/bin/python scripts/policy_open_loop.py block-choice [--checkpoint P] [--windows 300]
+    .venv/bin/python scripts/policy_open_loop.py block-choice [--checkpoint P] [--demos P]
+                                                 [--windows 300] [--seed 0]
+
+The demos are not committed: ``scripts/make_checkpoints.sh`` (or the ``disco demos`` line in it)
+writes ``demos/TASK.npz``, the file the shipped checkpoints were trained on; a demo file other
+than the checkpoint's own (by sha256) is reported before the numbers.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from policies.checkpoint import default_checkpoint_path
-from policies.training import window_indices
-from sim.demos import load_demos
+from policies.checkpoint import default_checkpoint_path, load_checkpoint
+from policies.diffusion.modeling import DiffusionPolicy
+from policies.training import file_sha256, window_indices
+from sim.demos import Demos, load_demos
 from sim.panda.base import PandaConfig
 from sim.panda.block_choice import BLOCK_CHOICE_OBS_FIELDS
 from sim.panda.expert import ExpertGains
-from study.simeval.conditions import load_policy
 
 FRAME_BINS = ((0, 4), (4, 8), (8, 14), (14, 20), (20, 1000))
 
 
-def open_loop_errors(task: str, checkpoint: str, windows: int, seed: int) -> None:
+def open_loop_errors(
+    task: str, policy: DiffusionPolicy, demos: Demos, windows: int, seed: int
+) -> None:
     """Print the mean absolute action error by frame-in-episode (rows: frame bins)."""
-    policy = load_policy(checkpoint, "diffusion", task)
     cfg = policy.config
-    demos = load_demos(f"demos/{task}.npz")
     obs_rows, act_rows = window_indices(
         demos.episode_ends, cfg.n_obs_steps, cfg.horizon, cfg.window_pad_after
     )
+    windows = min(windows, len(obs_rows))
     pick = np.random.default_rng(seed).choice(len(obs_rows), windows, replace=False)
     obs = torch.as_tensor(demos.obs[obs_rows[pick]], dtype=torch.float32)
     labels = demos.actions[act_rows[pick][:, cfg.n_obs_steps - 1]]
@@ -55,17 +63,18 @@ def open_loop_errors(task: str, checkpoint: str, windows: int, seed: int) -> Non
             )
 
 
-def block_choice_modes(checkpoint: str, episodes: int, samples: int) -> None:
+def block_choice_modes(policy: DiffusionPolicy, demos: Demos, episodes: int, samples: int) -> None:
     """Print how plans from each start observation split between the two blocks."""
-    policy = load_policy(checkpoint, "diffusion", "block-choice")
     o_steps = policy.config.n_obs_steps
-    demos = load_demos("demos/block-choice.npz")
     idx = {name: i for i, name in enumerate(BLOCK_CHOICE_OBS_FIELDS)}
-    xy = lambda o, body: o[[idx[f"{body}_x"], idx[f"{body}_y"]]]  # noqa: E731
+
+    def xy(o: np.ndarray, body: str) -> np.ndarray:
+        return o[[idx[f"{body}_x"], idx[f"{body}_y"]]]
+
     step = PandaConfig().max_translation
     gain = ExpertGains().position_gain
     starts = np.concatenate([[0], demos.episode_ends[:-1]])
-    for e in range(episodes):
+    for e in range(min(episodes, demos.n_episodes)):
         o = demos.obs[starts[e]]
         history = np.repeat(o[None, None], o_steps, axis=1).repeat(samples, axis=0)
         gen = torch.Generator().manual_seed(e)
@@ -86,15 +95,32 @@ def block_choice_modes(checkpoint: str, episodes: int, samples: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("task", choices=("intersection", "block-choice", "drawers"))
-    parser.add_argument("--checkpoint", default=None)
+    parser.add_argument("--checkpoint", type=Path, default=None, help="default: the shipped one")
+    parser.add_argument("--demos", type=Path, default=None, help="default: demos/TASK.npz")
     parser.add_argument("--windows", type=int, default=300)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if args.windows < 1:
+        parser.error("--windows must be >= 1")
     torch.set_num_threads(1)
-    ckpt = args.checkpoint or str(default_checkpoint_path(args.task, "diffusion"))
-    open_loop_errors(args.task, ckpt, args.windows, args.seed)
+    ckpt_path = args.checkpoint or default_checkpoint_path(args.task, "diffusion")
+    demo_path = args.demos or Path("demos") / f"{args.task}.npz"
+    try:
+        ckpt = load_checkpoint(ckpt_path, kind="diffusion", task=args.task)
+        demos = load_demos(demo_path)
+        if ckpt.config.obs_dim != demos.obs.shape[1]:
+            raise ValueError(
+                f"{demo_path} has {demos.obs.shape[1]}-D observations, {ckpt_path} expects "
+                f"{ckpt.config.obs_dim}"
+            )
+    except ValueError as exc:  # CheckpointError, DemoFileError, a dimension mismatch
+        sys.exit(f"error: {exc}")
+    if ckpt.provenance.get("demo_sha256") not in (None, file_sha256(demo_path)):
+        print(f"note: {demo_path} is not the demo file {ckpt_path} was trained on")
+    policy = ckpt.policy(fast=True, threads=1)
+    open_loop_errors(args.task, policy, demos, args.windows, args.seed)
     if args.task == "block-choice":
-        block_choice_modes(ckpt, episodes=4, samples=64)
+        block_choice_modes(policy, demos, episodes=4, samples=64)
 
 
 if __name__ == "__main__":

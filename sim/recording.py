@@ -21,6 +21,10 @@ from sim.version import code_version
 DEFAULT_EPISODES: dict[str, int] = {"intersection": 400, "block-choice": 200, "drawers": 120}
 
 
+class ExpertFailedError(ValueError):
+    """The (noisy) expert succeeded too rarely to record the episodes asked for."""
+
+
 def record_demos(
     task: str,
     episodes: int | None = None,
@@ -46,37 +50,40 @@ def record_demos(
     attempts = 0
     goals = balanced_goals(task, n)
     bar = tqdm(total=n, desc=f"demos {task}", disable=not progress)
-    for goal in goals:
-        while True:
-            if attempts >= max_attempts_factor * n:
-                raise RuntimeError(
-                    f"the {task} expert failed too often ({attempts} attempts for {len(kept)} "
-                    "successful episodes)"
-                )
-            ep_seed = seed + attempts
-            attempts += 1
-            obs, _ = env.reset(seed=ep_seed, options={"goal": goal})
-            expert.reset(goal, obs)
-            obs_list, act_list = [], []
-            info: dict = {}
-            for _ in range(spec.max_frames + 1):
-                label = np.asarray(expert.act(obs), dtype=np.float64)
-                executed = label
-                if noise > 0:
-                    executed = np.clip(label + noise_rng.normal(0.0, noise, label.shape), -1, 1)
-                obs_list.append(np.asarray(obs, dtype=np.float32))
-                act_list.append(label.astype(np.float32))
-                obs, _, terminated, truncated, info = env.step(executed)
-                if terminated or truncated:
+    try:
+        for goal in goals:
+            while True:
+                if attempts >= max_attempts_factor * n:
+                    raise ExpertFailedError(
+                        f"the {task} expert failed too often ({attempts} attempts for {len(kept)} "
+                        f"successful episodes; at most {max_attempts_factor} per episode): "
+                        "lower --noise"
+                    )
+                ep_seed = seed + attempts
+                attempts += 1
+                obs, _ = env.reset(seed=ep_seed, options={"goal": goal})
+                expert.reset(goal, obs)
+                obs_list, act_list = [], []
+                info: dict = {}
+                for _ in range(spec.max_frames + 1):
+                    label = np.asarray(expert.act(obs), dtype=np.float64)
+                    executed = label
+                    if noise > 0:
+                        executed = np.clip(label + noise_rng.normal(0.0, noise, label.shape), -1, 1)
+                    obs_list.append(np.asarray(obs, dtype=np.float32))
+                    act_list.append(label.astype(np.float32))
+                    obs, _, terminated, truncated, info = env.step(executed)
+                    if terminated or truncated:
+                        break
+                if info.get("outcome") == "success":
+                    kept.append((np.stack(obs_list), np.stack(act_list)))
+                    goals_out.append(goal)
+                    seeds_out.append(ep_seed)
+                    outcomes.append("success")
+                    bar.update(1)
                     break
-            if info.get("outcome") == "success":
-                kept.append((np.stack(obs_list), np.stack(act_list)))
-                goals_out.append(goal)
-                seeds_out.append(ep_seed)
-                outcomes.append("success")
-                bar.update(1)
-                break
-    bar.close()
+    finally:  # a failed recording must not leave a half-drawn bar after its error
+        bar.close()
     meta = {
         "task": task,
         "obs_fields": list(spec.obs_fields),

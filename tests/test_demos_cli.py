@@ -153,3 +153,12 @@ def test_cli_unwritable_out(tmp_path: Path) -> None:
         out = disco("demos", "intersection", "--episodes", "1", "--out", str(blocker / "d.npz"))
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert out.stderr.startswith("error: ")
+
+
+def test_cli_expert_failing_under_noise_is_a_clean_error(tmp_path: Path) -> None:
+    out = disco(
+        "demos", "intersection", "--episodes", "2", "--noise", "1", "--out", str(tmp_path / "d.npz")
+    )
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "failed too often" in out.stderr.splitlines()[-1] and "lower --noise" in out.stderr
+    assert not (tmp_path / "d.npz").exists()

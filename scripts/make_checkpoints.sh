@@ -8,9 +8,10 @@ cd "$(dirname "$0")/.."
 DISCO=${DISCO:-.venv/bin/disco}
 declare -A EPISODES=([intersection]=400 [block-choice]=800 [drawers]=320)
 # Executed-action noise of the demos (DART-style state diversity; labels stay the expert's):
-# 0.25 on the intersection, where the corrupted pilot drives far from the expert's path (with
-# 0.1, DiSCo at beta = 0 crashed in 56 % of corrupted episodes; README "Where the copilots stand").
-declare -A NOISE=([intersection]=0.25 [block-choice]=0.1 [drawers]=0.1)
+# 0.25 on the intersection and Block Choice, where the corrupted pilot drives far from the
+# expert's path (with 0.1, DiSCo at beta = 0 crashed in 56 % of corrupted intersection episodes,
+# and on Block Choice it stalled in 25 %; README "Where the copilots stand").
+declare -A NOISE=([intersection]=0.25 [block-choice]=0.25 [drawers]=0.1)
 declare -A DIFFUSION_STEPS=([intersection]=8000 [block-choice]=20000 [drawers]=10000)
 STATE_STEPS=${STATE_STEPS:-4000}
 for task in intersection block-choice drawers; do

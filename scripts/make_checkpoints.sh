@@ -14,9 +14,22 @@ declare -A EPISODES=([intersection]=400 [block-choice]=800 [drawers]=320)
 declare -A NOISE=([intersection]=0.25 [block-choice]=0.25 [drawers]=0.1)
 declare -A DIFFUSION_STEPS=([intersection]=8000 [block-choice]=20000 [drawers]=10000)
 STATE_STEPS=${STATE_STEPS:-4000}
+PYTHON=${PYTHON:-.venv/bin/python}
 for task in intersection block-choice drawers; do
-  [ -f "demos/$task.npz" ] || "$DISCO" demos "$task" --episodes "${EPISODES[$task]}" \
-    --noise "${NOISE[$task]}" --seed 0 --out "demos/$task.npz"
+  want="${EPISODES[$task]} ${NOISE[$task]} 0"
+  if [ -f "demos/$task.npz" ]; then
+    # An existing demo file is reused only if it was made with this recipe (an older file, e.g.
+    # with noise 0.1, would silently give other checkpoints); it is never deleted here.
+    have=$("$PYTHON" -c "import sys; from sim.demos import load_demos; m = load_demos(sys.argv[1]).meta; print(m['episodes'], float(m['noise']), m['seed'])" "demos/$task.npz")
+    if [ "$have" != "$(printf '%s %s %s' "${EPISODES[$task]}" "$(printf '%g' "${NOISE[$task]}")" 0)" ]; then
+      echo "demos/$task.npz was made with episodes/noise/seed $have, this recipe wants $want:" \
+        "move it away and rerun" >&2
+      exit 2
+    fi
+  else
+    "$DISCO" demos "$task" --episodes "${EPISODES[$task]}" --noise "${NOISE[$task]}" --seed 0 \
+      --out "demos/$task.npz"
+  fi
 done
 for task in intersection block-choice drawers; do
   "$DISCO" train "$task" --policy diffusion --demos "demos/$task.npz" \

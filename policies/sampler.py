@@ -16,7 +16,9 @@ only the convolutional body. The fast path runs the whole loop (body, step arith
 inpainting) as one frozen TorchScript module (:class:`ReverseLoop`); the eager path runs the
 same steps in Python (and is the one that can record a :class:`PlanTrace`). Both are tested
 equal to the eager ``ConditionalUnet1D.forward`` and to diffusers' ``DDPMScheduler`` loop.
-Small batches turn oneDNN convolutions off for the plan (see :data:`MKLDNN_MIN_BATCH`).
+Small batches turn oneDNN convolutions off for the plan (see :data:`MKLDNN_MIN_BATCH`); large
+ones (batched evaluation) run the body on the channels-last engine with fused C kernels when
+they could be built (:data:`ENGINE_MIN_BATCH`, :mod:`policies.diffusion.engine`).
 
 Noise order (when drawn from a generator): one ``randn`` call of shape
 ``(1 + n_step + n_inpaint, B, P, A)`` — index 0 is the forward noise, the next ``n_step``
@@ -35,6 +37,7 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
+from policies.diffusion.engine import ChannelsLastBody
 from policies.diffusion.modeling import DiffusionModel, UnetBody
 from policies.schedule import ddpm_step, q_sample_scalar
 
@@ -42,6 +45,14 @@ from policies.schedule import ddpm_step, q_sample_scalar
 #: sequence lengths (measured on the 2-core CPU: batch 2: 17 vs 44 ms, 12: 71 vs 76, 16: 434
 #: vs 104 for a 30-step plan of the default network, 1 thread).
 MKLDNN_MIN_BATCH = 12
+
+#: Batch size from which a fast sampler runs its body on the channels-last engine with fused
+#: kernels (:mod:`policies.diffusion.engine`) instead of the frozen TorchScript loop. Measured
+#: (intersection network, 30-step plan, one thread): batch 4: 18 vs 30 ms, 64: 110 vs 190 ms,
+#: 500: 0.71 vs 1.1 s. At batch 1 (a live plan) it would win too (9.4 vs 11.9 ms), but the
+#: TorchScript loop stays there: it runs without the interpreter lock, which the study's control
+#: loop shares with its copilot's planning thread.
+ENGINE_MIN_BATCH = 2
 
 
 @contextmanager
@@ -220,6 +231,7 @@ class Sampler:
             self._level_film = F.linear(F.mish(emb), weight[:, :d], bias)  # (K, F)
         self._body: torch.nn.Module = unet.body
         self._loop: torch.nn.Module | None = None
+        self._engine: ChannelsLastBody | None = None
         self._level_film_rev = self._level_film.flip(0).contiguous()  # levels K-1 … 0
         self._warm: set[int] = set()
         if self.fast:
@@ -232,6 +244,7 @@ class Sampler:
                 warnings.simplefilter("ignore", DeprecationWarning)
                 self._body = torch.jit.freeze(torch.jit.script(unet.body))
                 self._loop = torch.jit.freeze(torch.jit.script(ReverseLoop(unet.body).eval()))
+            self._engine = ChannelsLastBody.create(unet.body)
             unet.train(was_training)
             self.warmup(1)
 
@@ -261,6 +274,13 @@ class Sampler:
         Equal to ``unet.film(unet.condition(k, global_cond))`` per level, in one batched call.
         The reverse-loop case (levels ``k-1 … 0``) is a view of the per-level table.
         """
+        lv, obs_part = self._film_parts(levels, global_cond)
+        return (lv[:, None, :] + obs_part[None, :, :]).unsqueeze(-1)
+
+    def _film_parts(
+        self, levels: list[int], global_cond: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The FiLM parameters as (level part ``(n, F)``, observation part ``(B, F)``)."""
         obs_part = F.linear(F.mish(global_cond), self._w_obs)  # (B, F)
         n = len(levels)
         K = self.schedule.num_train_timesteps
@@ -268,7 +288,7 @@ class Sampler:
             lv = self._level_film_rev[K - n :]
         else:
             lv = self._level_film[torch.as_tensor(levels, dtype=torch.long)]  # (n, F)
-        return (lv[:, None, :] + obs_part[None, :, :]).unsqueeze(-1)
+        return lv, obs_part
 
     def _check(
         self,
@@ -339,13 +359,17 @@ class Sampler:
                 trace.start_level = start
                 trace.x_start = x.clone()
             levels = list(range(start, -1, -1))
-            films = self.film(levels, global_cond)
-            if self._loop is not None and trace is None:
-                return self._run_loop(x, films, levels, known, noise, k_ip, n_known)
-            body = self._body
+            engine = self._engine if shape[0] >= ENGINE_MIN_BATCH and trace is None else None
+            if engine is None:
+                films = self.film(levels, global_cond)
+                if self._loop is not None and trace is None:
+                    return self._run_loop(x, films, levels, known, noise, k_ip, n_known)
+            else:  # one level's FiLM at a time: all levels at once is (n, B, F), tens of MB
+                level_film, obs_film = self._film_parts(levels, global_cond)
+            body = self._body if engine is None else engine
             for i, k in enumerate(levels):
                 x_in = x.clone() if trace is not None else x
-                eps = body(x, films[i])
+                eps = body(x, films[i] if engine is None else obs_film + level_film[i])
                 x = sched.step(eps, k, x, noise=noise.steps[i] if k > 0 else None)
                 inpaint_level = None
                 if i < k_ip and n_known > 0:

@@ -145,9 +145,10 @@ def test_sampler_reproduces_the_diffusers_trajectory(
         assert len(trace.steps) == len(traj)
         for rec, ref_x in zip(trace.steps, traj, strict=True):
             torch.testing.assert_close(rec.x_out, ref_x, rtol=1e-4, atol=1e-5)
-        # the scripted whole-loop path (no trace) gives the same plan
+        # the untraced path (TorchScript loop, or at batch >= 2 the channels-last engine, whose
+        # sums run in another order) gives the same plan to float32 rounding over 100 steps
         again = sampler.plan(cond, seed, k_sw=k_sw, k_ip=k_ip, n_known=N_OBS, noise=noise)
-        torch.testing.assert_close(again, out, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(again, out, rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(out, traj[-1], rtol=1e-4, atol=1e-5)
 
 

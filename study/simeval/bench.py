@@ -2,10 +2,12 @@
 
 For N = 50 and N = 500 episodes stepped together (one condition, one repeat, one thread):
 episodes per second, the denoiser FLOPs per episode (:func:`policies.bench.forward_flops` per
-batch row × the rows the denoiser ran: a finished episode leaves the batch), the FLOPs
-done per second, and that as a fraction of the bound: a float32 matmul's FLOP/s measured in the
-same run on the same thread count. The denoiser alone (plans at the same batch size, no
-simulation) is timed too, and the plans' share of the rollout time (the sum of their latencies).
+batch row × the rows the denoiser ran: a finished episode leaves the batch), the FLOPs done per
+second, and that as a fraction of the bound: a float32 matmul's FLOP/s measured in the same run
+on the same thread count, before and after the rollouts (the larger of the two: this machine's
+speed drifts over minutes). The denoiser alone (plans at the same batch size, no simulation) is
+timed too, and the plans' share of the rollout time (the sum of their latencies). ``engine``
+says which inference path ran (fused kernels or TorchScript only, and why).
 
 Projection: a cell of ``E`` episodes costs about ``F × base + plans × k_sw × step`` seconds,
 with ``F`` the frames a batch runs and ``plans`` the plans it made (measured), ``base`` the
@@ -31,6 +33,7 @@ from policies.bench import forward_flops
 from policies.checkpoint import Checkpoint, default_checkpoint_path
 from policies.copilots import CopilotConfig, diffusion_levels
 from policies.diffusion.configuration import DiffusionConfig
+from policies.diffusion.engine import kernel_status
 from policies.diffusion.modeling import DiffusionModel
 from policies.normalize import MinMax, Normalizer
 from sim.tasks import task_spec
@@ -130,8 +133,8 @@ def bench_sweep(
         flops_row = forward_flops(policy.model)
         config = CopilotConfig.preset(task, "disco", gamma=gamma, rho=rho)
         k_sw, k_ip = diffusion_levels(gamma, rho, policy.config.num_train_timesteps)
-        peak = matmul_peak_gflops(threads=1)
-        rows = []
+        peak_before = matmul_peak_gflops(threads=1)
+        runs = []
         for n in sizes:
             run = run_condition(task, pilot, config, n, 1, seed, path, batch_size=n, progress=False)
             step_s = _denoiser_step_s(policy, n, max(k_sw, 1), min(k_ip, max(k_sw, 1)))
@@ -139,7 +142,7 @@ def bench_sweep(
             # the plans' own compute time in this run (the sum of their latencies)
             net_s = sum(st.get("plan_latency_ms_sum", 0.0) / 1e3 for st in run.stats)
             base_s = max(run.seconds - net_s, 0.0) / max(run.frames, 1)
-            rows.append(
+            runs.append(
                 {
                     "episodes": n,
                     "seconds": run.seconds,
@@ -148,9 +151,7 @@ def bench_sweep(
                     "denoiser_calls": run.network_calls,
                     "network_gflop_per_episode": flops / n / 1e9,
                     "achieved_gflops": flops / run.seconds / 1e9,
-                    "fraction_of_bound": flops / run.seconds / 1e9 / peak,
                     "denoiser_only_gflops": flops_row * n / step_s / 1e9,
-                    "denoiser_only_fraction": flops_row * n / step_s / 1e9 / peak,
                     "network_share_of_time": min(net_s / run.seconds, 1.0),
                     "plans": run.network_calls // max(k_sw, 1),
                     "plan_ms": net_s / max(run.network_calls // max(k_sw, 1), 1) * 1e3,
@@ -160,6 +161,18 @@ def bench_sweep(
                     "k_sw": k_sw,
                 }
             )
+        # The bound: the better of two matmul measurements, before and after the runs (this
+        # machine's speed drifts over minutes; the larger bound gives the smaller fraction).
+        peak_after = matmul_peak_gflops(threads=1)
+        peak = max(peak_before, peak_after)
+        rows = [
+            {
+                **r,
+                "fraction_of_bound": r["achieved_gflops"] / peak,
+                "denoiser_only_fraction": r["denoiser_only_gflops"] / peak,
+            }
+            for r in runs
+        ]
         big = max(rows, key=lambda r: r["episodes"])
         projection = _project(
             policy, big, task, cell_episodes * cell_repeats, workers, sizes=max(sizes)
@@ -175,6 +188,8 @@ def bench_sweep(
         "cpu_count": os.cpu_count(),
         "forward_mflop_per_row": flops_row / 1e6,
         "matmul_peak_gflops": peak,
+        "matmul_peak_before_after_gflops": [peak_before, peak_after],
+        "engine": kernel_status(),
         "sizes": rows,
         "projection": projection,
     }

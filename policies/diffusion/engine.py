@@ -1,0 +1,314 @@
+"""Batched inference engine for the U-Net body: channels-last convolutions + fused C kernels.
+
+Why: in batched evaluation (hundreds of episodes planned together) the frozen TorchScript body
+spends about half its time outside the convolutions — GroupNorm, Mish, FiLM and residual adds,
+each its own ATen pass over the activations — and oneDNN runs the (B, C, L) convolutions below
+its matmul rate. This engine keeps every activation channels-last, ``(B, C, 1, L)`` in
+``torch.channels_last`` (memory order (B, L, C)), where oneDNN's convolutions run at about the
+machine's matmul rate (measured on our 2-core Xeon, batch 500, one thread: 64 → 64 channels,
+L = 8: 1.05 ms against 1.27 ms for the (B, C, L) convolution, 156 against 151 GFLOP/s for a
+1024² matmul), and does GroupNorm → Mish → FiLM / + residual in one C call per block
+(:file:`kernels.c`).
+
+The C source is compiled at first use with the system's C compiler (``$CC``, else ``cc``),
+``-O3 -march=native``, into a per-user cache (``$DISCO_KERNEL_CACHE``, else
+``$XDG_CACHE_HOME/disco-study/kernels``), keyed by the source, the flags, the compiler's
+version and the CPU's feature flags — so a cache shared between different machines never
+hands one a library built for another. Nothing is downloaded. Without a compiler (or with
+``DISCO_FUSED_KERNELS=0``) :func:`load_kernels` returns None, says why in
+:func:`kernel_status`, and the sampler keeps the TorchScript path: same samples, slower.
+
+The engine is exact to float32 rounding: it computes the same functions as
+:class:`~policies.diffusion.modeling.UnetBody` (tested equal within 1e-5 on several network
+shapes); Mish's exponential is a degree-6 polynomial with relative error < 2e-7.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from policies.diffusion.modeling import (
+    ConditionalResidualBlock1D,
+    Conv1dBlock,
+    UnetBody,
+)
+
+SOURCE = Path(__file__).with_name("kernels.c")
+CL = torch.channels_last
+_LOCK = threading.Lock()
+_STATE: dict[str, object] = {}
+
+
+class EngineError(RuntimeError):
+    """A network the engine cannot run (unsupported layer arguments) or a kernel failure."""
+
+
+def _flags() -> list[str]:
+    flags = ["-O3", "-march=native", "-ffast-math", "-fPIC"]
+    if platform.machine() in ("x86_64", "AMD64"):
+        # 16-wide AVX-512 where the CPU has it (GCC defaults to 256-bit vectors there)
+        flags.append("-mprefer-vector-width=512")
+    return flags
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def cache_dir() -> Path:
+    """Where compiled kernels are kept (``$DISCO_KERNEL_CACHE`` overrides)."""
+    if os.environ.get("DISCO_KERNEL_CACHE"):
+        return Path(os.environ["DISCO_KERNEL_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "disco-study" / "kernels"
+
+
+def _compile(cc: str, out: Path) -> None:
+    """Compile ``kernels.c`` into ``out`` atomically (concurrent workers may race here)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+        obj, lib = Path(tmp) / "k.o", Path(tmp) / "k.so"
+        # -ffast-math only when compiling: linking with it would add crtfastmath.o, which turns
+        # on flush-to-zero for the whole process when the library is loaded.
+        for cmd in (
+            [cc, *_flags(), "-c", str(SOURCE), "-o", str(obj)],
+            [cc, "-shared", str(obj), "-o", str(lib), "-lm"],
+        ):
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+            if done.returncode != 0:
+                raise EngineError(f"{' '.join(cmd)} failed: {done.stderr.strip()[:500]}")
+        os.replace(lib, out)
+
+
+def load_kernels() -> ctypes.CDLL | None:
+    """The compiled kernel library (built and cached on first use), or None if unavailable."""
+    with _LOCK:
+        if "lib" in _STATE:
+            return _STATE["lib"]  # type: ignore[return-value]
+        lib, status = None, "unavailable"
+        try:
+            if os.environ.get("DISCO_FUSED_KERNELS", "1") in ("0", "false", "no", "off"):
+                raise EngineError("disabled by DISCO_FUSED_KERNELS")
+            if os.environ.get("CC"):
+                cc = shutil.which(os.environ["CC"])
+                if cc is None:
+                    raise EngineError(f"CC={os.environ['CC']} is not an executable")
+            else:
+                cc = shutil.which("cc") or shutil.which("gcc")
+                if cc is None:
+                    raise EngineError("no C compiler (install gcc, or set CC)")
+            version = subprocess.run(
+                [cc, "--version"], capture_output=True, text=True, timeout=30
+            ).stdout
+            key = hashlib.sha256(
+                "\0".join([SOURCE.read_text(), " ".join(_flags()), version, _cpu_flags()]).encode()
+            ).hexdigest()[:16]
+            path = cache_dir() / f"disco_kernels_{key}.so"
+            if not path.is_file():
+                _compile(cc, path)
+            lib = ctypes.CDLL(str(path))
+            fn = lib.disco_group_norm_mish
+            i64, p = ctypes.c_int64, ctypes.c_void_p
+            fn.argtypes = [p, p, i64, i64, i64, i64, ctypes.c_float, p, p, p, p, i64, p]
+            fn.restype = ctypes.c_int
+            for name in ("disco_exp", "disco_mish"):
+                getattr(lib, name).argtypes = [ctypes.c_float]
+                getattr(lib, name).restype = ctypes.c_float
+            status = f"fused C kernels ({path})"
+        except (EngineError, OSError, subprocess.SubprocessError) as exc:
+            lib, status = None, f"TorchScript only: {exc}"
+        _STATE["lib"], _STATE["status"] = lib, status
+        return lib
+
+
+def kernel_status() -> str:
+    """One line: which path batched plans take, and why (after :func:`load_kernels`)."""
+    load_kernels()
+    return str(_STATE["status"])
+
+
+def _reset_for_tests() -> None:
+    with _LOCK:
+        _STATE.clear()
+
+
+# ------------------------------------------------------------------------------------ engine
+@dataclass(frozen=True)
+class _Conv:
+    weight: torch.Tensor  # (out, in, 1, k), channels-last
+    bias: torch.Tensor | None
+    stride: tuple[int, int]
+    padding: tuple[int, int]
+    output_padding: tuple[int, int] | None = None  # set for a transposed convolution
+
+    @classmethod
+    def of(cls, m: nn.Module) -> _Conv:
+        if not isinstance(m, nn.Conv1d | nn.ConvTranspose1d):
+            raise EngineError(f"not a 1-D convolution: {type(m).__name__}")
+        if m.groups != 1 or m.dilation != (1,) or isinstance(m.padding, str):
+            raise EngineError(f"unsupported convolution arguments in {m}")
+        if isinstance(m, nn.Conv1d) and m.padding_mode != "zeros":
+            raise EngineError(f"unsupported padding mode in {m}")
+        w = m.weight.detach().unsqueeze(2).contiguous(memory_format=CL)
+        b = None if m.bias is None else m.bias.detach().clone()
+        out_pad = (0, m.output_padding[0]) if isinstance(m, nn.ConvTranspose1d) else None
+        return cls(w, b, (1, m.stride[0]), (0, m.padding[0]), out_pad)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if self.output_padding is None:
+            y = F.conv2d(x, self.weight, self.bias, self.stride, self.padding)
+        else:
+            y = F.conv_transpose2d(
+                x, self.weight, self.bias, self.stride, self.padding, self.output_padding
+            )
+        return y.contiguous(memory_format=CL)
+
+
+@dataclass(frozen=True)
+class _Norm:
+    weight: torch.Tensor
+    bias: torch.Tensor
+    groups: int
+    eps: float
+
+    @classmethod
+    def of(cls, m: nn.GroupNorm) -> _Norm:
+        if not m.affine:
+            raise EngineError("GroupNorm without affine parameters is not supported")
+        return cls(m.weight.detach().clone(), m.bias.detach().clone(), m.num_groups, m.eps)
+
+
+@dataclass(frozen=True)
+class _ConvNormMish:
+    conv: _Conv
+    norm: _Norm
+
+    @classmethod
+    def of(cls, m: Conv1dBlock) -> _ConvNormMish:
+        return cls(_Conv.of(m.conv), _Norm.of(m.norm))
+
+
+@dataclass(frozen=True)
+class _ResBlock:
+    block1: _ConvNormMish
+    block2: _ConvNormMish
+    residual: _Conv | None
+    offset: int
+    channels: int
+
+    @classmethod
+    def of(cls, m: ConditionalResidualBlock1D) -> _ResBlock:
+        res = None if isinstance(m.residual, nn.Identity) else _Conv.of(m.residual)
+        return cls(
+            _ConvNormMish.of(m.block1), _ConvNormMish.of(m.block2), res, m.offset, m.out_channels
+        )
+
+
+class ChannelsLastBody:
+    """:class:`UnetBody`'s forward on channels-last activations with the fused kernels.
+
+    A snapshot of the body's weights (like the sampler's frozen body): build a new one after
+    the weights change. Call as ``engine(x, film)`` with the body's arguments.
+    """
+
+    def __init__(self, body: UnetBody, lib: ctypes.CDLL) -> None:
+        self._fn = lib.disco_group_norm_mish
+        self.down = [
+            (_ResBlock.of(a), _ResBlock.of(b), None if isinstance(s, nn.Identity) else _Conv.of(s))
+            for a, b, s in body.down
+        ]
+        self.mid = [_ResBlock.of(b) for b in body.mid]
+        self.up = [(_ResBlock.of(a), _ResBlock.of(b), _Conv.of(u)) for a, b, u in body.up]
+        final = body.final
+        if len(final) != 2 or not isinstance(final[0], Conv1dBlock):
+            raise EngineError("unexpected final layers")
+        self.final = (_ConvNormMish.of(final[0]), _Conv.of(final[1]))
+
+    @classmethod
+    def create(cls, body: UnetBody) -> ChannelsLastBody | None:
+        """The engine for ``body``, or None when the kernels are unavailable (see status)."""
+        lib = load_kernels()
+        return None if lib is None else cls(body, lib)
+
+    def _norm_mish(
+        self,
+        x: torch.Tensor,
+        block: _ConvNormMish,
+        film: torch.Tensor | None = None,
+        offset: int = 0,
+        residual: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """In place on the convolution output ``x`` (B, C, 1, L), channels-last."""
+        b, c, _, length = x.shape
+        n = block.norm
+        scale = shift = None
+        stride = 0
+        if film is not None:
+            base = film.data_ptr()
+            scale, shift, stride = base + 4 * offset, base + 4 * (offset + c), film.shape[1]
+        rc = self._fn(
+            x.data_ptr(),
+            x.data_ptr(),
+            b,
+            length,
+            c,
+            n.groups,
+            n.eps,
+            n.weight.data_ptr(),
+            n.bias.data_ptr(),
+            scale,
+            shift,
+            stride,
+            None if residual is None else residual.data_ptr(),
+        )
+        if rc != 0:
+            raise EngineError(f"kernel refused shape (B={b}, C={c}, L={length}, G={n.groups})")
+        return x
+
+    def _res(self, blk: _ResBlock, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        h = self._norm_mish(blk.block1.conv(x), blk.block1, film, blk.offset)
+        h = blk.block2.conv(h)
+        r = x if blk.residual is None else blk.residual(x)
+        if r.shape != h.shape:
+            raise EngineError(f"residual {tuple(r.shape)} does not match {tuple(h.shape)}")
+        return self._norm_mish(h, blk.block2, residual=r.contiguous(memory_format=CL))
+
+    def __call__(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """ε for samples ``x`` (B, P, A) given FiLM parameters ``film`` (B, F, 1)."""
+        if x.dtype != torch.float32 or film.dtype != torch.float32:
+            raise EngineError("the engine runs float32 only")
+        film = film.reshape(film.shape[0], -1).contiguous()
+        h = x.transpose(1, 2).unsqueeze(2).contiguous(memory_format=CL)
+        skips: list[torch.Tensor] = []
+        for first, second, sample in self.down:
+            h = self._res(second, self._res(first, h, film), film)
+            skips.append(h)
+            if sample is not None:
+                h = sample(h)
+        for blk in self.mid:
+            h = self._res(blk, h, film)
+        for first, second, up in self.up:
+            h = torch.cat((h, skips.pop()), dim=1).contiguous(memory_format=CL)
+            h = up(self._res(second, self._res(first, h, film), film))
+        block, out = self.final
+        h = self._norm_mish(block.conv(h), block)
+        return out(h).squeeze(2).transpose(1, 2)

@@ -1,0 +1,231 @@
+"""The batched inference engine: fused C kernels and the channels-last U-Net body.
+
+Exactness is what matters: the engine must compute the network's function (GroupNorm → Mish →
+FiLM / + residual, the U-Net's wiring) to float32 rounding, on every shape the configs allow,
+and the sampler must give the same plans with and without it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from policies.diffusion import engine as E
+from policies.diffusion.configuration import DiffusionConfig
+from policies.diffusion.modeling import DiffusionModel
+from policies.sampler import PlanNoise, Sampler
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def lib() -> ctypes.CDLL:
+    lib = E.load_kernels()
+    if lib is None:
+        if os.environ.get("CI"):
+            pytest.fail(f"the fused kernels must build under CI: {E.kernel_status()}")
+        pytest.skip(E.kernel_status())
+    return lib
+
+
+def _kernel(
+    lib: ctypes.CDLL,
+    x: torch.Tensor,
+    groups: int,
+    gamma: torch.Tensor,
+    beta: torch.Tensor,
+    film: torch.Tensor | None = None,
+    res: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Run the kernel on (B, L, C) ``x`` out of place; ``film`` (B, 2C) is (scale, shift)."""
+    b, length, c = x.shape
+    y = torch.empty_like(x)
+    base = None if film is None else film.data_ptr()
+    rc = lib.disco_group_norm_mish(
+        y.data_ptr(),
+        x.data_ptr(),
+        b,
+        length,
+        c,
+        groups,
+        1e-5,
+        gamma.data_ptr(),
+        beta.data_ptr(),
+        base,
+        None if base is None else base + 4 * c,
+        0 if film is None else film.shape[1],
+        None if res is None else res.data_ptr(),
+    )
+    assert rc == 0
+    return y
+
+
+def _reference(x, groups, gamma, beta, film=None, res=None) -> torch.Tensor:
+    c = x.shape[2]
+    h = F.mish(F.group_norm(x.transpose(1, 2).double(), groups, gamma.double(), beta.double()))
+    if film is not None:
+        h = h * film[:, :c, None].double() + film[:, c:, None].double()
+    h = h.transpose(1, 2)
+    return (h if res is None else h + res.double()).float()
+
+
+@pytest.mark.parametrize(
+    "b,length,c,groups",
+    [(7, 16, 32, 8), (5, 8, 64, 8), (3, 8, 128, 8), (4, 5, 24, 4), (2, 1, 16, 8), (1, 3, 6, 3)],
+)
+@pytest.mark.parametrize("mode", ["plain", "film", "res", "film+res"])
+def test_kernel_equals_group_norm_mish_film_residual(
+    lib: ctypes.CDLL, b: int, length: int, c: int, groups: int, mode: str
+) -> None:
+    g = torch.Generator().manual_seed(b * 100 + c)
+    x = torch.randn(b, length, c, generator=g) * 3 + 1
+    gamma, beta = torch.randn(c, generator=g), torch.randn(c, generator=g)
+    film = torch.randn(b, 2 * c, generator=g) if "film" in mode else None
+    res = torch.randn(b, length, c, generator=g) if "res" in mode else None
+    got = _kernel(lib, x, groups, gamma, beta, film, res)
+    torch.testing.assert_close(
+        got, _reference(x, groups, gamma, beta, film, res), atol=2e-5, rtol=1e-5
+    )
+
+
+def test_kernel_statistics_survive_a_large_channel_mean(lib: ctypes.CDLL) -> None:
+    """Values far from zero (mean 1000, spread 0.01): a float32 E[x²] - E[x]² would give a
+    variance of pure rounding noise (or a negative one). The kernel must do at least as well as
+    torch's own float32 GroupNorm against a float64 reference."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(4, 8, 32, generator=g) * 0.01 + 1000.0
+    gamma, beta = torch.ones(32), torch.zeros(32)
+    want = _reference(x, 8, gamma, beta)
+    torch_err = (
+        (_reference(x, 8, gamma, beta) - F.mish(F.group_norm(x.transpose(1, 2), 8)).transpose(1, 2))
+        .abs()
+        .max()
+    )
+    err = (_kernel(lib, x, 8, gamma, beta) - want).abs().max()
+    assert torch.isfinite(err) and err <= torch_err + 1e-4, (err, torch_err)
+
+
+def test_kernel_in_place_and_refusals(lib: ctypes.CDLL) -> None:
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(3, 8, 16, generator=g)
+    gamma, beta = torch.randn(16, generator=g), torch.randn(16, generator=g)
+    want = _reference(x, 4, gamma, beta)
+    fn = lib.disco_group_norm_mish
+    args = (3, 8, 16, 4, 1e-5, gamma.data_ptr(), beta.data_ptr(), None, None, 0, None)
+    assert fn(x.data_ptr(), x.data_ptr(), *args) == 0
+    torch.testing.assert_close(x, want, atol=2e-5, rtol=1e-5)
+    bad_groups = (3, 8, 16, 5, 1e-5, gamma.data_ptr(), beta.data_ptr(), None, None, 0, None)
+    assert fn(x.data_ptr(), x.data_ptr(), *bad_groups) == -1  # 16 channels in 5 groups
+    half_film = (3, 8, 16, 4, 1e-5, gamma.data_ptr(), beta.data_ptr(), x.data_ptr(), None, 0, None)
+    assert fn(x.data_ptr(), x.data_ptr(), *half_film) == -1  # a scale without a shift
+
+
+def test_exp_and_mish_accuracy(lib: ctypes.CDLL) -> None:
+    xs = [i / 64.0 for i in range(-87 * 64, 20 * 64 + 1, 7)]
+    worst = max(abs(lib.disco_exp(v) / torch.tensor(v).double().exp().item() - 1) for v in xs)
+    assert worst < 1e-6
+    wide = [-1e4, -200.0, -87.5, -30.0, -1e-3, 0.0, 1e-3, 19.9, 20.5, 88.0, 1e4, *xs[::50]]
+    for v in wide:
+        got = lib.disco_mish(v)
+        want = F.mish(torch.tensor(v, dtype=torch.float64)).item()
+        assert abs(got - want) <= 1e-6 * max(1.0, abs(want)), (v, got, want)
+
+
+def test_loading_the_kernels_keeps_denormals(lib: ctypes.CDLL) -> None:
+    """Linking with -ffast-math would set flush-to-zero for the whole process."""
+    tiny = torch.tensor(1e-40, dtype=torch.float32)
+    assert (tiny * 1.0).item() > 0.0
+
+
+def _model(**kw: object) -> DiffusionModel:
+    torch.manual_seed(3)
+    cfg = DiffusionConfig(**{"obs_dim": 5, "action_dim": 3, **kw})
+    model = DiffusionModel(cfg).eval()
+    with torch.no_grad():  # GroupNorm's affine away from (1, 0), larger weights overall
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    return model
+
+
+NETWORKS = {
+    "default": {},
+    "three levels, kernel 3": {"down_dims": (8, 16, 32), "kernel_size": 3, "n_groups": 4},
+    "arm-sized": {"action_dim": 7, "down_dims": (32, 64)},
+    "short horizon": {"horizon": 8, "n_obs_steps": 2, "down_dims": (8, 16)},
+}
+
+
+@pytest.mark.parametrize("name", sorted(NETWORKS))
+@pytest.mark.parametrize("batch", [1, 5])
+def test_engine_equals_the_unet_body(lib: ctypes.CDLL, name: str, batch: int) -> None:
+    model = _model(**NETWORKS[name])
+    cfg, body = model.config, model.unet.body
+    engine = E.ChannelsLastBody(body, lib)
+    g = torch.Generator().manual_seed(batch)
+    x = torch.randn(batch, cfg.horizon, cfg.action_dim, generator=g)
+    film = torch.randn(batch, model.unet.film_dim, 1, generator=g)
+    with torch.inference_mode():
+        want = body(x, film)
+        got = engine(x, film)
+    assert got.shape == want.shape and got.is_contiguous()
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_sampler_plans_the_same_with_and_without_the_engine(lib: ctypes.CDLL) -> None:
+    model = _model(down_dims=(8, 16), n_groups=4)
+    cfg = model.config
+    with_engine = Sampler(model, fast=True)
+    assert with_engine._engine is not None
+    without = Sampler(model, fast=True)
+    without._engine = None  # the frozen TorchScript loop
+    g = torch.Generator().manual_seed(0)
+    b = 6
+    cond = torch.randn(b, cfg.global_cond_dim, generator=g)
+    seed = torch.rand(b, cfg.horizon, cfg.action_dim, generator=g) * 2 - 1
+    for k_sw, k_ip in [(30, 15), (100, 0), (1, 1)]:
+        noise = PlanNoise.draw(seed.shape, k_sw, k_ip, g)
+        kw = {"k_sw": k_sw, "k_ip": k_ip, "n_known": cfg.n_obs_steps, "noise": noise}
+        torch.testing.assert_close(
+            with_engine.plan(cond, seed, **kw), without.plan(cond, seed, **kw), atol=1e-5, rtol=1e-4
+        )
+
+
+def test_without_a_compiler_the_sampler_falls_back(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: object
+) -> None:
+    monkeypatch.setenv("DISCO_KERNEL_CACHE", str(tmp_path))
+    model = _model(down_dims=(8, 16), n_groups=4)
+    cfg = model.config
+    g = torch.Generator().manual_seed(0)
+    cond = torch.randn(3, cfg.global_cond_dim, generator=g)
+    for env, why in [
+        ({"CC": "false"}, "failed"),  # a compiler that fails
+        ({"CC": "/nonexistent/cc"}, "not an executable"),
+        ({"DISCO_FUSED_KERNELS": "0"}, "disabled"),
+    ]:
+        for k, v in env.items():
+            monkeypatch.setenv(k, v)
+        E._reset_for_tests()
+        try:
+            assert E.load_kernels() is None
+            assert why in E.kernel_status() and "TorchScript only" in E.kernel_status()
+            sampler = Sampler(model, fast=True)
+            assert sampler._engine is None
+            assert sampler.plan(cond, None, k_sw=5, generator=g).shape == (3, cfg.horizon, 3)
+        finally:
+            for k in env:
+                monkeypatch.delenv(k)
+            E._reset_for_tests()
+    assert E.load_kernels() is not None or not os.environ.get("CI")
+
+
+def test_engine_refuses_layers_it_does_not_run(lib: ctypes.CDLL) -> None:
+    model = _model(down_dims=(8, 16), n_groups=4)
+    body = model.unet.body
+    body.down[0][2].dilation = (2,)  # a dilated downsampling convolution
+    with pytest.raises(E.EngineError, match="unsupported"):
+        E.ChannelsLastBody(body, lib)

@@ -229,3 +229,20 @@ def test_engine_refuses_layers_it_does_not_run(lib: ctypes.CDLL) -> None:
     body.down[0][2].dilation = (2,)  # a dilated downsampling convolution
     with pytest.raises(E.EngineError, match="unsupported"):
         E.ChannelsLastBody(body, lib)
+
+
+def test_an_unwritable_cache_falls_back_to_a_temp_dir(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: object
+) -> None:
+    blocker = tmp_path / "file"  # a cache "directory" below a regular file cannot be created
+    blocker.write_text("x")
+    monkeypatch.setenv("DISCO_KERNEL_CACHE", str(blocker / "kernels"))
+    E._reset_for_tests()
+    try:
+        lib = E.load_kernels()
+        if lib is None and not os.environ.get("CI"):
+            pytest.skip(E.kernel_status())
+        assert lib is not None, E.kernel_status()
+        assert "disco-study-kernels-" in E.kernel_status()
+    finally:
+        E._reset_for_tests()

@@ -124,7 +124,13 @@ def load_kernels() -> ctypes.CDLL | None:
             ).hexdigest()[:16]
             path = cache_dir() / f"disco_kernels_{key}.so"
             if not path.is_file():
-                _compile(cc, path)
+                try:
+                    _compile(cc, path)
+                except OSError:  # an unwritable cache (read-only home): a per-user temp dir
+                    uid = os.getuid() if hasattr(os, "getuid") else "user"
+                    path = Path(tempfile.gettempdir()) / f"disco-study-kernels-{uid}" / path.name
+                    if not path.is_file():
+                        _compile(cc, path)
             lib = ctypes.CDLL(str(path))
             fn = lib.disco_group_norm_mish
             i64, p = ctypes.c_int64, ctypes.c_void_p

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import ctypes
 import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -244,5 +246,29 @@ def test_an_unwritable_cache_falls_back_to_a_temp_dir(
             pytest.skip(E.kernel_status())
         assert lib is not None, E.kernel_status()
         assert "disco-study-kernels-" in E.kernel_status()
+    finally:
+        E._reset_for_tests()
+
+
+def test_a_damaged_cached_library_is_rebuilt(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: object
+) -> None:
+    """A cached library that does not load (a full disk, say) is built again, not trusted."""
+    monkeypatch.setenv("DISCO_KERNEL_CACHE", str(tmp_path))
+    E._reset_for_tests()
+    try:
+        if E.load_kernels() is None and not os.environ.get("CI"):
+            pytest.skip(E.kernel_status())
+        (built,) = list(tmp_path.glob("disco_kernels_*.so"))
+        junk = tmp_path / "junk"
+        junk.write_bytes(b"not a shared library")
+        os.replace(junk, built)  # a new file: this process keeps its mapping of the old one
+        # dlopen would hand this process its loaded copy again, so load in a fresh one
+        code = "from policies.diffusion.engine import kernel_status; print(kernel_status())"
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+        ).stdout
+        assert out.startswith("fused C kernels"), out
+        assert built.stat().st_size > 1000
     finally:
         E._reset_for_tests()

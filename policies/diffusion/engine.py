@@ -131,7 +131,11 @@ def load_kernels() -> ctypes.CDLL | None:
                     path = Path(tempfile.gettempdir()) / f"disco-study-kernels-{uid}" / path.name
                     if not path.is_file():
                         _compile(cc, path)
-            lib = ctypes.CDLL(str(path))
+            try:
+                lib = ctypes.CDLL(str(path))
+            except OSError:  # a damaged cache file (a full disk, say): build it again, once
+                _compile(cc, path)
+                lib = ctypes.CDLL(str(path))
             fn = lib.disco_group_norm_mish
             i64, p = ctypes.c_int64, ctypes.c_void_p
             fn.argtypes = [p, p, i64, i64, i64, i64, ctypes.c_float, p, p, p, p, i64, p]

@@ -232,6 +232,7 @@ class Sampler:
         self._body: torch.nn.Module = unet.body
         self._loop: torch.nn.Module | None = None
         self._engine: ChannelsLastBody | None = None
+        self._engine_tried = False  # built on the first batched plan (a live copilot never is)
         self._level_film_rev = self._level_film.flip(0).contiguous()  # levels K-1 … 0
         self._warm: set[int] = set()
         if self.fast:
@@ -244,9 +245,15 @@ class Sampler:
                 warnings.simplefilter("ignore", DeprecationWarning)
                 self._body = torch.jit.freeze(torch.jit.script(unet.body))
                 self._loop = torch.jit.freeze(torch.jit.script(ReverseLoop(unet.body).eval()))
-            self._engine = ChannelsLastBody.create(unet.body)
             unet.train(was_training)
             self.warmup(1)
+
+    def batched_engine(self) -> ChannelsLastBody | None:
+        """The fused-kernel engine for batched plans (None: slow path; built on first use)."""
+        if self.fast and not self._engine_tried:
+            self._engine_tried = True
+            self._engine = ChannelsLastBody.create(self.model.unet.body)
+        return self._engine
 
     def warmup(self, batch_size: int) -> None:
         """Run the frozen body a few times at this batch size.
@@ -359,7 +366,9 @@ class Sampler:
                 trace.start_level = start
                 trace.x_start = x.clone()
             levels = list(range(start, -1, -1))
-            engine = self._engine if shape[0] >= ENGINE_MIN_BATCH and trace is None else None
+            engine = (
+                self.batched_engine() if shape[0] >= ENGINE_MIN_BATCH and trace is None else None
+            )
             if engine is None:
                 films = self.film(levels, global_cond)
                 if self._loop is not None and trace is None:

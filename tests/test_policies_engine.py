@@ -181,9 +181,10 @@ def test_sampler_plans_the_same_with_and_without_the_engine(lib: ctypes.CDLL) ->
     model = _model(down_dims=(8, 16), n_groups=4)
     cfg = model.config
     with_engine = Sampler(model, fast=True)
-    assert with_engine._engine is not None
+    assert with_engine._engine is None  # not built before a batched plan asks for it
+    assert with_engine.batched_engine() is not None
     without = Sampler(model, fast=True)
-    without._engine = None  # the frozen TorchScript loop
+    without._engine_tried = True  # never build it: the frozen TorchScript loop
     g = torch.Generator().manual_seed(0)
     b = 6
     cond = torch.randn(b, cfg.global_cond_dim, generator=g)
@@ -216,7 +217,7 @@ def test_without_a_compiler_the_sampler_falls_back(
             assert E.load_kernels() is None
             assert why in E.kernel_status() and "TorchScript only" in E.kernel_status()
             sampler = Sampler(model, fast=True)
-            assert sampler._engine is None
+            assert sampler.batched_engine() is None
             assert sampler.plan(cond, None, k_sw=5, generator=g).shape == (3, cfg.horizon, 3)
         finally:
             for k in env:

@@ -77,7 +77,15 @@ def _reference(x, groups, gamma, beta, film=None, res=None) -> torch.Tensor:
 
 @pytest.mark.parametrize(
     "b,length,c,groups",
-    [(7, 16, 32, 8), (5, 8, 64, 8), (3, 8, 128, 8), (4, 5, 24, 4), (2, 1, 16, 8), (1, 3, 6, 3)],
+    [
+        (7, 16, 32, 8),
+        (5, 8, 64, 8),
+        (3, 8, 128, 8),
+        (2, 4, 256, 8),
+        (4, 5, 24, 4),
+        (2, 1, 16, 8),
+        (1, 3, 6, 3),
+    ],
 )
 @pytest.mark.parametrize("mode", ["plain", "film", "res", "film+res"])
 def test_kernel_equals_group_norm_mish_film_residual(
@@ -229,9 +237,62 @@ def test_without_a_compiler_the_sampler_falls_back(
 def test_engine_refuses_layers_it_does_not_run(lib: ctypes.CDLL) -> None:
     model = _model(down_dims=(8, 16), n_groups=4)
     body = model.unet.body
-    body.down[0][2].dilation = (2,)  # a dilated downsampling convolution
+    body.down[0][2].padding_mode = "reflect"  # a reflect-padded downsampling convolution
     with pytest.raises(E.EngineError, match="unsupported"):
         E.ChannelsLastBody(body, lib)
+    # ... and the sampler then plans on the TorchScript path, from its first batched plan on
+    sampler = Sampler(model, fast=True)
+    assert sampler.batched_engine() is None
+    assert "TorchScript only for this network" in E.kernel_status()
+    E._reset_for_tests()
+    g = torch.Generator().manual_seed(0)
+    cond = torch.randn(3, model.config.global_cond_dim, generator=g)
+    assert Sampler(model, fast=True).plan(cond, None, k_sw=3, generator=g).shape[0] == 3
+
+
+def test_engine_is_a_snapshot_of_the_weights(lib: ctypes.CDLL) -> None:
+    """Every weight is copied (a 1x1 kernel's channels-last view would alias the model's)."""
+    model = _model(down_dims=(8, 16), n_groups=4)
+    body = model.unet.body
+    engine = E.ChannelsLastBody(body, lib)
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(3, model.config.horizon, model.config.action_dim, generator=g)
+    film = torch.randn(3, model.unet.film_dim, generator=g)
+    with torch.inference_mode():
+        before = engine(x, film)
+    with torch.no_grad():
+        for p in body.parameters():
+            p.add_(1.0)
+    with torch.inference_mode():
+        torch.testing.assert_close(engine(x, film), before, atol=0, rtol=0)
+
+
+def test_engine_film_shapes(lib: ctypes.CDLL) -> None:
+    model = _model(down_dims=(8, 16), n_groups=4)
+    body = model.unet.body
+    engine = E.ChannelsLastBody(body, lib)
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(4, model.config.horizon, model.config.action_dim, generator=g)
+    one = torch.randn(1, model.unet.film_dim, 1, generator=g)  # broadcast over the batch
+    with torch.inference_mode():
+        torch.testing.assert_close(engine(x, one), body(x, one), atol=1e-5, rtol=1e-5)
+        with pytest.raises(E.EngineError, match="FiLM must be"):
+            engine(x, torch.randn(4, model.unet.film_dim - 2))
+        with pytest.raises(E.EngineError, match="FiLM must be"):
+            engine(x, torch.randn(3, model.unet.film_dim))
+
+
+def test_the_temp_dir_fallback_must_be_private(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: object
+) -> None:
+    monkeypatch.setattr(E.tempfile, "gettempdir", lambda: str(tmp_path))
+    shared = tmp_path / f"disco-study-kernels-{os.getuid()}"
+    shared.mkdir(mode=0o777)
+    shared.chmod(0o777)  # as if another user had made it first, writable by all
+    with pytest.raises(E.EngineError, match="not a private directory"):
+        E._private_temp_dir()
+    shared.chmod(0o700)
+    assert E._private_temp_dir() == shared
 
 
 def test_an_unwritable_cache_falls_back_to_a_temp_dir(

@@ -29,7 +29,9 @@ import ctypes
 import hashlib
 import os
 import platform
+import shlex
 import shutil
+import stat
 import subprocess
 import tempfile
 import threading
@@ -48,6 +50,7 @@ from policies.diffusion.modeling import (
 
 SOURCE = Path(__file__).with_name("kernels.c")
 CL = torch.channels_last
+MAX_CHANNELS = 4096  # DISCO_MAX_CHANNELS in kernels.c
 _LOCK = threading.Lock()
 _STATE: dict[str, object] = {}
 
@@ -82,7 +85,22 @@ def cache_dir() -> Path:
     return Path(base) / "disco-study" / "kernels"
 
 
-def _compile(cc: str, out: Path) -> None:
+def _private_temp_dir() -> Path:
+    """A per-user temp dir for the kernels that no one else can have planted a library in."""
+    uid = os.getuid() if hasattr(os, "getuid") else None
+    path = Path(tempfile.gettempdir()) / f"disco-study-kernels-{uid if uid is not None else 'u'}"
+    path.mkdir(mode=0o700, exist_ok=True)
+    st = os.lstat(path)
+    if (
+        not stat.S_ISDIR(st.st_mode)
+        or (uid is not None and st.st_uid != uid)
+        or (st.st_mode & (stat.S_IWGRP | stat.S_IWOTH))
+    ):
+        raise EngineError(f"{path} is not a private directory of this user: not using it")
+    return path
+
+
+def _compile(cc: list[str], out: Path) -> None:
     """Compile ``kernels.c`` into ``out`` atomically (concurrent workers may race here)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
@@ -90,8 +108,8 @@ def _compile(cc: str, out: Path) -> None:
         # -ffast-math only when compiling: linking with it would add crtfastmath.o, which turns
         # on flush-to-zero for the whole process when the library is loaded.
         for cmd in (
-            [cc, *_flags(), "-c", str(SOURCE), "-o", str(obj)],
-            [cc, "-shared", str(obj), "-o", str(lib), "-lm"],
+            [*cc, *_flags(), "-c", str(SOURCE), "-o", str(obj)],
+            [*cc, "-shared", str(obj), "-o", str(lib), "-lm"],
         ):
             done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
             if done.returncode != 0:
@@ -109,26 +127,35 @@ def load_kernels() -> ctypes.CDLL | None:
             if os.environ.get("DISCO_FUSED_KERNELS", "1") in ("0", "false", "no", "off"):
                 raise EngineError("disabled by DISCO_FUSED_KERNELS")
             if os.environ.get("CC"):
-                cc = shutil.which(os.environ["CC"])
-                if cc is None:
+                cc = shlex.split(os.environ["CC"])  # may carry arguments ("ccache gcc")
+                exe = shutil.which(cc[0]) if cc else None
+                if exe is None:
                     raise EngineError(f"CC={os.environ['CC']} is not an executable")
+                cc[0] = exe
             else:
-                cc = shutil.which("cc") or shutil.which("gcc")
-                if cc is None:
+                exe = shutil.which("cc") or shutil.which("gcc")
+                if exe is None:
                     raise EngineError("no C compiler (install gcc, or set CC)")
+                cc = [exe]
             version = subprocess.run(
-                [cc, "--version"], capture_output=True, text=True, timeout=30
+                [*cc, "--version"], capture_output=True, text=True, timeout=30
             ).stdout
-            key = hashlib.sha256(
-                "\0".join([SOURCE.read_text(), " ".join(_flags()), version, _cpu_flags()]).encode()
-            ).hexdigest()[:16]
+            # what -march=native resolves to (GCC), beside /proc/cpuinfo's flags: the key must
+            # differ between CPUs that the library may not run on
+            target = subprocess.run(
+                [*cc, "-march=native", "-Q", "--help=target"],
+                capture_output=True,
+                text=True,
+                timeout=30,
+            ).stdout
+            parts = [SOURCE.read_text(), " ".join(_flags()), version, target, _cpu_flags()]
+            key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
             path = cache_dir() / f"disco_kernels_{key}.so"
             if not path.is_file():
                 try:
                     _compile(cc, path)
-                except OSError:  # an unwritable cache (read-only home): a per-user temp dir
-                    uid = os.getuid() if hasattr(os, "getuid") else "user"
-                    path = Path(tempfile.gettempdir()) / f"disco-study-kernels-{uid}" / path.name
+                except OSError:  # an unwritable cache (read-only home): a private temp dir
+                    path = _private_temp_dir() / path.name
                     if not path.is_file():
                         _compile(cc, path)
             try:
@@ -144,7 +171,7 @@ def load_kernels() -> ctypes.CDLL | None:
                 getattr(lib, name).argtypes = [ctypes.c_float]
                 getattr(lib, name).restype = ctypes.c_float
             status = f"fused C kernels ({path})"
-        except (EngineError, OSError, subprocess.SubprocessError) as exc:
+        except (EngineError, OSError, AttributeError, subprocess.SubprocessError) as exc:
             lib, status = None, f"TorchScript only: {exc}"
         _STATE["lib"], _STATE["status"] = lib, status
         return lib
@@ -178,7 +205,8 @@ class _Conv:
             raise EngineError(f"unsupported convolution arguments in {m}")
         if isinstance(m, nn.Conv1d) and m.padding_mode != "zeros":
             raise EngineError(f"unsupported padding mode in {m}")
-        w = m.weight.detach().unsqueeze(2).contiguous(memory_format=CL)
+        # clone: for a 1x1 kernel the view is already channels-last and would alias the model
+        w = m.weight.detach().unsqueeze(2).clone(memory_format=CL)
         b = None if m.bias is None else m.bias.detach().clone()
         out_pad = (0, m.output_padding[0]) if isinstance(m, nn.ConvTranspose1d) else None
         return cls(w, b, (1, m.stride[0]), (0, m.padding[0]), out_pad)
@@ -204,6 +232,8 @@ class _Norm:
     def of(cls, m: nn.GroupNorm) -> _Norm:
         if not m.affine:
             raise EngineError("GroupNorm without affine parameters is not supported")
+        if m.num_channels > MAX_CHANNELS or m.num_channels % m.num_groups:
+            raise EngineError(f"unsupported GroupNorm shape {m}")
         return cls(m.weight.detach().clone(), m.bias.detach().clone(), m.num_groups, m.eps)
 
 
@@ -252,12 +282,26 @@ class ChannelsLastBody:
         if len(final) != 2 or not isinstance(final[0], Conv1dBlock):
             raise EngineError("unexpected final layers")
         self.final = (_ConvNormMish.of(final[0]), _Conv.of(final[1]))
+        blocks = [
+            *(b for lv in self.down for b in lv[:2]),
+            *self.mid,
+            *(b for lv in self.up for b in lv[:2]),
+        ]
+        self.film_dim = max((b.offset + 2 * b.channels for b in blocks), default=0)
 
     @classmethod
     def create(cls, body: UnetBody) -> ChannelsLastBody | None:
-        """The engine for ``body``, or None when the kernels are unavailable (see status)."""
+        """The engine for ``body``, or None when the kernels are unavailable or the network has
+        a layer the engine does not run (the reason goes to :func:`kernel_status`)."""
         lib = load_kernels()
-        return None if lib is None else cls(body, lib)
+        if lib is None:
+            return None
+        try:
+            return cls(body, lib)
+        except EngineError as exc:
+            with _LOCK:
+                _STATE["status"] = f"TorchScript only for this network: {exc}"
+            return None
 
     def _norm_mish(
         self,
@@ -306,7 +350,16 @@ class ChannelsLastBody:
         """ε for samples ``x`` (B, P, A) given FiLM parameters ``film`` (B, F, 1)."""
         if x.dtype != torch.float32 or film.dtype != torch.float32:
             raise EngineError("the engine runs float32 only")
-        film = film.reshape(film.shape[0], -1).contiguous()
+        if x.device.type != "cpu" or film.device.type != "cpu":
+            raise EngineError("the engine runs on the CPU only")
+        film = film.reshape(film.shape[0], -1)
+        if film.shape[0] == 1 and x.shape[0] > 1:  # one FiLM for the batch, as the body allows
+            film = film.expand(x.shape[0], -1)
+        if film.shape != (x.shape[0], self.film_dim):
+            raise EngineError(
+                f"FiLM must be ({x.shape[0]}, {self.film_dim}[, 1]), got {tuple(film.shape)}"
+            )
+        film = film.contiguous()
         h = x.transpose(1, 2).unsqueeze(2).contiguous(memory_format=CL)
         skips: list[torch.Tensor] = []
         for first, second, sample in self.down:

@@ -250,13 +250,21 @@ def test_engine_refuses_layers_it_does_not_run(lib: ctypes.CDLL) -> None:
     assert Sampler(model, fast=True).plan(cond, None, k_sw=3, generator=g).shape[0] == 3
 
 
+def _small_engine(
+    lib: ctypes.CDLL, batch: int, seed: int
+) -> tuple[DiffusionModel, E.ChannelsLastBody, torch.Tensor, torch.Generator]:
+    """A small network, its engine, a batch of samples and the generator that drew them."""
+    model = _model(down_dims=(8, 16), n_groups=4)
+    engine = E.ChannelsLastBody(model.unet.body, lib)
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(batch, model.config.horizon, model.config.action_dim, generator=g)
+    return model, engine, x, g
+
+
 def test_engine_is_a_snapshot_of_the_weights(lib: ctypes.CDLL) -> None:
     """Every weight is copied (a 1x1 kernel's channels-last view would alias the model's)."""
-    model = _model(down_dims=(8, 16), n_groups=4)
+    model, engine, x, g = _small_engine(lib, batch=3, seed=2)
     body = model.unet.body
-    engine = E.ChannelsLastBody(body, lib)
-    g = torch.Generator().manual_seed(2)
-    x = torch.randn(3, model.config.horizon, model.config.action_dim, generator=g)
     film = torch.randn(3, model.unet.film_dim, generator=g)
     with torch.inference_mode():
         before = engine(x, film)
@@ -268,11 +276,8 @@ def test_engine_is_a_snapshot_of_the_weights(lib: ctypes.CDLL) -> None:
 
 
 def test_engine_film_shapes(lib: ctypes.CDLL) -> None:
-    model = _model(down_dims=(8, 16), n_groups=4)
+    model, engine, x, g = _small_engine(lib, batch=4, seed=4)
     body = model.unet.body
-    engine = E.ChannelsLastBody(body, lib)
-    g = torch.Generator().manual_seed(4)
-    x = torch.randn(4, model.config.horizon, model.config.action_dim, generator=g)
     one = torch.randn(1, model.unet.film_dim, 1, generator=g)  # broadcast over the batch
     with torch.inference_mode():
         torch.testing.assert_close(engine(x, one), body(x, one), atol=1e-5, rtol=1e-5)

@@ -606,13 +606,16 @@ def test_a_lost_connection_aborts_the_trial_and_it_is_rerun_later(
     study_id = _study(server, time_limit_s=30.0)
     token, p, live = _at_trial(client, server, study_id)
     first = client.get(f"{p}/api/status").json()["trial_id"]
+    # The pad holds the brake (right stick down) so the car stops and the trial cannot end by
+    # itself (a crash, a goal) before the disconnect is noticed, however slow the machine is.
+    brake = [0.0, 0.0, 0.0, 1.0]
     with client.websocket_connect(f"/input/{token}") as ws:
-        ws.send_text(_frame(0))
+        ws.send_text(_frame(0, axes=brake))
         client.post(f"{p}/api/begin")
         deadline = time.monotonic() + WAIT_S
         seq = 1
         while (live.run is None or live.run.frames < 3) and time.monotonic() < deadline:
-            ws.send_text(_frame(seq))
+            ws.send_text(_frame(seq, axes=brake))
             seq += 1
             time.sleep(0.02)
     # the page is gone: after the grace period the trial is recorded as aborted

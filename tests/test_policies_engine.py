@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import platform
 import subprocess
 import sys
 
@@ -32,6 +33,34 @@ def lib() -> ctypes.CDLL:
             pytest.fail(f"the fused kernels must build under CI: {E.kernel_status()}")
         pytest.skip(E.kernel_status())
     return lib
+
+
+@pytest.fixture(scope="module", params=["native", "portable"])
+def kernels(request: pytest.FixtureRequest, lib: ctypes.CDLL) -> ctypes.CDLL:
+    """The kernels as this machine builds them, and built with ``DISCO_FUSED_KERNELS=portable``
+    (the plain C path, which CPUs without AVX-512 take): both must compute the same."""
+    if request.param == "native":
+        return lib
+    old = os.environ.get("DISCO_FUSED_KERNELS")
+    os.environ["DISCO_FUSED_KERNELS"] = "portable"
+    E._reset_for_tests()
+    try:
+        portable = E.load_kernels()
+        assert portable is not None, E.kernel_status()
+        assert "portable path" in E.kernel_status()
+    finally:
+        if old is None:
+            del os.environ["DISCO_FUSED_KERNELS"]
+        else:
+            os.environ["DISCO_FUSED_KERNELS"] = old
+        E._reset_for_tests()
+    assert portable.disco_kernel_path() == b"portable"
+    return portable
+
+
+def test_the_native_build_takes_the_avx512_path_where_the_cpu_has_it(lib: ctypes.CDLL) -> None:
+    has = " avx512f " in f" {E._cpu_flags()} "
+    assert lib.disco_kernel_path() == (b"avx512" if has else b"portable")
 
 
 def _kernel(
@@ -83,26 +112,27 @@ def _reference(x, groups, gamma, beta, film=None, res=None) -> torch.Tensor:
         (3, 8, 128, 8),
         (2, 4, 256, 8),
         (4, 5, 24, 4),
+        (3, 6, 48, 6),
         (2, 1, 16, 8),
         (1, 3, 6, 3),
     ],
 )
 @pytest.mark.parametrize("mode", ["plain", "film", "res", "film+res"])
 def test_kernel_equals_group_norm_mish_film_residual(
-    lib: ctypes.CDLL, b: int, length: int, c: int, groups: int, mode: str
+    kernels: ctypes.CDLL, b: int, length: int, c: int, groups: int, mode: str
 ) -> None:
     g = torch.Generator().manual_seed(b * 100 + c)
     x = torch.randn(b, length, c, generator=g) * 3 + 1
     gamma, beta = torch.randn(c, generator=g), torch.randn(c, generator=g)
     film = torch.randn(b, 2 * c, generator=g) if "film" in mode else None
     res = torch.randn(b, length, c, generator=g) if "res" in mode else None
-    got = _kernel(lib, x, groups, gamma, beta, film, res)
+    got = _kernel(kernels, x, groups, gamma, beta, film, res)
     torch.testing.assert_close(
         got, _reference(x, groups, gamma, beta, film, res), atol=2e-5, rtol=1e-5
     )
 
 
-def test_kernel_statistics_survive_a_large_channel_mean(lib: ctypes.CDLL) -> None:
+def test_kernel_statistics_survive_a_large_channel_mean(kernels: ctypes.CDLL) -> None:
     """Values far from zero (mean 1000, spread 0.01): a float32 E[x²] - E[x]² would give a
     variance of pure rounding noise (or a negative one). The kernel must do at least as well as
     torch's own float32 GroupNorm against a float64 reference."""
@@ -115,16 +145,16 @@ def test_kernel_statistics_survive_a_large_channel_mean(lib: ctypes.CDLL) -> Non
         .abs()
         .max()
     )
-    err = (_kernel(lib, x, 8, gamma, beta) - want).abs().max()
+    err = (_kernel(kernels, x, 8, gamma, beta) - want).abs().max()
     assert torch.isfinite(err) and err <= torch_err + 1e-4, (err, torch_err)
 
 
-def test_kernel_in_place_and_refusals(lib: ctypes.CDLL) -> None:
+def test_kernel_in_place_and_refusals(kernels: ctypes.CDLL) -> None:
     g = torch.Generator().manual_seed(1)
     x = torch.randn(3, 8, 16, generator=g)
     gamma, beta = torch.randn(16, generator=g), torch.randn(16, generator=g)
     want = _reference(x, 4, gamma, beta)
-    fn = lib.disco_group_norm_mish
+    fn = kernels.disco_group_norm_mish
     args = (3, 8, 16, 4, 1e-5, gamma.data_ptr(), beta.data_ptr(), None, None, 0, None)
     assert fn(x.data_ptr(), x.data_ptr(), *args) == 0
     torch.testing.assert_close(x, want, atol=2e-5, rtol=1e-5)
@@ -134,15 +164,23 @@ def test_kernel_in_place_and_refusals(lib: ctypes.CDLL) -> None:
     assert fn(x.data_ptr(), x.data_ptr(), *half_film) == -1  # a scale without a shift
 
 
-def test_exp_and_mish_accuracy(lib: ctypes.CDLL) -> None:
+def test_exp_and_mish_accuracy(kernels: ctypes.CDLL) -> None:
     xs = [i / 64.0 for i in range(-87 * 64, 20 * 64 + 1, 7)]
-    worst = max(abs(lib.disco_exp(v) / torch.tensor(v).double().exp().item() - 1) for v in xs)
+    worst = max(abs(kernels.disco_exp(v) / torch.tensor(v).double().exp().item() - 1) for v in xs)
     assert worst < 1e-6
     wide = [-1e4, -200.0, -87.5, -30.0, -1e-3, 0.0, 1e-3, 19.9, 20.5, 88.0, 1e4, *xs[::50]]
     for v in wide:
-        got = lib.disco_mish(v)
+        got = kernels.disco_mish(v)
         want = F.mish(torch.tensor(v, dtype=torch.float64)).item()
         assert abs(got - want) <= 1e-6 * max(1.0, abs(want)), (v, got, want)
+    # the vector path the kernel takes for rows of 16 channels (AVX-512 builds), same bound
+    x = torch.tensor(wide + xs, dtype=torch.float32)
+    x = torch.cat((x, x.new_zeros(-len(x) % 16)))
+    y = torch.empty_like(x)
+    kernels.disco_mish_array(y.data_ptr(), x.data_ptr(), len(x))
+    want = F.mish(x.double())
+    err = ((y.double() - want).abs() / want.abs().clamp(min=1.0)).max().item()
+    assert err <= 1e-6, err
 
 
 def test_loading_the_kernels_keeps_denormals(lib: ctypes.CDLL) -> None:
@@ -339,3 +377,46 @@ def test_a_damaged_cached_library_is_rebuilt(
         assert built.stat().st_size > 1000
     finally:
         E._reset_for_tests()
+
+
+_FAULTS_SCRIPT = """
+import resource, torch
+from policies.diffusion import engine as E
+from policies.diffusion.configuration import DiffusionConfig
+from policies.diffusion.modeling import DiffusionModel
+torch.set_num_threads(1)
+torch.manual_seed(0)
+model = DiffusionModel(DiffusionConfig(obs_dim=5, action_dim=3, down_dims=(32, 64))).eval()
+engine = E.ChannelsLastBody(model.unet.body, E.load_kernels())  # not create(): glibc as is
+x = torch.randn(400, model.config.horizon, 3)
+film = torch.randn(400, model.unet.film_dim)
+def faults():
+    with torch.inference_mode():
+        engine(x, film)
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(3):
+            engine(x, film)
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) // 3
+default = faults()
+assert E.keep_freed_memory(), E.kernel_status()
+print(default, faults())
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="the allocator tuning is glibc's")
+def test_a_batched_engine_does_not_fault_its_activations_in_again(lib: ctypes.CDLL) -> None:
+    """After keep_freed_memory (which create() calls), repeated batched forwards reuse freed
+    memory instead of faulting fresh pages in for every activation (fresh process: the
+    setting is process-wide)."""
+    out = subprocess.run(
+        [sys.executable, "-c", _FAULTS_SCRIPT],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    ).stdout
+    default, tuned = (int(v) for v in out.split())
+    assert tuned * 10 <= max(default, 50), (default, tuned)
+    model = _model(down_dims=(8, 16), n_groups=4)
+    assert E.ChannelsLastBody.create(model.unet.body) is not None
+    assert "glibc keeps freed memory" in E.kernel_status()

@@ -17,6 +17,10 @@ version and the CPU's feature flags — so a cache shared between different mach
 hands one a library built for another. Nothing is downloaded. Without a compiler (or with
 ``DISCO_FUSED_KERNELS=0``) :func:`load_kernels` returns None, says why in
 :func:`kernel_status`, and the sampler keeps the TorchScript path: same samples, slower.
+On a CPU with AVX-512 the output pass (normalise, Mish, FiLM, residual) is written with
+intrinsics for rows of a multiple of 16 channels — Mish is the kernel's main cost and the
+compiler's own vectorisation of it took about 40 % more time; ``DISCO_FUSED_KERNELS=portable``
+builds the plain C path the compiler vectorises instead (tested equal, too).
 
 The engine is exact to float32 rounding: it computes the same functions as
 :class:`~policies.diffusion.modeling.UnetBody` (tested equal within 1e-5 on several network
@@ -64,7 +68,18 @@ def _flags() -> list[str]:
     if platform.machine() in ("x86_64", "AMD64"):
         # 16-wide AVX-512 where the CPU has it (GCC defaults to 256-bit vectors there)
         flags.append("-mprefer-vector-width=512")
+    if _mode() == "portable":  # no AVX-512 intrinsics even where the CPU has them
+        flags.append("-DDISCO_PORTABLE")
     return flags
+
+
+def _mode() -> str:
+    """``DISCO_FUSED_KERNELS``: ``1`` (default, the best path this CPU has), ``portable`` (the
+    plain C path the compiler vectorises), ``0`` (no kernels: TorchScript)."""
+    v = os.environ.get("DISCO_FUSED_KERNELS", "1").strip().lower()
+    if v in ("0", "false", "no", "off"):
+        return "off"
+    return "portable" if v == "portable" else "native"
 
 
 def _cpu_flags() -> str:
@@ -124,7 +139,7 @@ def load_kernels() -> ctypes.CDLL | None:
             return _STATE["lib"]  # type: ignore[return-value]
         lib, status = None, "unavailable"
         try:
-            if os.environ.get("DISCO_FUSED_KERNELS", "1") in ("0", "false", "no", "off"):
+            if _mode() == "off":
                 raise EngineError("disabled by DISCO_FUSED_KERNELS")
             if os.environ.get("CC"):
                 cc = shlex.split(os.environ["CC"])  # may carry arguments ("ccache gcc")
@@ -170,7 +185,12 @@ def load_kernels() -> ctypes.CDLL | None:
             for name in ("disco_exp", "disco_mish"):
                 getattr(lib, name).argtypes = [ctypes.c_float]
                 getattr(lib, name).restype = ctypes.c_float
-            status = f"fused C kernels ({path})"
+            lib.disco_mish_array.argtypes = [p, p, i64]
+            lib.disco_mish_array.restype = None
+            lib.disco_kernel_path.argtypes = []
+            lib.disco_kernel_path.restype = ctypes.c_char_p
+            kind = lib.disco_kernel_path().decode()
+            status = f"fused C kernels, {kind} path ({path})"
         except (EngineError, OSError, AttributeError, subprocess.SubprocessError) as exc:
             lib, status = None, f"TorchScript only: {exc}"
         _STATE["lib"], _STATE["status"] = lib, status
@@ -180,7 +200,42 @@ def load_kernels() -> ctypes.CDLL | None:
 def kernel_status() -> str:
     """One line: which path batched plans take, and why (after :func:`load_kernels`)."""
     load_kernels()
-    return str(_STATE["status"])
+    tuned = _MALLOC.get("status")
+    return str(_STATE["status"]) + (f"; {tuned}" if tuned else "")
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
+_MALLOC: dict[str, str] = {}
+
+
+def keep_freed_memory() -> bool:
+    """Make glibc keep freed memory for reuse instead of handing it back to the OS.
+
+    Why: a batched forward allocates and frees MB-sized activations dozens of times; with
+    glibc's defaults each comes back from the OS as fresh pages, and their page faults cost
+    more than some of the convolutions (measured at batch 500, intersection network, one
+    thread: about 1,500 minor faults and 24.5–33 ms per forward by default, none and
+    20.4–21.3 ms with this). Process-wide and kept for the process's life; the resident size
+    stays at its peak (unchanged in that measurement, 300 MB). Called when a batched engine is
+    built — the live copilot (batch 1) never builds one. Returns whether it took effect (glibc
+    only; elsewhere nothing changes).
+    """
+    with _LOCK:
+        if "status" in _MALLOC:
+            return _MALLOC["status"].startswith("glibc")
+        ok = False
+        if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+            try:
+                mallopt = ctypes.CDLL(None).mallopt
+                mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+                ok = mallopt(_M_TRIM_THRESHOLD, 1 << 30) == 1
+                ok = mallopt(_M_MMAP_THRESHOLD, 32 << 20) == 1 and ok
+            except (OSError, AttributeError):
+                ok = False
+        _MALLOC["status"] = (
+            "glibc keeps freed memory (mallopt)" if ok else "allocator left as it is"
+        )
+        return ok
 
 
 def _reset_for_tests() -> None:
@@ -297,11 +352,13 @@ class ChannelsLastBody:
         if lib is None:
             return None
         try:
-            return cls(body, lib)
+            engine = cls(body, lib)
         except EngineError as exc:
             with _LOCK:
                 _STATE["status"] = f"TorchScript only for this network: {exc}"
             return None
+        keep_freed_memory()
+        return engine
 
     def _norm_mish(
         self,

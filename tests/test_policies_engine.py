@@ -59,8 +59,21 @@ def kernels(request: pytest.FixtureRequest, lib: ctypes.CDLL) -> ctypes.CDLL:
 
 
 def test_the_native_build_takes_the_avx512_path_where_the_cpu_has_it(lib: ctypes.CDLL) -> None:
-    has = " avx512f " in f" {E._cpu_flags()} "
+    has = " avx512f " in f" {E._cpu_flags()} " and E._mode() == "native"
     assert lib.disco_kernel_path() == (b"avx512" if has else b"portable")
+
+
+def test_an_unknown_kernel_mode_is_refused_with_its_name(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("DISCO_FUSED_KERNELS", "portabel")
+    E._reset_for_tests()
+    try:
+        assert E.load_kernels() is None
+        assert "DISCO_FUSED_KERNELS='portabel'" in E.kernel_status()
+    finally:
+        monkeypatch.delenv("DISCO_FUSED_KERNELS")
+        E._reset_for_tests()
 
 
 def _kernel(
@@ -149,6 +162,29 @@ def test_kernel_statistics_survive_a_large_channel_mean(kernels: ctypes.CDLL) ->
     assert torch.isfinite(err) and err <= torch_err + 1e-4, (err, torch_err)
 
 
+@pytest.mark.parametrize("case", ["channels apart", "first row apart", "huge"])
+def test_kernel_statistics_of_uneven_groups(kernels: ctypes.CDLL, case: str) -> None:
+    """Group statistics where the kernel's shift (the first row) is a poor guess of the mean:
+    channel means far apart within a group, a first row far from the rest, values near 1e18
+    (their squares overflow float32). Same bound as torch's own GroupNorm where it is finite."""
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(4, 16, 32, generator=g)
+    if case == "channels apart":
+        x = x + torch.tensor([1e4, -1e4] * 16)
+    elif case == "first row apart":
+        x[:, 0] += 100.0
+    else:
+        x = (x * 0.1 + 1.0) * torch.tensor([3e18, -3e18] * 16)
+    gamma, beta = torch.ones(32), torch.zeros(32)
+    want = _reference(x, 8, gamma, beta)
+    got = _kernel(kernels, x, 8, gamma, beta)
+    assert torch.isfinite(got).all()
+    theirs = F.mish(F.group_norm(x.transpose(1, 2), 8)).transpose(1, 2)
+    torch_err = (theirs - want).abs().max()
+    bound = torch_err if torch.isfinite(torch_err) else torch.tensor(0.0)
+    assert (got - want).abs().max() <= bound + 1e-4, (case, (got - want).abs().max(), torch_err)
+
+
 def test_kernel_in_place_and_refusals(kernels: ctypes.CDLL) -> None:
     g = torch.Generator().manual_seed(1)
     x = torch.randn(3, 8, 16, generator=g)
@@ -181,6 +217,23 @@ def test_exp_and_mish_accuracy(kernels: ctypes.CDLL) -> None:
     want = F.mish(x.double())
     err = ((y.double() - want).abs() / want.abs().clamp(min=1.0)).max().item()
     assert err <= 1e-6, err
+    # relative accuracy where Mish is small (x - 2x / (n + 2) would cancel there), and values
+    # whose products overflow, by both paths
+    neg = torch.linspace(-20.0, -1.0, 16 * 40)
+    huge = torch.tensor([1e30, 2e38, 3.4e38, float("inf"), -1e30, -2e38, -3.4e38] + [0.0] * 9)
+    for v in (neg, huge):
+        out = torch.empty_like(v)
+        kernels.disco_mish_array(out.data_ptr(), v.data_ptr(), len(v))
+        scalar = torch.tensor([kernels.disco_mish(float(t)) for t in v])
+        ref = torch.where(v < -100, torch.zeros_like(v).double(), F.mish(v.double()))
+        for got in (out, scalar):
+            if v is neg:
+                rel = ((got.double() - ref).abs() / ref.abs()).max().item()
+                assert rel <= 2e-6, rel
+            else:
+                torch.testing.assert_close(got[:3], v[:3], rtol=1e-6, atol=0)  # Mish(x) = x
+                assert got[3] == float("inf"), got[3]
+                assert (got[4:7].abs() < 1e-30).all(), got[4:7]  # and ~0 for very negative x
 
 
 def test_loading_the_kernels_keeps_denormals(lib: ctypes.CDLL) -> None:
@@ -416,7 +469,12 @@ def test_a_batched_engine_does_not_fault_its_activations_in_again(lib: ctypes.CD
         check=True,
     ).stdout
     default, tuned = (int(v) for v in out.split())
-    assert tuned * 10 <= max(default, 50), (default, tuned)
-    model = _model(down_dims=(8, 16), n_groups=4)
-    assert E.ChannelsLastBody.create(model.unet.body) is not None
-    assert "glibc keeps freed memory" in E.kernel_status()
+    assert default >= 100, f"this setup no longer shows the page faults it guards against: {out}"
+    assert tuned * 10 <= default, (default, tuned)
+    E._reset_for_tests()  # create() must apply it (not an earlier test of this process)
+    try:
+        model = _model(down_dims=(8, 16), n_groups=4)
+        assert E.ChannelsLastBody.create(model.unet.body) is not None
+        assert "glibc keeps freed memory" in E.kernel_status()
+    finally:
+        E._reset_for_tests()

@@ -79,7 +79,11 @@ def _mode() -> str:
     v = os.environ.get("DISCO_FUSED_KERNELS", "1").strip().lower()
     if v in ("0", "false", "no", "off"):
         return "off"
-    return "portable" if v == "portable" else "native"
+    if v in ("1", "true", "yes", "on", ""):
+        return "native"
+    if v == "portable":
+        return "portable"
+    raise EngineError(f"DISCO_FUSED_KERNELS={v!r}: expected 1 (default), portable or 0")
 
 
 def _cpu_flags() -> str:
@@ -241,6 +245,7 @@ def keep_freed_memory() -> bool:
 def _reset_for_tests() -> None:
     with _LOCK:
         _STATE.clear()
+        _MALLOC.clear()
 
 
 # ------------------------------------------------------------------------------------ engine

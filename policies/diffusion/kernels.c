@@ -41,21 +41,27 @@ static inline float exp_small(float x) {
 }
 
 /* Mish(x) = x tanh(softplus(x)) = x n / (n + 2) with n = e^x (e^x + 2); e^x is clamped at
- * e^20, where n / (n + 2) is 1 in float32. */
+ * e^20, where n / (n + 2) is 1 in float32. The ratio is formed first (x n overflows for huge
+ * x), and below x = -87 the factor x is clamped too (Mish is ~0 there, not x e^-87). */
 static inline float mish(float x) {
   const float e = exp_small(x);
   const float n = e * (e + 2.0f);
-  return x * n / (n + 2.0f);
+  const float xm = x < -87.0f ? -87.0f : x;
+  return xm * (n / (n + 2.0f));
 }
 
 #if DISCO_AVX512
 /* Mish of 16 floats with AVX-512: the same reduction and polynomial as exp_small (evaluated by
- * Estrin's scheme), 2^n by scalef (no exponent-bit arithmetic, no lower clamp needed beyond
- * keeping r small), and Mish as x - 2x / (e (e + 2) + 2) with one Newton step on rcp14. About
- * 30 % fewer cycles than what the compiler makes of mish() (measured: 4.7 vs 6.8 ns per 16). */
+ * Estrin's scheme), 2^n by scalef (no exponent-bit arithmetic), and Mish as x n / (n + 2) with
+ * n = e (e + 2) and one Newton step on rcp14 — relative error a few ulp for every x (the form
+ * x - 2x / (n + 2) cancels for negative x). About 30 % fewer cycles than what the compiler
+ * makes of mish() (measured: 4.7 vs 6.8 ns per 16 floats). */
 static inline __m512 mish16(__m512 x) {
   const __m512 one = _mm512_set1_ps(1.0f), two = _mm512_set1_ps(2.0f);
-  const __m512 xc = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-100.0f)), _mm512_set1_ps(20.0f));
+  /* xm = max(-100, x) keeps a NaN (maxps returns its second operand then); below -100 Mish
+   * is ~0 and xm stands in for x in the last product */
+  const __m512 xm = _mm512_max_ps(_mm512_set1_ps(-100.0f), x);
+  const __m512 xc = _mm512_min_ps(xm, _mm512_set1_ps(20.0f));
   const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(xc, _mm512_set1_ps(1.44269504088896341f)),
                                         _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
   __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), xc);
@@ -67,10 +73,11 @@ static inline __m512 mish16(__m512 x) {
   const __m512 hi = _mm512_fmadd_ps(r2, _mm512_set1_ps(1.0f / 720.0f), c45);
   const __m512 p = _mm512_fmadd_ps(r2, _mm512_fmadd_ps(r2, hi, c23), c01);
   const __m512 e = _mm512_scalef_ps(p, n);
-  const __m512 d = _mm512_fmadd_ps(e, _mm512_add_ps(e, two), two);
+  const __m512 n2 = _mm512_mul_ps(e, _mm512_add_ps(e, two));
+  const __m512 d = _mm512_add_ps(n2, two);
   const __m512 q0 = _mm512_rcp14_ps(d);
   const __m512 q = _mm512_fmadd_ps(q0, _mm512_fnmadd_ps(d, q0, one), q0);
-  return _mm512_fnmadd_ps(_mm512_add_ps(x, x), q, x);
+  return _mm512_mul_ps(xm, _mm512_mul_ps(n2, q));
 }
 #endif
 
@@ -109,23 +116,23 @@ static inline __attribute__((always_inline)) void row(
       s1[c] += d;
       s2[c] += d * d;
     }
-  /* Per group, relative to the mean m0 of the shifts: t1, t2 are the sums of x - m0 and its
-   * square, from the per-channel sums and dc = x0[c] - m0; m0 is near the group mean, so the
-   * variance t2 / n - (t1 / n)^2 does not cancel (float is enough, and it vectorises). */
-  const float inv_n = 1.0f / (float)(cg * L), fl = (float)L;
+  /* Per group, relative to the mean m0 of the shifts: the mean and variance of x - m0 from the
+   * per-channel sums and dc = x0[c] - m0. m0 is near the group mean ((m0 - mean)^2 <= L var),
+   * so the variance does not cancel; each channel's share is divided by n before it is
+   * summed, so float overflows only where the variance itself would (double here was 60 %
+   * slower for the whole kernel). */
+  const float inv_n = 1.0f / (float)(cg * L), inv_cg = 1.0f / (float)cg;
   for (int64_t g = 0; g < G; ++g) {
     const int64_t c0 = g * cg;
     float m0 = 0.0f;
-    for (int64_t c = c0; c < c0 + cg; ++c) m0 += x0[c];
-    m0 *= 1.0f / (float)cg;
-    float t1 = 0.0f, t2 = 0.0f;
+    for (int64_t c = c0; c < c0 + cg; ++c) m0 += x0[c] * inv_cg;
+    float dm = 0.0f, ex2 = 0.0f;
     for (int64_t c = c0; c < c0 + cg; ++c) {
       const float dc = x0[c] - m0;
-      t1 += s1[c] + fl * dc;
-      t2 += s2[c] + dc * (2.0f * s1[c] + fl * dc);
+      dm += s1[c] * inv_n + dc * inv_cg;
+      ex2 += s2[c] * inv_n + dc * (2.0f * s1[c] * inv_n + dc * inv_cg);
     }
-    const float dm = t1 * inv_n;
-    float var = t2 * inv_n - dm * dm;
+    float var = ex2 - dm * dm;
     var = var > 0.0f ? var : 0.0f;
     const float mean = m0 + dm, rstd = 1.0f / sqrtf(var + eps);
     for (int64_t c = c0; c < c0 + cg; ++c) {

@@ -55,7 +55,7 @@ static inline float mish(float x) {
  * Estrin's scheme), 2^n by scalef (no exponent-bit arithmetic), and Mish as x n / (n + 2) with
  * n = e (e + 2) and one Newton step on rcp14 — relative error a few ulp for every x (the form
  * x - 2x / (n + 2) cancels for negative x). About 30 % fewer cycles than what the compiler
- * makes of mish() (measured: 4.7 vs 6.8 ns per 16 floats). */
+ * makes of mish() (measured on this form: 4.8-5.0 vs 6.6-7.0 ns per 16 floats). */
 static inline __m512 mish16(__m512 x) {
   const __m512 one = _mm512_set1_ps(1.0f), two = _mm512_set1_ps(2.0f);
   /* xm = max(-100, x) keeps a NaN (maxps returns its second operand then); below -100 Mish

@@ -8,6 +8,7 @@ and the sampler must give the same plans with and without it.
 from __future__ import annotations
 
 import ctypes
+import math
 import os
 import platform
 import subprocess
@@ -478,3 +479,32 @@ def test_a_batched_engine_does_not_fault_its_activations_in_again(lib: ctypes.CD
         assert "glibc keeps freed memory" in E.kernel_status()
     finally:
         E._reset_for_tests()
+
+
+def test_positional_channels_run_the_same_on_the_engine_and_torchscript(lib: ctypes.CDLL) -> None:
+    model = _model(down_dims=(8, 16), n_groups=4, positional_channels=4)
+    body = model.unet.body
+    rows = torch.arange(16) / 15.0
+    want_pos = torch.stack(
+        [torch.sin(math.pi * rows), torch.sin(2 * math.pi * rows)]
+        + [torch.cos(math.pi * rows), torch.cos(2 * math.pi * rows)]
+    )
+    torch.testing.assert_close(body.positions, want_pos)
+    assert body.down[0][0].block1.conv.in_channels == 3 + 4
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(5, 16, 3, generator=g)
+    film = torch.randn(5, model.unet.film_dim, 1, generator=g)
+    with torch.no_grad():
+        want = body(x, film)
+        # the rows' encodings matter: the same sample gives a different ε without them
+        plain = body.positions.clone()
+        body.positions.zero_()
+        assert not torch.allclose(body(x, film), want, atol=1e-3)
+        body.positions.copy_(plain)
+    engine = E.ChannelsLastBody.create(body)
+    assert engine is not None
+    torch.testing.assert_close(engine(x, film), want, atol=1e-5, rtol=1e-5)
+    frozen = torch.jit.freeze(torch.jit.script(body))
+    torch.testing.assert_close(frozen(x, film), want, atol=1e-6, rtol=1e-6)
+    with pytest.raises(E.EngineError, match="rows"):
+        engine(torch.randn(5, 8, 3), film)

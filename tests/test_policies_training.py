@@ -271,3 +271,52 @@ def test_train_task_writes_a_checkpoint_from_a_demo_file(tmp_path: Path) -> None
         train_task("drawers", "diffusion", demos_path, 1, 0, tmp_path / "x.pt", progress=False)
     with pytest.raises(TrainingError, match="unknown policy"):
         train_task("block-choice", "gpt", demos_path, 1, 0, tmp_path / "x.pt", progress=False)
+
+
+def test_min_snr_weighting_downweights_only_the_nearly_clean_levels() -> None:
+    model = DiffusionModel(_tiny(loss_weighting="min-snr", min_snr_gamma=5.0))
+    k = torch.arange(model.schedule.num_train_timesteps)
+    w = model.loss_weights(k)
+    ab = model.schedule.alphas_cumprod
+    snr = ab / (1 - ab)
+    torch.testing.assert_close(w, torch.clamp(snr, max=5.0) / snr)
+    assert torch.all(w[snr <= 5.0] == 1.0) and torch.all(w[snr > 5.0] < 1.0)
+    assert torch.all(w[1:] >= w[:-1])  # noisier levels never weigh less
+    assert torch.equal(DiffusionModel(_tiny()).loss_weights(k), torch.ones(len(k)))
+    with pytest.raises(ConfigError, match="loss_weighting"):
+        _tiny(loss_weighting="snr")
+
+
+def test_min_snr_loss_is_the_weighted_per_sample_eps_mse() -> None:
+    cfg = _tiny(loss_weighting="min-snr")
+    model = DiffusionModel(cfg)
+    obs, act = torch.randn(8, 6, OBS_DIM), torch.rand(8, 16, ACT_DIM) * 2 - 1
+    loss = model.compute_loss(obs, act, generator=torch.Generator().manual_seed(3))
+    g = torch.Generator().manual_seed(3)  # the same draws compute_loss makes, in its order
+    k = torch.randint(0, cfg.num_train_timesteps, (8,), generator=g)
+    noise = torch.randn(act.shape, generator=g)
+    eps = model.unet(model.schedule.q_sample(act, k, noise), k, model.global_condition(obs))
+    per_sample = ((eps - noise) ** 2).mean(dim=(1, 2))
+    torch.testing.assert_close(loss, (model.loss_weights(k) * per_sample).mean())
+    uniform = DiffusionModel(_tiny())
+    uniform.load_state_dict(model.state_dict())
+    u = uniform.compute_loss(obs, act, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(u, per_sample.mean())
+    assert loss < u  # some levels weigh less than 1
+    demos = synthetic_demos(episodes=6, length=24)
+    ck = train(demos, cfg, steps=120, seed=0, progress=False, log_every=1)
+    log = [v for _, v in ck.provenance["loss_log"]]
+    assert np.mean(log[-10:]) < 0.6 * np.mean(log[:10])
+    assert ck.config.loss_weighting == "min-snr"
+
+
+def test_configs_saved_before_the_training_options_load_with_the_old_behaviour() -> None:
+    old = _tiny().to_dict()
+    for key in ("loss_weighting", "min_snr_gamma", "positional_channels"):
+        old.pop(key)
+    cfg = DiffusionConfig.from_dict(old)
+    assert (cfg.loss_weighting, cfg.positional_channels) == ("uniform", 0)
+    body = DiffusionModel(cfg).unet.body
+    assert body.down[0][0].block1.conv.in_channels == ACT_DIM
+    with pytest.raises(ConfigError, match="positional_channels"):
+        _tiny(positional_channels=3)

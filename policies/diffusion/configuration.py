@@ -19,6 +19,7 @@ from typing import Any, Literal
 
 PolicyKind = Literal["diffusion", "state-based"]
 POLICY_KINDS: tuple[str, ...] = ("diffusion", "state-based")
+LOSS_WEIGHTINGS: tuple[str, ...] = ("uniform", "min-snr")
 
 
 class ConfigError(ValueError):
@@ -46,12 +47,22 @@ class DiffusionConfig:
     kernel_size: int = 5
     n_groups: int = 8
     diffusion_step_embed_dim: int = 32
+    # Fixed encodings of the plan row, sin/cos(π f r / (P-1)) for f = 1 … n/2, fed to the U-Net
+    # as extra input channels beside the sample (0: none, Diffusion Policy's U-Net). FiLM is
+    # the same for every row and convolutions shift with the rows, so without them the network
+    # learns where a row sits in the plan only from the zero padding at the plan's ends.
+    positional_channels: int = 0
     # DDPM (paper: K = 100)
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     clip_sample_range: float = 1.0
     prediction_type: str = "epsilon"
+    # Per-level weight of the ε-MSE: "uniform" (DDPM's simple loss) or "min-snr" — weight
+    # min(SNR_k, γ) / SNR_k (Hang et al. 2023), which stops the nearly noise-free levels from
+    # dominating the loss.
+    loss_weighting: str = "uniform"
+    min_snr_gamma: float = 5.0
     # training (Diffusion Policy's recipe)
     batch_size: int = 256
     # 1e-4 is Diffusion Policy's rate for its 256-1024-wide U-Net; it left this (32, 64) net
@@ -177,6 +188,10 @@ class DiffusionConfig:
             f"horizon P = {self.horizon} must be divisible by 2^(levels-1) = {factor} for "
             f"{len(self.down_dims)} U-Net levels",
         )
+        need(
+            self.positional_channels >= 0 and self.positional_channels % 2 == 0,
+            f"positional_channels must be even and >= 0, got {self.positional_channels}",
+        )
         need(self.kernel_size >= 1 and self.kernel_size % 2 == 1, "kernel_size must be odd")
         need(
             self.diffusion_step_embed_dim >= 4 and self.diffusion_step_embed_dim % 2 == 0,
@@ -189,6 +204,11 @@ class DiffusionConfig:
         )
         need(self.prediction_type == "epsilon", "only prediction_type='epsilon' is implemented")
         need(self.clip_sample_range > 0, "clip_sample_range must be > 0")
+        need(
+            self.loss_weighting in LOSS_WEIGHTINGS,
+            f"loss_weighting must be one of {list(LOSS_WEIGHTINGS)}, got {self.loss_weighting!r}",
+        )
+        need(self.min_snr_gamma > 0, "min_snr_gamma must be > 0")
         need(self.batch_size >= 1, "batch_size must be >= 1")
         need(self.lr > 0, "lr must be > 0")
         need(self.weight_decay >= 0, "weight_decay must be >= 0")

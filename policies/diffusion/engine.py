@@ -332,6 +332,8 @@ class ChannelsLastBody:
 
     def __init__(self, body: UnetBody, lib: ctypes.CDLL) -> None:
         self._fn = lib.disco_group_norm_mish
+        # constant row encodings fed beside the sample (UnetBody.positions), if any
+        self.positions = body.positions.detach().clone() if body.positional_channels else None
         self.down = [
             (_ResBlock.of(a), _ResBlock.of(b), None if isinstance(s, nn.Identity) else _Conv.of(s))
             for a, b, s in body.down
@@ -422,7 +424,14 @@ class ChannelsLastBody:
                 f"FiLM must be ({x.shape[0]}, {self.film_dim}[, 1]), got {tuple(film.shape)}"
             )
         film = film.contiguous()
-        h = x.transpose(1, 2).unsqueeze(2).contiguous(memory_format=CL)
+        h = x.transpose(1, 2)
+        if self.positions is not None:
+            if x.shape[1] != self.positions.shape[1]:
+                raise EngineError(
+                    f"samples must have {self.positions.shape[1]} rows, got {x.shape[1]}"
+                )
+            h = torch.cat((h, self.positions.expand(h.shape[0], -1, -1)), dim=1)
+        h = h.unsqueeze(2).contiguous(memory_format=CL)
         skips: list[torch.Tensor] = []
         for first, second, sample in self.down:
             h = self._res(second, self._res(first, h, film), film)

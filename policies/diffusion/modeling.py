@@ -9,7 +9,11 @@ The U-Net is Chi et al.'s CNN: residual blocks of (Conv1d → GroupNorm → Mish
 (per-channel scale and bias) between the two convolutions, a 1x1 residual convolution when the
 width changes, stride-2 down/up-sampling between levels and skip connections. The FiLM input
 ("condition") is the sinusoidal diffusion-level embedding (through a small MLP) concatenated
-with the flattened last O normalized observations.
+with the flattened last O normalized observations. Optional fixed row encodings
+(``positional_channels``) enter beside the sample: FiLM is the same for every row of a plan
+and the convolutions shift with the rows, so without them the only cue to a row's place in
+the plan is the zero padding at its ends.
+Training minimizes the ε-MSE, uniform over levels or min-SNR weighted (``loss_weighting``).
 
 Because the condition depends only on the level and the observations — never on the noisy
 sample — the network is split into :meth:`ConditionalUnet1D.film` (condition → every block's
@@ -143,9 +147,17 @@ class UnetBody(nn.Module):
         down_dims: tuple[int, ...],
         kernel_size: int,
         n_groups: int,
+        horizon: int = 16,
+        positional_channels: int = 0,
     ) -> None:
         super().__init__()
-        dims = [action_dim, *down_dims]
+        self.positional_channels = positional_channels
+        rows = torch.arange(horizon, dtype=torch.float32) / max(1, horizon - 1)
+        freqs = torch.arange(1, positional_channels // 2 + 1, dtype=torch.float32)
+        ang = math.pi * freqs[:, None] * rows[None, :]
+        pos = torch.cat((torch.sin(ang), torch.cos(ang)))[:positional_channels]
+        self.register_buffer("positions", pos, persistent=False)
+        dims = [action_dim + positional_channels, *down_dims]
         in_out = list(zip(dims[:-1], dims[1:], strict=True))
 
         def res(cin: int, cout: int) -> ConditionalResidualBlock1D:
@@ -170,6 +182,8 @@ class UnetBody(nn.Module):
     def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
         """ε for samples ``x`` (B, P, A) given FiLM parameters ``film`` (B, F, 1)."""
         h = x.transpose(1, 2)
+        if self.positional_channels > 0:
+            h = torch.cat((h, self.positions.expand(h.shape[0], -1, -1)), dim=1)
         skips: list[torch.Tensor] = []
         for level in self.down:
             h = level[0](h, film)
@@ -197,6 +211,8 @@ class ConditionalUnet1D(nn.Module):
         kernel_size: int = 5,
         n_groups: int = 8,
         diffusion_step_embed_dim: int = 32,
+        horizon: int = 16,
+        positional_channels: int = 0,
     ) -> None:
         super().__init__()
         d = diffusion_step_embed_dim
@@ -204,7 +220,15 @@ class ConditionalUnet1D(nn.Module):
             SinusoidalPosEmb(d), nn.Linear(d, 4 * d), nn.Mish(), nn.Linear(4 * d, d)
         )
         self.cond_dim = d + global_cond_dim
-        self.body = UnetBody(action_dim, self.cond_dim, down_dims, kernel_size, n_groups)
+        self.body = UnetBody(
+            action_dim,
+            self.cond_dim,
+            down_dims,
+            kernel_size,
+            n_groups,
+            horizon,
+            positional_channels,
+        )
         offset = 0
         for block in self.res_blocks():
             block.set_offset(offset)
@@ -252,6 +276,8 @@ class DiffusionModel(nn.Module):
             kernel_size=config.kernel_size,
             n_groups=config.n_groups,
             diffusion_step_embed_dim=config.diffusion_step_embed_dim,
+            horizon=config.horizon,
+            positional_channels=config.positional_channels,
         )
         self.schedule = NoiseSchedule(
             config.num_train_timesteps,
@@ -287,7 +313,18 @@ class DiffusionModel(nn.Module):
         noise = torch.randn(actions.shape, generator=generator)
         noisy = self.schedule.q_sample(actions, k, noise)
         eps = self.unet(noisy, k, self.global_condition(obs))
-        return F.mse_loss(eps, noise)
+        if self.config.loss_weighting == "uniform":
+            return F.mse_loss(eps, noise)
+        per_sample = (eps - noise).square().mean(dim=(1, 2))
+        return (self.loss_weights(k) * per_sample).mean()
+
+    def loss_weights(self, k: torch.Tensor) -> torch.Tensor:
+        """Weight of each level's ε-MSE under ``config.loss_weighting`` (``k``: (B,) levels)."""
+        if self.config.loss_weighting == "uniform":
+            return torch.ones(k.shape, dtype=torch.float32)
+        ab = self.schedule.alphas_cumprod[k]
+        snr = ab / (1 - ab)
+        return snr.clamp(max=self.config.min_snr_gamma) / snr
 
 
 # --------------------------------------------------------------------------------------- policy

@@ -302,7 +302,8 @@ def test_min_snr_loss_is_the_weighted_per_sample_eps_mse() -> None:
     uniform.load_state_dict(model.state_dict())
     u = uniform.compute_loss(obs, act, generator=torch.Generator().manual_seed(3))
     torch.testing.assert_close(u, per_sample.mean())
-    assert loss < u  # some levels weigh less than 1
+    assert (model.loss_weights(k) < 1).any()  # these draws include nearly clean levels
+    assert loss < u
     demos = synthetic_demos(episodes=6, length=24)
     ck = train(demos, cfg, steps=120, seed=0, progress=False, log_every=1)
     log = [v for _, v in ck.provenance["loss_log"]]
@@ -320,3 +321,21 @@ def test_configs_saved_before_the_training_options_load_with_the_old_behaviour()
     assert body.down[0][0].block1.conv.in_channels == ACT_DIM
     with pytest.raises(ConfigError, match="positional_channels"):
         _tiny(positional_channels=3)
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ({"kernel_size": "abc"}, "kernel_size must be int"),
+        ({"positional_channels": 2.5}, "positional_channels must be int"),
+        ({"min_snr_gamma": "5"}, "min_snr_gamma must be int or float"),
+        ({"clip_sample": 1}, "clip_sample must be bool"),
+        ({"n_groups": True}, "n_groups must be int"),
+        ({"pad_after": "x"}, "pad_after must be int or None"),
+        ({"down_dims": ("a", "b")}, "down_dims"),
+    ],
+)
+def test_wrongly_typed_config_values_are_config_errors(override: dict, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        _tiny(**override)
+    assert _tiny(lr=1, pad_after=2).lr == 1  # an int where a float is expected is fine

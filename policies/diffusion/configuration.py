@@ -80,9 +80,33 @@ class DiffusionConfig:
     pad_after: int | None = None  # window padding after an episode's end; None → O - 1
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "down_dims", tuple(int(d) for d in self.down_dims))
-        object.__setattr__(self, "adam_betas", tuple(float(b) for b in self.adam_betas))
+        try:
+            object.__setattr__(self, "down_dims", tuple(int(d) for d in self.down_dims))
+            object.__setattr__(self, "adam_betas", tuple(float(b) for b in self.adam_betas))
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"down_dims and adam_betas must be sequences of numbers, got "
+                f"{self.down_dims!r} and {self.adam_betas!r}"
+            ) from None
+        self._check_types()
         self.validate()
+
+    def _check_types(self) -> None:
+        """Each scalar field has its default's type (a float field also takes an int), so a
+        value like ``--set kernel_size=abc`` is a ConfigError, not a TypeError in validate."""
+        for f in fields(self):
+            if f.name in ("down_dims", "adam_betas"):
+                continue
+            v = getattr(self, f.name)
+            if f.name in ("obs_dim", "action_dim") or f.default is None:
+                want: tuple[type, ...] = (int,) if f.default is not None else (int, type(None))
+            elif isinstance(f.default, float):
+                want = (int, float)
+            else:
+                want = (type(f.default),)
+            if isinstance(v, bool) != (bool in want) or not isinstance(v, want):
+                names = " or ".join("None" if t is type(None) else t.__name__ for t in want)
+                raise ConfigError(f"{f.name} must be {names}, got {v!r}")
 
     # ----------------------------------------------------------------- derived horizons
     @property

@@ -244,14 +244,18 @@ def test_the_seqlock_never_hands_out_half_a_write() -> None:
     writer = threading.Thread(target=write)
     writer.start()
     try:
-        seen = 0
-        for _ in range(3000):
+        # Count reads of published samples, not loop turns: on a loaded machine the writer
+        # thread may not run for a while after start(), and reads before its first write
+        # (or while it holds the block) hand back the previous sample, seq 0 at first.
+        seen, distinct, deadline = 0, set(), time.monotonic() + 30.0
+        while (seen < 3000 or len(distinct) < 50) and time.monotonic() < deadline:
             s = child.latest(np.zeros(0))
             if s.seq:
                 seen += 1
+                distinct.add(s.seq)
                 assert np.all(s.action == (1.0 if s.seq % 2 else -1.0)), s.seq
     finally:
         stop.set()
         writer.join()
         sys.setswitchinterval(before)
-    assert seen > 0
+    assert seen >= 3000 and len(distinct) >= 50  # the reads overlapped many writes

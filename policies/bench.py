@@ -155,7 +155,7 @@ def _peer_plan(
         num_train_timesteps=cfg.num_train_timesteps,
         beta_schedule="squaredcos_cap_v2",
         clip_sample=True,
-        prediction_type="epsilon",
+        prediction_type=cfg.prediction_type,
         variance_type="fixed_small",
     )
     with torch.no_grad():

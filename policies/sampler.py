@@ -180,6 +180,7 @@ class ReverseLoop(torch.nn.Module):
         ip_noise: torch.Tensor,
         k_ip: int,
         clip_range: float,
+        sample_prediction: bool,
     ) -> torch.Tensor:
         n = len(s1)
         n_known = known.shape[1]
@@ -188,7 +189,9 @@ class ReverseLoop(torch.nn.Module):
             noise: torch.Tensor | None = None
             if i < n - 1:
                 noise = step_noise[i]
-            x = ddpm_step(x, eps, s1[i], s2[i], c0[i], c1[i], std[i], noise, clip_range)
+            x = ddpm_step(
+                x, eps, s1[i], s2[i], c0[i], c1[i], std[i], noise, clip_range, sample_prediction
+            )
             if i < k_ip and n_known > 0:
                 if i < n - 1:
                     x[:, :n_known] = q_sample_scalar(
@@ -425,4 +428,5 @@ class Sampler:
             noise.inpaint,
             k_ip,
             clip,
+            sched.sample_prediction,
         )

@@ -3,9 +3,10 @@
 Levels are indexed as diffusers indexes them: ``k = 0 … K-1``, ``x_k = sqrt(ᾱ_k) x_0 +
 sqrt(1-ᾱ_k) ε``, and one reverse :meth:`NoiseSchedule.step` maps level ``k`` to level ``k-1``
 (from ``k = 0`` to the clean sample). The math is that of diffusers' ``DDPMScheduler`` with
-``beta_schedule="squaredcos_cap_v2"``, ``prediction_type="epsilon"``, ``clip_sample=True`` and
-``variance_type="fixed_small"``, evaluated in float32 in the same order, so a loop built on
-this class reproduces diffusers' trajectory for the same network and the same noise.
+``beta_schedule="squaredcos_cap_v2"``, ``prediction_type="epsilon"`` (or ``"sample"``),
+``clip_sample=True`` and ``variance_type="fixed_small"``, evaluated in float32 in the same
+order, so a loop built on this class reproduces diffusers' trajectory for the same network
+and the same noise.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from dataclasses import dataclass
 import torch
 
 BETA_SCHEDULES: tuple[str, ...] = ("squaredcos_cap_v2",)
+PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "sample")
+"""What the network predicts: the noise ε (DDPM, the paper) or the clean sample x0."""
 
 
 class ScheduleError(ValueError):
@@ -58,6 +61,7 @@ class NoiseSchedule:
         beta_schedule: str = "squaredcos_cap_v2",
         clip_sample: bool = True,
         clip_sample_range: float = 1.0,
+        prediction_type: str = "epsilon",
     ) -> None:
         if num_train_timesteps < 1:
             raise ScheduleError(f"num_train_timesteps must be >= 1, got {num_train_timesteps}")
@@ -67,6 +71,13 @@ class NoiseSchedule:
             )
         if clip_sample_range <= 0:
             raise ScheduleError(f"clip_sample_range must be > 0, got {clip_sample_range}")
+        if prediction_type not in PREDICTION_TYPES:
+            raise ScheduleError(
+                f"unknown prediction_type {prediction_type!r}; expected one of "
+                f"{list(PREDICTION_TYPES)}"
+            )
+        self.prediction_type = prediction_type
+        self.sample_prediction = prediction_type == "sample"
         self.num_train_timesteps = int(num_train_timesteps)
         self.clip_sample = bool(clip_sample)
         self.clip_sample_range = float(clip_sample_range)
@@ -144,9 +155,10 @@ class NoiseSchedule:
         noise: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """One reverse DDPM step from level ``k`` to ``k-1`` given the predicted noise ``eps``.
+        """One reverse DDPM step from level ``k`` to ``k-1`` given the network's output ``eps``.
 
-        x0 is estimated from ε, clipped to ``±clip_sample_range``, and the posterior mean plus
+        x0 is estimated from ε (or is the output, with ``prediction_type="sample"``), clipped
+        to ``±clip_sample_range``, and the posterior mean plus
         ``std_k · z`` is returned. ``z`` is ``noise`` if given, else drawn from ``generator``
         (only for ``k > 0``; level 0 adds no noise).
         """
@@ -163,6 +175,7 @@ class NoiseSchedule:
             c.std,
             noise if k > 0 else None,
             self.clip_sample_range if self.clip_sample else -1.0,
+            self.sample_prediction,
         )
 
 
@@ -176,14 +189,19 @@ def ddpm_step(
     std: float,
     noise: torch.Tensor | None,
     clip_range: float,
+    sample_prediction: bool = False,
 ) -> torch.Tensor:
     """The reverse-step arithmetic (TorchScript-compatible; ``clip_range < 0``: no clipping).
 
-    x0 = (x_k - sqrt(1-ᾱ_k) ε) / sqrt(ᾱ_k), clipped; returns the posterior mean
+    x0 = (x_k - sqrt(1-ᾱ_k) ε) / sqrt(ᾱ_k) — or the output itself if ``sample_prediction`` —
+    clipped; returns the posterior mean
     ``x0_coeff · x0 + sample_coeff · x_k`` plus ``std · noise`` (fused, in place on fresh
     tensors). Shared by :meth:`NoiseSchedule.step` and the sampler's scripted loop.
     """
-    x0 = torch.add(x_k, eps, alpha=-sqrt_one_minus_alpha_prod).div_(sqrt_alpha_prod)
+    if sample_prediction:
+        x0 = eps.clone()
+    else:
+        x0 = torch.add(x_k, eps, alpha=-sqrt_one_minus_alpha_prod).div_(sqrt_alpha_prod)
     if clip_range >= 0:
         x0.clamp_(-clip_range, clip_range)
     prev = x0.mul_(x0_coeff).add_(x_k, alpha=sample_coeff)

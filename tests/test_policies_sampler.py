@@ -15,12 +15,12 @@ K = 100
 N_OBS, P, A = 6, 16, 3
 
 
-def _diffusers() -> DDPMScheduler:
+def _diffusers(prediction_type: str = "epsilon") -> DDPMScheduler:
     return DDPMScheduler(
         num_train_timesteps=K,
         beta_schedule="squaredcos_cap_v2",
         clip_sample=True,
-        prediction_type="epsilon",
+        prediction_type=prediction_type,
         variance_type="fixed_small",
     )
 
@@ -77,6 +77,20 @@ def test_one_reverse_step_matches_diffusers(k: int) -> None:
     torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("k", [99, 50, 1, 0])
+def test_one_reverse_step_with_sample_prediction_matches_diffusers(k: int) -> None:
+    ours, ref = NoiseSchedule(K, prediction_type="sample"), _diffusers("sample")
+    g = torch.Generator().manual_seed(k)
+    x, x0 = 2 * torch.randn(3, P, A, generator=g), 1.5 * torch.randn(3, P, A, generator=g)
+    given = x0.clone()
+    a = ours.step(x0, k, x, generator=torch.Generator().manual_seed(7))
+    b = ref.step(x0, k, x, generator=torch.Generator().manual_seed(7)).prev_sample
+    torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
+    assert torch.equal(x0, given)  # the caller's output is not clipped in place
+    eps_step = NoiseSchedule(K).step(x0, k, x, generator=torch.Generator().manual_seed(7))
+    assert not torch.allclose(a, eps_step)  # the output is read as x0, not as ε
+
+
 def test_schedule_rejects_bad_levels() -> None:
     s = NoiseSchedule(K)
     with pytest.raises(ScheduleError, match="outside"):
@@ -85,6 +99,8 @@ def test_schedule_rejects_bad_levels() -> None:
         s.step(torch.zeros(1), -1, torch.zeros(1))
     with pytest.raises(ScheduleError, match="beta_schedule"):
         NoiseSchedule(K, beta_schedule="linear")
+    with pytest.raises(ScheduleError, match="prediction_type"):
+        NoiseSchedule(K, prediction_type="v_prediction")
 
 
 # ------------------------------------------------------------------------- diffusers equivalence
@@ -100,7 +116,7 @@ def _diffusers_disco(
 
     Returns the trajectory and the same noise as a PlanNoise for our sampler.
     """
-    ref = _diffusers()
+    ref = _diffusers(model.config.prediction_type)
     g = torch.Generator().manual_seed(gen_seed)
     forward = torch.randn(seed.shape, generator=g)
     step_gen = torch.Generator().manual_seed(gen_seed + 1)
@@ -150,6 +166,33 @@ def test_sampler_reproduces_the_diffusers_trajectory(
         again = sampler.plan(cond, seed, k_sw=k_sw, k_ip=k_ip, n_known=N_OBS, noise=noise)
         torch.testing.assert_close(again, out, rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(out, traj[-1], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("k_sw,k_ip", [(30, 15), (100, 0)])
+def test_sample_prediction_reproduces_the_diffusers_trajectory(k_sw: int, k_ip: int) -> None:
+    torch.manual_seed(0)
+    cfg = DiffusionConfig(
+        obs_dim=5, action_dim=A, down_dims=(8, 16), n_groups=4, prediction_type="sample"
+    )
+    model = DiffusionModel(cfg).eval()
+    cond, seed = _inputs(b=2)
+    traj, noise = _diffusers_disco(model, cond, seed, k_sw, k_ip, gen_seed=3)
+    for sampler in (Sampler(model, fast=False), Sampler(model, fast=True)):
+        trace = PlanTrace()
+        sampler.plan(cond, seed, k_sw=k_sw, k_ip=k_ip, n_known=N_OBS, noise=noise, trace=trace)
+        for rec, ref_x in zip(trace.steps, traj, strict=True):
+            torch.testing.assert_close(rec.x_out, ref_x, rtol=1e-4, atol=1e-5)
+        again = sampler.plan(cond, seed, k_sw=k_sw, k_ip=k_ip, n_known=N_OBS, noise=noise)
+        torch.testing.assert_close(again, traj[-1], rtol=1e-4, atol=1e-5)
+        one = sampler.plan(
+            cond[:1],
+            seed[:1],
+            k_sw=k_sw,
+            k_ip=k_ip,
+            n_known=N_OBS,
+            noise=PlanNoise(noise.forward[:1], noise.steps[:, :1], noise.inpaint[:, :1]),
+        )
+        torch.testing.assert_close(one, traj[-1][:1], rtol=1e-4, atol=1e-5)  # batch 1: scripted
 
 
 def test_pure_noise_sampling_is_diffusion_policy(model: DiffusionModel, fast: Sampler) -> None:

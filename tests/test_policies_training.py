@@ -311,6 +311,35 @@ def test_min_snr_loss_is_the_weighted_per_sample_eps_mse() -> None:
     assert ck.config.loss_weighting == "min-snr"
 
 
+def test_sample_prediction_regresses_the_clean_window() -> None:
+    cfg = _tiny(prediction_type="sample")
+    model = DiffusionModel(cfg)
+    obs, act = torch.randn(8, 6, OBS_DIM), torch.rand(8, 16, ACT_DIM) * 2 - 1
+    loss = model.compute_loss(obs, act, generator=torch.Generator().manual_seed(3))
+    g = torch.Generator().manual_seed(3)  # the same draws compute_loss makes, in its order
+    k = torch.randint(0, cfg.num_train_timesteps, (8,), generator=g)
+    noise = torch.randn(act.shape, generator=g)
+    out = model.unet(model.schedule.q_sample(act, k, noise), k, model.global_condition(obs))
+    torch.testing.assert_close(loss, ((out - act) ** 2).mean())
+    assert not torch.allclose(loss, ((out - noise) ** 2).mean())
+    # min-SNR for x0-prediction weighs the x0-MSE by min(SNR, γ): the same weighting as
+    # min(SNR, γ) / SNR on the ε-MSE, since the x0-MSE is the ε-MSE over SNR
+    snr_model = DiffusionModel(_tiny(prediction_type="sample", loss_weighting="min-snr"))
+    levels = torch.arange(cfg.num_train_timesteps)
+    ab = snr_model.schedule.alphas_cumprod
+    snr = ab / (1 - ab)
+    torch.testing.assert_close(snr_model.loss_weights(levels), snr.clamp(max=5.0))
+    eps_weights = DiffusionModel(_tiny(loss_weighting="min-snr")).loss_weights(levels)
+    torch.testing.assert_close(snr_model.loss_weights(levels) / snr, eps_weights)
+    demos = synthetic_demos(episodes=6, length=24)
+    ck = train(demos, cfg, steps=120, seed=0, progress=False, log_every=1)
+    log = [v for _, v in ck.provenance["loss_log"]]
+    assert np.mean(log[-10:]) < 0.6 * np.mean(log[:10])
+    assert ck.config.prediction_type == "sample"
+    with pytest.raises(ConfigError, match="prediction_type must be one of"):
+        _tiny(prediction_type="v_prediction")
+
+
 def test_configs_saved_before_the_training_options_load_with_the_old_behaviour() -> None:
     old = _tiny().to_dict()
     for key in ("loss_weighting", "min_snr_gamma", "positional_channels"):

@@ -17,6 +17,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
+from policies.schedule import PREDICTION_TYPES
+
 PolicyKind = Literal["diffusion", "state-based"]
 POLICY_KINDS: tuple[str, ...] = ("diffusion", "state-based")
 LOSS_WEIGHTINGS: tuple[str, ...] = ("uniform", "min-snr")
@@ -57,6 +59,9 @@ class DiffusionConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     clip_sample_range: float = 1.0
+    # What the network predicts: "epsilon" (the noise; DDPM and the paper) or "sample" (the
+    # clean window x0). Measured on Block Choice (README): with the (32, 64) U-Net the ε-net
+    # fits the demos far worse than x0 prediction does, so the arm checkpoints use "sample".
     prediction_type: str = "epsilon"
     # Per-level weight of the ε-MSE: "uniform" (DDPM's simple loss) or "min-snr" — weight
     # min(SNR_k, γ) / SNR_k (Hang et al. 2023), which stops the nearly noise-free levels from
@@ -226,7 +231,11 @@ class DiffusionConfig:
             self.beta_schedule == "squaredcos_cap_v2",
             f"beta_schedule must be 'squaredcos_cap_v2', got {self.beta_schedule!r}",
         )
-        need(self.prediction_type == "epsilon", "only prediction_type='epsilon' is implemented")
+        need(
+            self.prediction_type in PREDICTION_TYPES,
+            f"prediction_type must be one of {list(PREDICTION_TYPES)}, got "
+            f"{self.prediction_type!r}",
+        )
         need(self.clip_sample_range > 0, "clip_sample_range must be > 0")
         need(
             self.loss_weighting in LOSS_WEIGHTINGS,

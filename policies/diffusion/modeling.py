@@ -284,6 +284,7 @@ class DiffusionModel(nn.Module):
             config.beta_schedule,
             config.clip_sample,
             config.clip_sample_range,
+            config.prediction_type,
         )
 
     def global_condition(self, obs: torch.Tensor) -> torch.Tensor:
@@ -299,7 +300,8 @@ class DiffusionModel(nn.Module):
     def predict_noise(
         self, x: torch.Tensor, k: torch.Tensor | int, global_cond: torch.Tensor
     ) -> torch.Tensor:
-        """Eager ε prediction (the reference path; the sampler's fast path must equal it)."""
+        """Eager network output — ε, or x0 with ``prediction_type="sample"`` (the reference
+        path; the sampler's fast path must equal it)."""
         if isinstance(k, int):
             k = torch.full((x.shape[0],), k, dtype=torch.long)
         return self.unet(x, k, global_cond)
@@ -307,24 +309,34 @@ class DiffusionModel(nn.Module):
     def compute_loss(
         self, obs: torch.Tensor, actions: torch.Tensor, generator: torch.Generator | None = None
     ) -> torch.Tensor:
-        """DDPM ε-MSE on normalized windows: obs (B, O, obs_dim), actions (B, P, A)."""
+        """DDPM MSE on normalized windows: obs (B, O, obs_dim), actions (B, P, A).
+
+        The target is the noise (``prediction_type="epsilon"``) or the clean window
+        (``"sample"``); the draws of levels and noise are the same either way.
+        """
         b = actions.shape[0]
         k = torch.randint(0, self.schedule.num_train_timesteps, (b,), generator=generator)
         noise = torch.randn(actions.shape, generator=generator)
         noisy = self.schedule.q_sample(actions, k, noise)
-        eps = self.unet(noisy, k, self.global_condition(obs))
+        out = self.unet(noisy, k, self.global_condition(obs))
+        target = actions if self.schedule.sample_prediction else noise
         if self.config.loss_weighting == "uniform":
-            return F.mse_loss(eps, noise)
-        per_sample = (eps - noise).square().mean(dim=(1, 2))
+            return F.mse_loss(out, target)
+        per_sample = (out - target).square().mean(dim=(1, 2))
         return (self.loss_weights(k) * per_sample).mean()
 
     def loss_weights(self, k: torch.Tensor) -> torch.Tensor:
-        """Weight of each level's ε-MSE under ``config.loss_weighting`` (``k``: (B,) levels)."""
+        """Weight of each level's MSE under ``config.loss_weighting`` (``k``: (B,) levels).
+
+        min-SNR-γ (Hang et al. 2023) for ε-prediction is min(SNR, γ) / SNR; for x0-prediction,
+        whose MSE is the ε-MSE divided by SNR, it is min(SNR, γ).
+        """
         if self.config.loss_weighting == "uniform":
             return torch.ones(k.shape, dtype=torch.float32)
         ab = self.schedule.alphas_cumprod[k]
         snr = ab / (1 - ab)
-        return snr.clamp(max=self.config.min_snr_gamma) / snr
+        clamped = snr.clamp(max=self.config.min_snr_gamma)
+        return clamped if self.schedule.sample_prediction else clamped / snr
 
 
 # --------------------------------------------------------------------------------------- policy

@@ -180,7 +180,7 @@ class ReverseLoop(torch.nn.Module):
         ip_noise: torch.Tensor,
         k_ip: int,
         clip_range: float,
-        sample_prediction: bool,
+        prediction: int,
     ) -> torch.Tensor:
         n = len(s1)
         n_known = known.shape[1]
@@ -189,9 +189,7 @@ class ReverseLoop(torch.nn.Module):
             noise: torch.Tensor | None = None
             if i < n - 1:
                 noise = step_noise[i]
-            x = ddpm_step(
-                x, eps, s1[i], s2[i], c0[i], c1[i], std[i], noise, clip_range, sample_prediction
-            )
+            x = ddpm_step(x, eps, s1[i], s2[i], c0[i], c1[i], std[i], noise, clip_range, prediction)
             if i < k_ip and n_known > 0:
                 if i < n - 1:
                     x[:, :n_known] = q_sample_scalar(
@@ -428,5 +426,5 @@ class Sampler:
             noise.inpaint,
             k_ip,
             clip,
-            sched.sample_prediction,
+            sched.prediction,
         )

@@ -3,7 +3,7 @@
 Levels are indexed as diffusers indexes them: ``k = 0 … K-1``, ``x_k = sqrt(ᾱ_k) x_0 +
 sqrt(1-ᾱ_k) ε``, and one reverse :meth:`NoiseSchedule.step` maps level ``k`` to level ``k-1``
 (from ``k = 0`` to the clean sample). The math is that of diffusers' ``DDPMScheduler`` with
-``beta_schedule="squaredcos_cap_v2"``, ``prediction_type="epsilon"`` (or ``"sample"``),
+``beta_schedule="squaredcos_cap_v2"``, ``prediction_type="epsilon"`` (or the others),
 ``clip_sample=True`` and ``variance_type="fixed_small"``, evaluated in float32 in the same
 order, so a loop built on this class reproduces diffusers' trajectory for the same network
 and the same noise.
@@ -17,8 +17,9 @@ from dataclasses import dataclass
 import torch
 
 BETA_SCHEDULES: tuple[str, ...] = ("squaredcos_cap_v2",)
-PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "sample")
-"""What the network predicts: the noise ε (DDPM, the paper) or the clean sample x0."""
+PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "sample", "v_prediction")
+"""What the network predicts (diffusers' names): the noise ε (DDPM, the paper), the clean
+sample x0, or the velocity v = sqrt(ᾱ) ε - sqrt(1-ᾱ) x0 (Salimans & Ho 2022)."""
 
 
 class ScheduleError(ValueError):
@@ -77,7 +78,7 @@ class NoiseSchedule:
                 f"{list(PREDICTION_TYPES)}"
             )
         self.prediction_type = prediction_type
-        self.sample_prediction = prediction_type == "sample"
+        self.prediction = PREDICTION_TYPES.index(prediction_type)  # the code ddpm_step takes
         self.num_train_timesteps = int(num_train_timesteps)
         self.clip_sample = bool(clip_sample)
         self.clip_sample_range = float(clip_sample_range)
@@ -157,7 +158,7 @@ class NoiseSchedule:
     ) -> torch.Tensor:
         """One reverse DDPM step from level ``k`` to ``k-1`` given the network's output ``eps``.
 
-        x0 is estimated from ε (or is the output, with ``prediction_type="sample"``), clipped
+        x0 is estimated from the output (ε, x0 itself or v, by ``prediction_type``), clipped
         to ``±clip_sample_range``, and the posterior mean plus
         ``std_k · z`` is returned. ``z`` is ``noise`` if given, else drawn from ``generator``
         (only for ``k > 0``; level 0 adds no noise).
@@ -175,8 +176,19 @@ class NoiseSchedule:
             c.std,
             noise if k > 0 else None,
             self.clip_sample_range if self.clip_sample else -1.0,
-            self.sample_prediction,
+            self.prediction,
         )
+
+    def target(self, x0: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """What the network is trained to output for ``x_k = q_sample(x0, k, noise)``."""
+        if self.prediction_type == "epsilon":
+            return noise
+        if self.prediction_type == "sample":
+            return x0
+        shape = (-1,) + (1,) * (x0.dim() - 1)
+        a = self.sqrt_alphas_cumprod.to(x0.dtype)[k.long()].reshape(shape)
+        s = self.sqrt_one_minus_alphas_cumprod.to(x0.dtype)[k.long()].reshape(shape)
+        return a * noise - s * x0
 
 
 def ddpm_step(
@@ -189,17 +201,19 @@ def ddpm_step(
     std: float,
     noise: torch.Tensor | None,
     clip_range: float,
-    sample_prediction: bool = False,
+    prediction: int = 0,
 ) -> torch.Tensor:
     """The reverse-step arithmetic (TorchScript-compatible; ``clip_range < 0``: no clipping).
 
-    x0 = (x_k - sqrt(1-ᾱ_k) ε) / sqrt(ᾱ_k) — or the output itself if ``sample_prediction`` —
-    clipped; returns the posterior mean
+    x0 = (x_k - sqrt(1-ᾱ_k) ε) / sqrt(ᾱ_k) for ``prediction`` 0 (ε), the output itself for 1
+    (x0), sqrt(ᾱ_k) x_k - sqrt(1-ᾱ_k) v for 2 (v); clipped; returns the posterior mean
     ``x0_coeff · x0 + sample_coeff · x_k`` plus ``std · noise`` (fused, in place on fresh
     tensors). Shared by :meth:`NoiseSchedule.step` and the sampler's scripted loop.
     """
-    if sample_prediction:
+    if prediction == 1:
         x0 = eps.clone()
+    elif prediction == 2:
+        x0 = torch.mul(x_k, sqrt_alpha_prod).sub_(eps, alpha=sqrt_one_minus_alpha_prod)
     else:
         x0 = torch.add(x_k, eps, alpha=-sqrt_one_minus_alpha_prod).div_(sqrt_alpha_prod)
     if clip_range >= 0:

@@ -77,9 +77,10 @@ def test_one_reverse_step_matches_diffusers(k: int) -> None:
     torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("kind", ["sample", "v_prediction"])
 @pytest.mark.parametrize("k", [99, 50, 1, 0])
-def test_one_reverse_step_with_sample_prediction_matches_diffusers(k: int) -> None:
-    ours, ref = NoiseSchedule(K, prediction_type="sample"), _diffusers("sample")
+def test_one_reverse_step_with_other_predictions_matches_diffusers(k: int, kind: str) -> None:
+    ours, ref = NoiseSchedule(K, prediction_type=kind), _diffusers(kind)
     g = torch.Generator().manual_seed(k)
     x, x0 = 2 * torch.randn(3, P, A, generator=g), 1.5 * torch.randn(3, P, A, generator=g)
     given = x0.clone()
@@ -88,7 +89,10 @@ def test_one_reverse_step_with_sample_prediction_matches_diffusers(k: int) -> No
     torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
     assert torch.equal(x0, given)  # the caller's output is not clipped in place
     eps_step = NoiseSchedule(K).step(x0, k, x, generator=torch.Generator().manual_seed(7))
-    assert not torch.allclose(a, eps_step)  # the output is read as x0, not as ε
+    assert not torch.allclose(a, eps_step)  # the output is read as x0 or v, not as ε
+    if kind == "v_prediction":  # the training target is diffusers' velocity
+        ks = torch.full((3,), k)
+        torch.testing.assert_close(ours.target(x, x0, ks), ref.get_velocity(x, x0, ks))
 
 
 def test_schedule_rejects_bad_levels() -> None:
@@ -100,7 +104,7 @@ def test_schedule_rejects_bad_levels() -> None:
     with pytest.raises(ScheduleError, match="beta_schedule"):
         NoiseSchedule(K, beta_schedule="linear")
     with pytest.raises(ScheduleError, match="prediction_type"):
-        NoiseSchedule(K, prediction_type="v_prediction")
+        NoiseSchedule(K, prediction_type="velocity")
 
 
 # ------------------------------------------------------------------------- diffusers equivalence
@@ -168,11 +172,14 @@ def test_sampler_reproduces_the_diffusers_trajectory(
         torch.testing.assert_close(out, traj[-1], rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("kind", ["sample", "v_prediction"])
 @pytest.mark.parametrize("k_sw,k_ip", [(30, 15), (100, 0)])
-def test_sample_prediction_reproduces_the_diffusers_trajectory(k_sw: int, k_ip: int) -> None:
+def test_other_predictions_reproduce_the_diffusers_trajectory(
+    k_sw: int, k_ip: int, kind: str
+) -> None:
     torch.manual_seed(0)
     cfg = DiffusionConfig(
-        obs_dim=5, action_dim=A, down_dims=(8, 16), n_groups=4, prediction_type="sample"
+        obs_dim=5, action_dim=A, down_dims=(8, 16), n_groups=4, prediction_type=kind
     )
     model = DiffusionModel(cfg).eval()
     cond, seed = _inputs(b=2)

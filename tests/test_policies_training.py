@@ -331,13 +331,29 @@ def test_sample_prediction_regresses_the_clean_window() -> None:
     torch.testing.assert_close(snr_model.loss_weights(levels), snr.clamp(max=5.0))
     eps_weights = DiffusionModel(_tiny(loss_weighting="min-snr")).loss_weights(levels)
     torch.testing.assert_close(snr_model.loss_weights(levels) / snr, eps_weights)
+    v_model = DiffusionModel(_tiny(prediction_type="v_prediction", loss_weighting="min-snr"))
+    torch.testing.assert_close(v_model.loss_weights(levels), snr.clamp(max=5.0) / (snr + 1))
     demos = synthetic_demos(episodes=6, length=24)
     ck = train(demos, cfg, steps=120, seed=0, progress=False, log_every=1)
     log = [v for _, v in ck.provenance["loss_log"]]
     assert np.mean(log[-10:]) < 0.6 * np.mean(log[:10])
     assert ck.config.prediction_type == "sample"
     with pytest.raises(ConfigError, match="prediction_type must be one of"):
-        _tiny(prediction_type="v_prediction")
+        _tiny(prediction_type="velocity")
+
+
+def test_v_prediction_targets_the_velocity() -> None:
+    cfg = _tiny(prediction_type="v_prediction")
+    model = DiffusionModel(cfg)
+    obs, act = torch.randn(8, 6, OBS_DIM), torch.rand(8, 16, ACT_DIM) * 2 - 1
+    loss = model.compute_loss(obs, act, generator=torch.Generator().manual_seed(3))
+    g = torch.Generator().manual_seed(3)
+    k = torch.randint(0, cfg.num_train_timesteps, (8,), generator=g)
+    noise = torch.randn(act.shape, generator=g)
+    out = model.unet(model.schedule.q_sample(act, k, noise), k, model.global_condition(obs))
+    a = model.schedule.sqrt_alphas_cumprod[k].view(-1, 1, 1)
+    s = model.schedule.sqrt_one_minus_alphas_cumprod[k].view(-1, 1, 1)
+    torch.testing.assert_close(loss, ((out - (a * noise - s * act)) ** 2).mean())
 
 
 def test_configs_saved_before_the_training_options_load_with_the_old_behaviour() -> None:

@@ -300,8 +300,8 @@ class DiffusionModel(nn.Module):
     def predict_noise(
         self, x: torch.Tensor, k: torch.Tensor | int, global_cond: torch.Tensor
     ) -> torch.Tensor:
-        """Eager network output — ε, or x0 with ``prediction_type="sample"`` (the reference
-        path; the sampler's fast path must equal it)."""
+        """Eager network output — ε, x0 or v by ``prediction_type`` (the reference path; the
+        sampler's fast path must equal it)."""
         if isinstance(k, int):
             k = torch.full((x.shape[0],), k, dtype=torch.long)
         return self.unet(x, k, global_cond)
@@ -311,15 +311,15 @@ class DiffusionModel(nn.Module):
     ) -> torch.Tensor:
         """DDPM MSE on normalized windows: obs (B, O, obs_dim), actions (B, P, A).
 
-        The target is the noise (``prediction_type="epsilon"``) or the clean window
-        (``"sample"``); the draws of levels and noise are the same either way.
+        The target is the noise, the clean window or the velocity, by ``prediction_type``
+        (:meth:`NoiseSchedule.target`); the draws of levels and noise are the same for all.
         """
         b = actions.shape[0]
         k = torch.randint(0, self.schedule.num_train_timesteps, (b,), generator=generator)
         noise = torch.randn(actions.shape, generator=generator)
         noisy = self.schedule.q_sample(actions, k, noise)
         out = self.unet(noisy, k, self.global_condition(obs))
-        target = actions if self.schedule.sample_prediction else noise
+        target = self.schedule.target(actions, noise, k)
         if self.config.loss_weighting == "uniform":
             return F.mse_loss(out, target)
         per_sample = (out - target).square().mean(dim=(1, 2))
@@ -328,15 +328,19 @@ class DiffusionModel(nn.Module):
     def loss_weights(self, k: torch.Tensor) -> torch.Tensor:
         """Weight of each level's MSE under ``config.loss_weighting`` (``k``: (B,) levels).
 
-        min-SNR-γ (Hang et al. 2023) for ε-prediction is min(SNR, γ) / SNR; for x0-prediction,
-        whose MSE is the ε-MSE divided by SNR, it is min(SNR, γ).
+        min-SNR-γ (Hang et al. 2023) for ε-prediction is min(SNR, γ) / SNR; the x0-MSE is the
+        ε-MSE over SNR and the v-MSE the ε-MSE times (SNR + 1) / SNR, so the same weighting is
+        min(SNR, γ) on the x0-MSE and min(SNR, γ) / (SNR + 1) on the v-MSE.
         """
         if self.config.loss_weighting == "uniform":
             return torch.ones(k.shape, dtype=torch.float32)
         ab = self.schedule.alphas_cumprod[k]
         snr = ab / (1 - ab)
         clamped = snr.clamp(max=self.config.min_snr_gamma)
-        return clamped if self.schedule.sample_prediction else clamped / snr
+        kind = self.schedule.prediction_type
+        return (
+            clamped if kind == "sample" else clamped / (snr + 1 if kind == "v_prediction" else snr)
+        )
 
 
 # --------------------------------------------------------------------------------------- policy

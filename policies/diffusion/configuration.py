@@ -59,12 +59,14 @@ class DiffusionConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     clip_sample_range: float = 1.0
-    # What the network predicts: "epsilon" (the noise; DDPM and the paper) or "sample" (the
-    # clean window x0). Measured on Block Choice (README): with the (32, 64) U-Net the ε-net
-    # fits the demos far worse than x0 prediction does, so the arm checkpoints use "sample".
+    # What the network predicts: "epsilon" (the noise; DDPM and the paper), "sample" (the
+    # clean window x0) or "v_prediction". Measured on the arm tasks (README): x0 lifts the
+    # autonomous policy but takes DiSCo's repair of a corrupted pilot away, so every shipped
+    # checkpoint keeps "epsilon".
     prediction_type: str = "epsilon"
-    # Per-level weight of the ε-MSE: "uniform" (DDPM's simple loss) or "min-snr" — weight
-    # min(SNR_k, γ) / SNR_k (Hang et al. 2023), which stops the nearly noise-free levels from
+    # Per-level weight of the training MSE: "uniform" (DDPM's simple loss) or "min-snr" —
+    # min(SNR_k, γ) / SNR_k on the ε-MSE (Hang et al. 2023; the equivalent weight for x0 and v,
+    # see DiffusionModel.loss_weights), which stops the nearly noise-free levels from
     # dominating the loss.
     loss_weighting: str = "uniform"
     min_snr_gamma: float = 5.0

@@ -13,7 +13,8 @@ with the flattened last O normalized observations. Optional fixed row encodings
 (``positional_channels``) enter beside the sample: FiLM is the same for every row of a plan
 and the convolutions shift with the rows, so without them the only cue to a row's place in
 the plan is the zero padding at its ends.
-Training minimizes the ε-MSE, uniform over levels or min-SNR weighted (``loss_weighting``).
+Training minimizes the MSE to ε (the paper), x0 or v (``prediction_type``), uniform over
+levels or min-SNR weighted (``loss_weighting``).
 
 Because the condition depends only on the level and the observations — never on the noisy
 sample — the network is split into :meth:`ConditionalUnet1D.film` (condition → every block's
@@ -180,7 +181,7 @@ class UnetBody(nn.Module):
         )
 
     def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
-        """ε for samples ``x`` (B, P, A) given FiLM parameters ``film`` (B, F, 1)."""
+        """The output (ε, x0 or v) for samples ``x`` (B, P, A) given FiLM ``film`` (B, F, 1)."""
         h = x.transpose(1, 2)
         if self.positional_channels > 0:
             h = torch.cat((h, self.positions.expand(h.shape[0], -1, -1)), dim=1)

@@ -140,13 +140,20 @@ class NoiseSchedule:
         if isinstance(k, int):
             a, s = self.q_coefficients(k)
             return q_sample_scalar(x0, a, s, noise)
+        a, s = self._row_coefficients(k, x0)
+        return a * x0 + s * noise
+
+    def _row_coefficients(
+        self, k: torch.Tensor, like: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``sqrt(ᾱ_k)`` and ``sqrt(1-ᾱ_k)`` for one level per batch row, shaped to broadcast."""
         k = k.long()
         if k.numel() and (int(k.min()) < 0 or int(k.max()) >= self.num_train_timesteps):
             raise ScheduleError(f"noise levels outside 0 … {self.num_train_timesteps - 1}")
-        shape = (-1,) + (1,) * (x0.dim() - 1)
-        a = self.sqrt_alphas_cumprod.to(x0.dtype)[k].reshape(shape)
-        s = self.sqrt_one_minus_alphas_cumprod.to(x0.dtype)[k].reshape(shape)
-        return a * x0 + s * noise
+        shape = (-1,) + (1,) * (like.dim() - 1)
+        a = self.sqrt_alphas_cumprod.to(like.dtype)[k].reshape(shape)
+        s = self.sqrt_one_minus_alphas_cumprod.to(like.dtype)[k].reshape(shape)
+        return a, s
 
     def step(
         self,
@@ -185,9 +192,7 @@ class NoiseSchedule:
             return noise
         if self.prediction_type == "sample":
             return x0
-        shape = (-1,) + (1,) * (x0.dim() - 1)
-        a = self.sqrt_alphas_cumprod.to(x0.dtype)[k.long()].reshape(shape)
-        s = self.sqrt_one_minus_alphas_cumprod.to(x0.dtype)[k.long()].reshape(shape)
+        a, s = self._row_coefficients(k, x0)
         return a * noise - s * x0
 
 

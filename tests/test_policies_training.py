@@ -287,16 +287,33 @@ def test_min_snr_weighting_downweights_only_the_nearly_clean_levels() -> None:
         _tiny(loss_weighting="snr")
 
 
-def test_min_snr_loss_is_the_weighted_per_sample_eps_mse() -> None:
-    cfg = _tiny(loss_weighting="min-snr")
-    model = DiffusionModel(cfg)
+def _loss_and_its_draws(
+    model: DiffusionModel,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """compute_loss on a fixed batch, and the levels, noise and network output it drew."""
     obs, act = torch.randn(8, 6, OBS_DIM), torch.rand(8, 16, ACT_DIM) * 2 - 1
     loss = model.compute_loss(obs, act, generator=torch.Generator().manual_seed(3))
     g = torch.Generator().manual_seed(3)  # the same draws compute_loss makes, in its order
-    k = torch.randint(0, cfg.num_train_timesteps, (8,), generator=g)
+    k = torch.randint(0, model.config.num_train_timesteps, (8,), generator=g)
     noise = torch.randn(act.shape, generator=g)
-    eps = model.unet(model.schedule.q_sample(act, k, noise), k, model.global_condition(obs))
-    per_sample = ((eps - noise) ** 2).mean(dim=(1, 2))
+    out = model.unet(model.schedule.q_sample(act, k, noise), k, model.global_condition(obs))
+    return obs, act, loss, k, noise, out
+
+
+def _trains(cfg: DiffusionConfig) -> Checkpoint:
+    """Train ``cfg`` on tiny synthetic demos; the logged loss must fall by 40 %."""
+    demos = synthetic_demos(episodes=6, length=24)
+    ck = train(demos, cfg, steps=120, seed=0, progress=False, log_every=1)
+    log = [v for _, v in ck.provenance["loss_log"]]
+    assert np.mean(log[-10:]) < 0.6 * np.mean(log[:10])
+    return ck
+
+
+def test_min_snr_loss_is_the_weighted_per_sample_eps_mse() -> None:
+    cfg = _tiny(loss_weighting="min-snr")
+    model = DiffusionModel(cfg)
+    obs, act, loss, k, noise, out = _loss_and_its_draws(model)
+    per_sample = ((out - noise) ** 2).mean(dim=(1, 2))
     torch.testing.assert_close(loss, (model.loss_weights(k) * per_sample).mean())
     uniform = DiffusionModel(_tiny())
     uniform.load_state_dict(model.state_dict())
@@ -304,22 +321,14 @@ def test_min_snr_loss_is_the_weighted_per_sample_eps_mse() -> None:
     torch.testing.assert_close(u, per_sample.mean())
     assert (model.loss_weights(k) < 1).any()  # these draws include nearly clean levels
     assert loss < u
-    demos = synthetic_demos(episodes=6, length=24)
-    ck = train(demos, cfg, steps=120, seed=0, progress=False, log_every=1)
-    log = [v for _, v in ck.provenance["loss_log"]]
-    assert np.mean(log[-10:]) < 0.6 * np.mean(log[:10])
+    ck = _trains(cfg)
     assert ck.config.loss_weighting == "min-snr"
 
 
 def test_sample_prediction_regresses_the_clean_window() -> None:
     cfg = _tiny(prediction_type="sample")
     model = DiffusionModel(cfg)
-    obs, act = torch.randn(8, 6, OBS_DIM), torch.rand(8, 16, ACT_DIM) * 2 - 1
-    loss = model.compute_loss(obs, act, generator=torch.Generator().manual_seed(3))
-    g = torch.Generator().manual_seed(3)  # the same draws compute_loss makes, in its order
-    k = torch.randint(0, cfg.num_train_timesteps, (8,), generator=g)
-    noise = torch.randn(act.shape, generator=g)
-    out = model.unet(model.schedule.q_sample(act, k, noise), k, model.global_condition(obs))
+    obs, act, loss, k, noise, out = _loss_and_its_draws(model)
     torch.testing.assert_close(loss, ((out - act) ** 2).mean())
     assert not torch.allclose(loss, ((out - noise) ** 2).mean())
     # min-SNR for x0-prediction weighs the x0-MSE by min(SNR, γ): the same weighting as
@@ -333,10 +342,7 @@ def test_sample_prediction_regresses_the_clean_window() -> None:
     torch.testing.assert_close(snr_model.loss_weights(levels) / snr, eps_weights)
     v_model = DiffusionModel(_tiny(prediction_type="v_prediction", loss_weighting="min-snr"))
     torch.testing.assert_close(v_model.loss_weights(levels), snr.clamp(max=5.0) / (snr + 1))
-    demos = synthetic_demos(episodes=6, length=24)
-    ck = train(demos, cfg, steps=120, seed=0, progress=False, log_every=1)
-    log = [v for _, v in ck.provenance["loss_log"]]
-    assert np.mean(log[-10:]) < 0.6 * np.mean(log[:10])
+    ck = _trains(cfg)
     assert ck.config.prediction_type == "sample"
     with pytest.raises(ConfigError, match="prediction_type must be one of"):
         _tiny(prediction_type="velocity")
@@ -345,12 +351,7 @@ def test_sample_prediction_regresses_the_clean_window() -> None:
 def test_v_prediction_targets_the_velocity() -> None:
     cfg = _tiny(prediction_type="v_prediction")
     model = DiffusionModel(cfg)
-    obs, act = torch.randn(8, 6, OBS_DIM), torch.rand(8, 16, ACT_DIM) * 2 - 1
-    loss = model.compute_loss(obs, act, generator=torch.Generator().manual_seed(3))
-    g = torch.Generator().manual_seed(3)
-    k = torch.randint(0, cfg.num_train_timesteps, (8,), generator=g)
-    noise = torch.randn(act.shape, generator=g)
-    out = model.unet(model.schedule.q_sample(act, k, noise), k, model.global_condition(obs))
+    obs, act, loss, k, noise, out = _loss_and_its_draws(model)
     a = model.schedule.sqrt_alphas_cumprod[k].view(-1, 1, 1)
     s = model.schedule.sqrt_one_minus_alphas_cumprod[k].view(-1, 1, 1)
     torch.testing.assert_close(loss, ((out - (a * noise - s * act)) ** 2).mean())

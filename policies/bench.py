@@ -28,6 +28,7 @@ from policies.copilots import BatchCopilot, CopilotConfig
 from policies.diffusion.configuration import DiffusionConfig
 from policies.diffusion.modeling import DiffusionModel, DiffusionPolicy
 from policies.normalize import MinMax, Normalizer
+from policies.schedule import PREDICTION_TYPES
 
 DEFAULT_SIZES: tuple[tuple[int, ...], ...] = (
     (16, 32),
@@ -151,17 +152,23 @@ def _peer_plan(
     from diffusers import DDPMScheduler
 
     cfg = model.config
-    sched = DDPMScheduler(
-        num_train_timesteps=cfg.num_train_timesteps,
-        beta_schedule="squaredcos_cap_v2",
-        clip_sample=True,
-        prediction_type=cfg.prediction_type,
-        variance_type="fixed_small",
-    )
+    # one diffusers scheduler per way of reading the output ("hybrid" switches by level)
+    by_code = {
+        code: DDPMScheduler(
+            num_train_timesteps=cfg.num_train_timesteps,
+            beta_schedule="squaredcos_cap_v2",
+            clip_sample=True,
+            prediction_type=PREDICTION_TYPES[code],
+            variance_type="fixed_small",
+        )
+        for code in set(model.schedule.predictions)
+    }
+    sched = by_code[model.schedule.predictions[0]]
     with torch.no_grad():
         noise = torch.randn(seed.shape, generator=generator)
         x = sched.add_noise(seed, noise, torch.tensor([k_sw - 1]))
         for i, t in enumerate(range(k_sw - 1, -1, -1)):
+            sched = by_code[model.schedule.predictions[t]]
             eps = model.unet(x, torch.full((x.shape[0],), t, dtype=torch.long), cond)
             x = sched.step(eps, t, x, generator=generator).prev_sample
             if i < k_ip:

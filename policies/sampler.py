@@ -157,7 +157,7 @@ class ReverseLoop(torch.nn.Module):
     """The whole reverse loop as one module, so it can run as frozen TorchScript.
 
     Same arithmetic as the Python loop in :meth:`Sampler.plan` (both call
-    :func:`ddpm_step` and :func:`q_sample_scalar`); per-step constants come in as float lists.
+    :func:`ddpm_step` and :func:`q_sample_scalar`); per-step constants come in as lists.
     """
 
     def __init__(self, body: UnetBody) -> None:
@@ -180,7 +180,7 @@ class ReverseLoop(torch.nn.Module):
         ip_noise: torch.Tensor,
         k_ip: int,
         clip_range: float,
-        prediction: int,
+        prediction: list[int],
     ) -> torch.Tensor:
         n = len(s1)
         n_known = known.shape[1]
@@ -189,7 +189,9 @@ class ReverseLoop(torch.nn.Module):
             noise: torch.Tensor | None = None
             if i < n - 1:
                 noise = step_noise[i]
-            x = ddpm_step(x, eps, s1[i], s2[i], c0[i], c1[i], std[i], noise, clip_range, prediction)
+            x = ddpm_step(
+                x, eps, s1[i], s2[i], c0[i], c1[i], std[i], noise, clip_range, prediction[i]
+            )
             if i < k_ip and n_known > 0:
                 if i < n - 1:
                     x[:, :n_known] = q_sample_scalar(
@@ -426,5 +428,5 @@ class Sampler:
             noise.inpaint,
             k_ip,
             clip,
-            sched.prediction,
+            [sched.predictions[k] for k in levels],
         )

@@ -17,9 +17,13 @@ from dataclasses import dataclass
 import torch
 
 BETA_SCHEDULES: tuple[str, ...] = ("squaredcos_cap_v2",)
-PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "sample", "v_prediction")
-"""What the network predicts (diffusers' names): the noise ε (DDPM, the paper), the clean
-sample x0, or the velocity v = sqrt(ᾱ) ε - sqrt(1-ᾱ) x0 (Salimans & Ho 2022)."""
+PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "sample", "v_prediction", "hybrid")
+"""What the network predicts (diffusers' names for the first three): the noise ε (DDPM, the
+paper), the clean sample x0, the velocity v = sqrt(ᾱ) ε - sqrt(1-ᾱ) x0 (Salimans & Ho 2022),
+or ``hybrid``: x0 at the levels ``k >= hybrid_level`` and ε below them, so a plan from pure
+noise decides its mode on x0 estimates while a DiSCo plan from a user's seed (``k_sw <=
+hybrid_level``) runs on ε alone."""
+_CODES = {"epsilon": 0, "sample": 1, "v_prediction": 2}  # what ddpm_step takes
 
 
 class ScheduleError(ValueError):
@@ -63,6 +67,7 @@ class NoiseSchedule:
         clip_sample: bool = True,
         clip_sample_range: float = 1.0,
         prediction_type: str = "epsilon",
+        hybrid_level: int = 30,
     ) -> None:
         if num_train_timesteps < 1:
             raise ScheduleError(f"num_train_timesteps must be >= 1, got {num_train_timesteps}")
@@ -77,9 +82,20 @@ class NoiseSchedule:
                 f"unknown prediction_type {prediction_type!r}; expected one of "
                 f"{list(PREDICTION_TYPES)}"
             )
+        if not 0 <= hybrid_level <= num_train_timesteps:
+            raise ScheduleError(
+                f"hybrid_level must be in 0 … {num_train_timesteps}, got {hybrid_level}"
+            )
         self.prediction_type = prediction_type
-        self.prediction = PREDICTION_TYPES.index(prediction_type)  # the code ddpm_step takes
+        self.hybrid_level = int(hybrid_level)
         self.num_train_timesteps = int(num_train_timesteps)
+        self.predictions: list[int] = [
+            (1 if k >= self.hybrid_level else 0)
+            if prediction_type == "hybrid"
+            else _CODES[prediction_type]
+            for k in range(self.num_train_timesteps)
+        ]
+        """Per level, how :func:`ddpm_step` reads the network's output (0 ε, 1 x0, 2 v)."""
         self.clip_sample = bool(clip_sample)
         self.clip_sample_range = float(clip_sample_range)
         self.betas = squaredcos_cap_v2_betas(self.num_train_timesteps)
@@ -165,7 +181,8 @@ class NoiseSchedule:
     ) -> torch.Tensor:
         """One reverse DDPM step from level ``k`` to ``k-1`` given the network's output ``eps``.
 
-        x0 is estimated from the output (ε, x0 itself or v, by ``prediction_type``), clipped
+        x0 is estimated from the output (ε, x0 itself or v, by ``prediction_type`` and, for
+        ``hybrid``, by the level), clipped
         to ``±clip_sample_range``, and the posterior mean plus
         ``std_k · z`` is returned. ``z`` is ``noise`` if given, else drawn from ``generator``
         (only for ``k > 0``; level 0 adds no noise).
@@ -183,7 +200,7 @@ class NoiseSchedule:
             c.std,
             noise if k > 0 else None,
             self.clip_sample_range if self.clip_sample else -1.0,
-            self.prediction,
+            self.predictions[k],
         )
 
     def target(self, x0: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
@@ -192,6 +209,9 @@ class NoiseSchedule:
             return noise
         if self.prediction_type == "sample":
             return x0
+        if self.prediction_type == "hybrid":
+            rows = (k >= self.hybrid_level).reshape((-1,) + (1,) * (x0.dim() - 1))
+            return torch.where(rows, x0, noise)
         a, s = self._row_coefficients(k, x0)
         return a * noise - s * x0
 

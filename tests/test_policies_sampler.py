@@ -95,6 +95,21 @@ def test_one_reverse_step_with_other_predictions_matches_diffusers(k: int, kind:
         torch.testing.assert_close(ours.target(x, x0, ks), ref.get_velocity(x, x0, ks))
 
 
+@pytest.mark.parametrize("k", [99, 30, 29, 0])
+def test_hybrid_reads_x0_from_its_switch_level_up_and_eps_below(k: int) -> None:
+    ours = NoiseSchedule(K, prediction_type="hybrid", hybrid_level=30)
+    ref = _diffusers("sample" if k >= 30 else "epsilon")
+    g = torch.Generator().manual_seed(k)
+    x, out = 2 * torch.randn(3, P, A, generator=g), 1.5 * torch.randn(3, P, A, generator=g)
+    a = ours.step(out, k, x, generator=torch.Generator().manual_seed(7))
+    b = ref.step(out, k, x, generator=torch.Generator().manual_seed(7)).prev_sample
+    torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
+    ks = torch.tensor([k, 0, 99])
+    target = ours.target(x, out, ks)  # rows at levels >= 30 regress x0, the others ε
+    torch.testing.assert_close(target[0], x[0] if k >= 30 else out[0])
+    torch.testing.assert_close(target[1:], torch.stack([out[1], x[2]]))
+
+
 def test_schedule_rejects_bad_levels() -> None:
     s = NoiseSchedule(K)
     with pytest.raises(ScheduleError, match="outside"):
@@ -105,9 +120,20 @@ def test_schedule_rejects_bad_levels() -> None:
         NoiseSchedule(K, beta_schedule="linear")
     with pytest.raises(ScheduleError, match="prediction_type"):
         NoiseSchedule(K, prediction_type="velocity")
+    with pytest.raises(ScheduleError, match="hybrid_level"):
+        NoiseSchedule(K, prediction_type="hybrid", hybrid_level=-1)
 
 
 # ------------------------------------------------------------------------- diffusers equivalence
+def _diffusers_by_level(schedule: NoiseSchedule) -> list[DDPMScheduler]:
+    """Per level, the diffusers scheduler reading the output as ``schedule`` reads it there
+    (one type throughout, or for ``hybrid`` "sample" from ``hybrid_level`` up, "epsilon" below)."""
+    if schedule.prediction_type != "hybrid":
+        return [_diffusers(schedule.prediction_type)] * K
+    eps, x0 = _diffusers("epsilon"), _diffusers("sample")
+    return [x0 if k >= schedule.hybrid_level else eps for k in range(K)]
+
+
 def _diffusers_disco(
     model: DiffusionModel,
     cond: torch.Tensor,
@@ -120,7 +146,8 @@ def _diffusers_disco(
 
     Returns the trajectory and the same noise as a PlanNoise for our sampler.
     """
-    ref = _diffusers(model.config.prediction_type)
+    refs = _diffusers_by_level(model.schedule)
+    ref = refs[k_sw - 1]
     g = torch.Generator().manual_seed(gen_seed)
     forward = torch.randn(seed.shape, generator=g)
     step_gen = torch.Generator().manual_seed(gen_seed + 1)
@@ -132,6 +159,7 @@ def _diffusers_disco(
     with torch.no_grad():
         for i, t in enumerate(range(k_sw - 1, -1, -1)):
             eps = model.predict_noise(x, t, cond)
+            ref = refs[t]
             x = ref.step(eps, t, x, generator=step_gen).prev_sample
             if i < k_ip:
                 if t - 1 >= 0:
@@ -172,8 +200,8 @@ def test_sampler_reproduces_the_diffusers_trajectory(
         torch.testing.assert_close(out, traj[-1], rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("kind", ["sample", "v_prediction"])
-@pytest.mark.parametrize("k_sw,k_ip", [(30, 15), (100, 0)])
+@pytest.mark.parametrize("kind", ["sample", "v_prediction", "hybrid"])
+@pytest.mark.parametrize("k_sw,k_ip", [(30, 15), (100, 0), (45, 20)])
 def test_other_predictions_reproduce_the_diffusers_trajectory(
     k_sw: int, k_ip: int, kind: str
 ) -> None:

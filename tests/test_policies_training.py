@@ -300,10 +300,10 @@ def _loss_and_its_draws(
     return obs, act, loss, k, noise, out
 
 
-def _trains(cfg: DiffusionConfig) -> Checkpoint:
+def _trains(cfg: DiffusionConfig, steps: int = 120) -> Checkpoint:
     """Train ``cfg`` on tiny synthetic demos; the logged loss must fall by 40 %."""
     demos = synthetic_demos(episodes=6, length=24)
-    ck = train(demos, cfg, steps=120, seed=0, progress=False, log_every=1)
+    ck = train(demos, cfg, steps=steps, seed=0, progress=False, log_every=1)
     log = [v for _, v in ck.provenance["loss_log"]]
     assert np.mean(log[-10:]) < 0.6 * np.mean(log[:10])
     return ck
@@ -355,6 +355,29 @@ def test_v_prediction_targets_the_velocity() -> None:
     a = model.schedule.sqrt_alphas_cumprod[k].view(-1, 1, 1)
     s = model.schedule.sqrt_one_minus_alphas_cumprod[k].view(-1, 1, 1)
     torch.testing.assert_close(loss, ((out - (a * noise - s * act)) ** 2).mean())
+
+
+def test_hybrid_prediction_targets_x0_at_the_high_levels_and_eps_below() -> None:
+    cfg = _tiny(prediction_type="hybrid", hybrid_level=40)
+    model = DiffusionModel(cfg)
+    obs, act, loss, k, noise, out = _loss_and_its_draws(model)
+    high = (k >= 40).view(-1, 1, 1)
+    assert high.any() and (~high).any()  # these draws fall on both sides of the switch
+    torch.testing.assert_close(loss, ((out - torch.where(high, act, noise)) ** 2).mean())
+    # min-SNR weighs each level as its own prediction type would
+    levels = torch.arange(cfg.num_train_timesteps)
+    hybrid = DiffusionModel(
+        _tiny(prediction_type="hybrid", hybrid_level=40, loss_weighting="min-snr")
+    )
+    eps_w = DiffusionModel(_tiny(loss_weighting="min-snr")).loss_weights(levels)
+    x0_w = DiffusionModel(_tiny(prediction_type="sample", loss_weighting="min-snr")).loss_weights(
+        levels
+    )
+    torch.testing.assert_close(hybrid.loss_weights(levels), torch.cat([eps_w[:40], x0_w[40:]]))
+    ck = _trains(cfg, steps=300)  # the two targets' losses differ in scale: a noisier log
+    assert (ck.config.prediction_type, ck.config.hybrid_level) == ("hybrid", 40)
+    with pytest.raises(ConfigError, match="hybrid_level must be in 0"):
+        _tiny(prediction_type="hybrid", hybrid_level=101)
 
 
 def test_configs_saved_before_the_training_options_load_with_the_old_behaviour() -> None:

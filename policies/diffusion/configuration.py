@@ -60,10 +60,12 @@ class DiffusionConfig:
     clip_sample: bool = True
     clip_sample_range: float = 1.0
     # What the network predicts: "epsilon" (the noise; DDPM and the paper), "sample" (the
-    # clean window x0) or "v_prediction". Measured on the arm tasks (README): x0 lifts the
-    # autonomous policy but takes DiSCo's repair of a corrupted pilot away, so every shipped
-    # checkpoint keeps "epsilon".
+    # clean window x0), "v_prediction", or "hybrid" (x0 at levels >= hybrid_level, ε below;
+    # the default level round(0.3 K) keeps a DiSCo plan at the paper's γ = 0.3 on ε alone).
+    # Measured on the arm tasks (README): x0 lifts the autonomous policy but takes DiSCo's
+    # repair of a corrupted pilot away.
     prediction_type: str = "epsilon"
+    hybrid_level: int = 30
     # Per-level weight of the training MSE: "uniform" (DDPM's simple loss) or "min-snr" —
     # min(SNR_k, γ) / SNR_k on the ε-MSE (Hang et al. 2023; the equivalent weight for x0 and v,
     # see DiffusionModel.loss_weights), which stops the nearly noise-free levels from
@@ -237,6 +239,11 @@ class DiffusionConfig:
             self.prediction_type in PREDICTION_TYPES,
             f"prediction_type must be one of {list(PREDICTION_TYPES)}, got "
             f"{self.prediction_type!r}",
+        )
+        need(
+            0 <= self.hybrid_level <= self.num_train_timesteps,
+            f"hybrid_level must be in 0 … num_train_timesteps ({self.num_train_timesteps}), "
+            f"got {self.hybrid_level}",
         )
         need(self.clip_sample_range > 0, "clip_sample_range must be > 0")
         need(

@@ -286,6 +286,7 @@ class DiffusionModel(nn.Module):
             config.clip_sample,
             config.clip_sample_range,
             config.prediction_type,
+            config.hybrid_level,
         )
 
     def global_condition(self, obs: torch.Tensor) -> torch.Tensor:
@@ -331,17 +332,16 @@ class DiffusionModel(nn.Module):
 
         min-SNR-γ (Hang et al. 2023) for ε-prediction is min(SNR, γ) / SNR; the x0-MSE is the
         ε-MSE over SNR and the v-MSE the ε-MSE times (SNR + 1) / SNR, so the same weighting is
-        min(SNR, γ) on the x0-MSE and min(SNR, γ) / (SNR + 1) on the v-MSE.
+        min(SNR, γ) on the x0-MSE and min(SNR, γ) / (SNR + 1) on the v-MSE (``hybrid``: each
+        level by what it predicts).
         """
         if self.config.loss_weighting == "uniform":
             return torch.ones(k.shape, dtype=torch.float32)
         ab = self.schedule.alphas_cumprod[k]
         snr = ab / (1 - ab)
         clamped = snr.clamp(max=self.config.min_snr_gamma)
-        kind = self.schedule.prediction_type
-        return (
-            clamped if kind == "sample" else clamped / (snr + 1 if kind == "v_prediction" else snr)
-        )
+        code = torch.tensor(self.schedule.predictions)[k]  # 0 ε, 1 x0, 2 v per row
+        return torch.where(code == 1, clamped, clamped / torch.where(code == 2, snr + 1, snr))
 
 
 # --------------------------------------------------------------------------------------- policy

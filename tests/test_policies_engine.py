@@ -444,13 +444,16 @@ model = DiffusionModel(DiffusionConfig(obs_dim=5, action_dim=3, down_dims=(32, 6
 engine = E.ChannelsLastBody(model.unet.body, E.load_kernels())  # not create(): glibc as is
 x = torch.randn(400, model.config.horizon, 3)
 film = torch.randn(400, model.unet.film_dim)
-def faults():
+def faults():  # per forward, the fewest of three rounds (a loaded machine adds stray faults)
+    rounds = []
     with torch.inference_mode():
         engine(x, film)
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         for _ in range(3):
-            engine(x, film)
-    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) // 3
+            before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+            for _ in range(3):
+                engine(x, film)
+            rounds.append((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) // 3)
+    return min(rounds)
 default = faults()
 assert E.keep_freed_memory(), E.kernel_status()
 print(default, faults())

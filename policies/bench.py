@@ -28,7 +28,7 @@ from policies.copilots import BatchCopilot, CopilotConfig
 from policies.diffusion.configuration import DiffusionConfig
 from policies.diffusion.modeling import DiffusionModel, DiffusionPolicy
 from policies.normalize import MinMax, Normalizer
-from policies.schedule import PREDICTION_TYPES
+from policies.schedule import OUTPUT_CODES
 
 DEFAULT_SIZES: tuple[tuple[int, ...], ...] = (
     (16, 32),
@@ -153,12 +153,13 @@ def _peer_plan(
 
     cfg = model.config
     # one diffusers scheduler per way of reading the output ("hybrid" switches by level)
+    type_of = {code: name for name, code in OUTPUT_CODES.items()}
     by_code = {
         code: DDPMScheduler(
             num_train_timesteps=cfg.num_train_timesteps,
             beta_schedule="squaredcos_cap_v2",
             clip_sample=True,
-            prediction_type=PREDICTION_TYPES[code],
+            prediction_type=type_of[code],
             variance_type="fixed_small",
         )
         for code in set(model.schedule.predictions)

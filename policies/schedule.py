@@ -23,7 +23,8 @@ paper), the clean sample x0, the velocity v = sqrt(ᾱ) ε - sqrt(1-ᾱ) x0 (Sal
 or ``hybrid``: x0 at the levels ``k >= hybrid_level`` and ε below them, so a plan from pure
 noise decides its mode on x0 estimates while a DiSCo plan from a user's seed (``k_sw <=
 hybrid_level``) runs on ε alone."""
-_CODES = {"epsilon": 0, "sample": 1, "v_prediction": 2}  # what ddpm_step takes
+OUTPUT_CODES: dict[str, int] = {"epsilon": 0, "sample": 1, "v_prediction": 2}
+"""How :func:`ddpm_step` reads the network's output, by diffusers' prediction type."""
 
 
 class ScheduleError(ValueError):
@@ -92,7 +93,7 @@ class NoiseSchedule:
         self.predictions: list[int] = [
             (1 if k >= self.hybrid_level else 0)
             if prediction_type == "hybrid"
-            else _CODES[prediction_type]
+            else OUTPUT_CODES[prediction_type]
             for k in range(self.num_train_timesteps)
         ]
         """Per level, how :func:`ddpm_step` reads the network's output (0 ε, 1 x0, 2 v)."""

@@ -30,7 +30,7 @@ from policies.diffusion.configuration import POLICY_KINDS, DiffusionConfig
 from policies.diffusion.modeling import DiffusionModel
 from policies.normalize import Normalizer
 from sim.demos import Demos, load_demos
-from sim.version import code_version
+from sim.version import code_version, library_versions
 
 
 class TrainingError(ValueError):
@@ -207,6 +207,7 @@ def train(
         "final_loss": loss_log[-1][1],
         "loss_log": loss_log,
         "code_version": code_version(),
+        "libraries": library_versions(),
     }
     return Checkpoint(config, normalizer, ema.state_dict(), provenance)
 

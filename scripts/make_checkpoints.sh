@@ -6,13 +6,18 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DISCO=${DISCO:-.venv/bin/disco}
-declare -A EPISODES=([intersection]=400 [block-choice]=800 [drawers]=320)
+declare -A EPISODES=([intersection]=400 [block-choice]=4800 [drawers]=960)
 # Executed-action noise of the demos (DART-style state diversity; labels stay the expert's):
 # 0.25 on the intersection and Block Choice, where the corrupted pilot drives far from the
 # expert's path (with 0.1, DiSCo at beta = 0 crashed in 56 % of corrupted intersection episodes,
 # and on Block Choice it stalled in 25 %; README "Where the copilots stand").
 declare -A NOISE=([intersection]=0.25 [block-choice]=0.25 [drawers]=0.1)
 declare -A DIFFUSION_STEPS=([intersection]=8000 [block-choice]=20000 [drawers]=10000)
+# The arm tasks' diffusion networks predict the clean window x0 instead of the noise: with the
+# epsilon target their autonomous policies stayed far below the bars (Block Choice 0.15, Drawers
+# 0.30), with x0 and six / three times the demos they meet them (README "Where the copilots
+# stand"). The intersection keeps the paper's epsilon.
+declare -A DIFFUSION_SET=([intersection]="" [block-choice]="prediction_type=sample" [drawers]="prediction_type=sample")
 STATE_STEPS=${STATE_STEPS:-4000}
 PYTHON=${PYTHON:-.venv/bin/python}
 for task in intersection block-choice drawers; do
@@ -32,8 +37,10 @@ for task in intersection block-choice drawers; do
   fi
 done
 for task in intersection block-choice drawers; do
+  extra=()
+  if [ -n "${DIFFUSION_SET[$task]}" ]; then extra=(--set "${DIFFUSION_SET[$task]}"); fi
   "$DISCO" train "$task" --policy diffusion --demos "demos/$task.npz" \
-    --steps "${DIFFUSION_STEPS[$task]}" --seed 0 --threads 1 --out policies/checkpoints/
+    --steps "${DIFFUSION_STEPS[$task]}" --seed 0 --threads 1 "${extra[@]}" --out policies/checkpoints/
   "$DISCO" train "$task" --policy state-based --demos "demos/$task.npz" --steps "$STATE_STEPS" \
     --seed 0 --threads 1 --out policies/checkpoints/
 done

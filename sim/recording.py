@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from sim.demos import Demos
 from sim.tasks import balanced_goals, make_env, make_expert, task_spec
-from sim.version import code_version
+from sim.version import code_version, library_versions
 
 DEFAULT_EPISODES: dict[str, int] = {"intersection": 400, "block-choice": 200, "drawers": 120}
 
@@ -94,6 +94,7 @@ def record_demos(
         "noise": noise,
         "control_dt": spec.control_dt,
         "code_version": code_version(),
+        "libraries": library_versions(),
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
     }
     return Demos.from_episodes(kept, goals_out, seeds_out, outcomes, meta)

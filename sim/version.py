@@ -1,4 +1,4 @@
-"""The code version stamped into every artefact (demos, checkpoints, results)."""
+"""The code and library versions stamped into every artefact (demos, checkpoints, results)."""
 
 from __future__ import annotations
 
@@ -34,3 +34,24 @@ def code_version() -> str:
     except (OSError, subprocess.SubprocessError):
         return base
     return f"{base}+g{sha}{'.dirty' if dirty else ''}" if sha else base
+
+
+#: The libraries whose numerics decide what a recording or a training run produces: MuJoCo and
+#: mink (with its QP solver) step the arm, numpy draws the noise, torch trains the network.
+NUMERIC_LIBRARIES = ("numpy", "mujoco", "mink", "qpsolvers", "daqp", "torch")
+
+
+@cache
+def library_versions() -> dict[str, str]:
+    """Installed versions of :data:`NUMERIC_LIBRARIES` (``"missing"`` for one not installed).
+
+    Recorded beside :func:`code_version` because a fresh install of a newer MuJoCo or mink can
+    change a demo file made with the same command and seed (measured: the Drawers demos).
+    """
+    out: dict[str, str] = {}
+    for name in NUMERIC_LIBRARIES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "missing"
+    return out

@@ -9,6 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -40,6 +41,7 @@ def test_record_save_load_roundtrip(tmp_path: Path) -> None:
     np.testing.assert_array_equal(back.actions, demos.actions)
     assert back.meta["task"] == "intersection" and back.meta["seed"] == 3
     assert back.meta["obs_fields"][0] == "x" and "code_version" in back.meta
+    assert back.meta["libraries"]["mujoco"] == mujoco.__version__
     obs, act = back.episode(1)
     assert len(obs) == len(act) == back.episode_ends[1] - back.episode_ends[0]
 

@@ -160,6 +160,7 @@ def test_checkpoint_round_trip(trained: Checkpoint, tmp_path: Path) -> None:
     ]
     for key in ("seed", "steps", "final_loss", "code_version", "created", "demo_arrays_sha256"):
         assert key in prov
+    assert prov["libraries"]["torch"] == torch.__version__
     obs = torch.zeros(2, 6, OBS_DIM)
     a = trained.policy(fast=False).predict_action_chunk(
         obs, generator=torch.Generator().manual_seed(1)

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 from matplotlib.image import imread
 
 import study.simeval.jobs as jobs_module
@@ -122,6 +123,7 @@ def test_two_by_two_sweep_end_to_end(full: tuple[Path, dict[str, Any]]) -> None:
     assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100
     manifest = json.loads((out / "sweep.json").read_text())
     assert manifest["shared"]["episodes"] == EPISODES and manifest["shared"]["beta"] == 0.0
+    assert manifest["libraries"]["torch"] == torch.__version__
     top = max(float(r["success_rate"]) for r in rows)
     assert result["best"] and all(b["success_rate"] == top for b in result["best"])
 

@@ -29,7 +29,7 @@ from typing import Any
 
 from analysis import compare_groups
 from policies.copilots import SEEDINGS, CopilotConfig
-from sim.version import code_version
+from sim.version import code_version, library_versions
 from study.simeval.conditions import (
     TASK_MEASURES,
     Condition,
@@ -288,7 +288,12 @@ def sweep(
     )["diffusion"]
     shared = spec.shared(checkpoint)
     _check_manifest(out, shared)
-    manifest = {"shared": shared, "checkpoint": checkpoint, "code_version": code_version()}
+    manifest = {
+        "shared": shared,
+        "checkpoint": checkpoint,
+        "code_version": code_version(),
+        "libraries": library_versions(),
+    }
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
     copy = snapshot({"diffusion": checkpoint}, out)["diffusion"]  # what every cell reads
     store = CellStore(out / CELLS, spec.task)

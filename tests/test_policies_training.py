@@ -409,3 +409,35 @@ def test_wrongly_typed_config_values_are_config_errors(override: dict, match: st
     with pytest.raises(ConfigError, match=match):
         _tiny(**override)
     assert _tiny(lr=1, pad_after=2).lr == 1  # an int where a float is expected is fine
+
+
+def _recipe() -> dict[str, dict[str, str]]:
+    """The ``declare -A NAME=([task]=value ...)`` tables of scripts/make_checkpoints.sh."""
+    import re
+
+    text = (Path(__file__).parents[1] / "scripts" / "make_checkpoints.sh").read_text()
+    tables = {}
+    for name, body in re.findall(r"^declare -A (\w+)=\((.*)\)$", text, re.M):
+        tables[name] = dict(re.findall(r'\[([\w-]+)\]="?([^"\s\]]*)"?', body))
+    tables["STATE_STEPS"] = {"all": re.search(r"STATE_STEPS=\$\{STATE_STEPS:-(\d+)\}", text)[1]}
+    return tables
+
+
+@pytest.mark.parametrize("task", ["intersection", "block-choice", "drawers"])
+def test_shipped_checkpoints_were_made_by_the_committed_recipe(task: str) -> None:
+    # A recipe change in make_checkpoints.sh without retrained checkpoints (or the reverse)
+    # would leave the README's "made by this command" untrue.
+    from policies.checkpoint import default_checkpoint_path
+
+    recipe = _recipe()
+    want_type = dict(s.split("=") for s in [recipe["DIFFUSION_SET"][task]] if s)
+    for kind, steps in (
+        ("diffusion", recipe["DIFFUSION_STEPS"][task]),
+        ("state-based", recipe["STATE_STEPS"]["all"]),
+    ):
+        ck = load_checkpoint(default_checkpoint_path(task, kind), kind=kind, task=task)
+        prov = ck.provenance
+        assert (prov["task"], prov["seed"], prov["steps"]) == (task, 0, int(steps))
+        assert prov["demo_episodes"] == int(recipe["EPISODES"][task])
+        own = want_type if kind == "diffusion" else {}
+        assert ck.config.prediction_type == own.get("prediction_type", "epsilon")

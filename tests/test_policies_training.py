@@ -441,3 +441,16 @@ def test_shipped_checkpoints_were_made_by_the_committed_recipe(task: str) -> Non
         assert prov["demo_episodes"] == int(recipe["EPISODES"][task])
         own = want_type if kind == "diffusion" else {}
         assert ck.config.prediction_type == own.get("prediction_type", "epsilon")
+
+
+@pytest.mark.parametrize("task", ["block-choice", "drawers"])
+def test_shipped_epsilon_alternatives_were_made_by_the_committed_recipe(task: str) -> None:
+    from policies.checkpoint import SHIPPED_DIR
+
+    recipe = _recipe()
+    path = SHIPPED_DIR / "epsilon" / f"{task}-diffusion.pt"
+    ck = load_checkpoint(path, kind="diffusion", task=task)
+    prov = ck.provenance
+    assert (prov["seed"], prov["steps"]) == (0, int(recipe["DIFFUSION_STEPS"][task]))
+    assert prov["demo_episodes"] == int(recipe["EPSILON_EPISODES"][task])
+    assert ck.config.prediction_type == "epsilon"

@@ -14,17 +14,18 @@ declare -A EPISODES=([intersection]=400 [block-choice]=4800 [drawers]=960)
 # expert's path (with 0.1, DiSCo at beta = 0 crashed in 56 % of corrupted intersection episodes,
 # and on Block Choice it stalled in 25 %; README "Where the copilots stand").
 declare -A NOISE=([intersection]=0.25 [block-choice]=0.25 [drawers]=0.1)
-declare -A DIFFUSION_STEPS=([intersection]=8000 [block-choice]=20000 [drawers]=10000)
+declare -A DIFFUSION_STEPS=([intersection]=8000 [block-choice]=40000 [drawers]=10000)
 # The arm tasks' diffusion networks predict the clean window x0 instead of the noise: with the
 # epsilon target their autonomous policies stayed far below the bars (Block Choice 0.15, Drawers
-# 0.30), with x0 and six / three times the demos they meet them (README "Where the copilots
-# stand"). The intersection keeps the paper's epsilon.
+# 0.30), with x0, six / three times the demos and (Block Choice) 40,000 steps they meet them
+# (README "Where the copilots stand"). The intersection keeps the paper's epsilon.
 declare -A DIFFUSION_SET=([intersection]="" [block-choice]="prediction_type=sample" [drawers]="prediction_type=sample")
 STATE_STEPS=${STATE_STEPS:-4000}
 # The arm tasks' epsilon alternatives (policies/checkpoints/epsilon/): the diffusion checkpoints
 # shipped before x0, on fewer demos; DiSCo repairs a corrupted pilot more with them and their
 # autonomous policies miss the bars (README "Where the copilots stand").
 declare -A EPSILON_EPISODES=([block-choice]=800 [drawers]=320)
+declare -A EPSILON_STEPS=([block-choice]=20000 [drawers]=10000)
 
 # demos TASK EPISODES PATH: record the demos unless PATH holds a file of this recipe already.
 demos() {
@@ -60,5 +61,5 @@ for task in intersection block-choice drawers; do
 done
 for task in block-choice drawers; do
   "$DISCO" train "$task" --policy diffusion --demos "demos/$task-${EPSILON_EPISODES[$task]}.npz" \
-    --steps "${DIFFUSION_STEPS[$task]}" --seed 0 --threads 1 --out policies/checkpoints/epsilon/
+    --steps "${EPSILON_STEPS[$task]}" --seed 0 --threads 1 --out policies/checkpoints/epsilon/
 done

@@ -451,6 +451,6 @@ def test_shipped_epsilon_alternatives_were_made_by_the_committed_recipe(task: st
     path = SHIPPED_DIR / "epsilon" / f"{task}-diffusion.pt"
     ck = load_checkpoint(path, kind="diffusion", task=task)
     prov = ck.provenance
-    assert (prov["seed"], prov["steps"]) == (0, int(recipe["DIFFUSION_STEPS"][task]))
+    assert (prov["seed"], prov["steps"]) == (0, int(recipe["EPSILON_STEPS"][task]))
     assert prov["demo_episodes"] == int(recipe["EPSILON_EPISODES"][task])
     assert ck.config.prediction_type == "epsilon"

@@ -177,6 +177,21 @@ def test_virtual_clock_plays_each_plan_from_t_plus_d_by_absolute_frame(
     assert last["plans_requested"] == 7 and last["frames"] == 40
 
 
+def test_autonomous_with_no_delay_never_executes_the_user(disco_ckpt: Checkpoint) -> None:
+    # gamma 1, rho 0, beta 0 and D = 0 is the autonomous policy the README's bars are judged on:
+    # with D > 0 the warm-up frames execute the pilot's action, which can tell the policy the goal.
+    def run(user_seed: int, delay: int) -> np.ndarray:
+        cop = _disco(disco_ckpt, gamma=1.0, rho=0.0, beta=0.0, inference_delay=delay, seed=3)
+        obs, _ = _inputs(12)
+        _, user = _inputs(12, seed=user_seed)
+        cop.reset(obs[0])
+        return np.stack([cop.step(obs[f], user[f])[0] for f in range(12)])
+
+    # the seed noised to level K - 1 keeps sqrt(alpha_bar) of itself: ~1e-5 in the actions
+    np.testing.assert_allclose(run(1, 0), run(2, 0), atol=1e-4)
+    assert np.abs(run(1, 2)[:2] - run(2, 2)[:2]).max() > 0.1  # the D = 2 warm-up frames
+
+
 def test_gamma_zero_replays_the_user_centric_seed(disco_ckpt: Checkpoint) -> None:
     """γ = 0: the plan is the seed, so frame f plays u at its plan's request frame."""
     _, user = _inputs(30)

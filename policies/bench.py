@@ -1,9 +1,10 @@
-"""Latency benchmarks for the copilots (run by hand, briefly; nothing here runs in tests).
+"""Latency benchmarks for the copilots (run by hand; tests check what they report, not times).
 
 ``bench_copilot()`` times what the study needs in real time — one DiSCo plan (K = 100, ρ = 1,
 P = 16, 7-D actions, batch 1) at γ = 0.3 and γ = 1, one State-Based Copilot frame — plus the
 network's FLOPs, the throughput achieved, and the speed-up over a peer recipe (diffusers'
-``DDPMScheduler`` loop around the same network, eager, the same steps and inpainting).
+``DDPMScheduler`` loop around the same network, eager, the same steps and inpainting; the
+two timed in alternation, plan by plan).
 ``network_size_table()`` times one denoiser forward for several widths. Weights are random
 (latency does not depend on them) unless a checkpoint is given.
 
@@ -94,6 +95,24 @@ def _time(fn: Callable[[], Any], n: int, warm: int = 5) -> list[float]:
         t0 = time.perf_counter()
         fn()
         out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def _time_interleaved(fns: Sequence[Callable[[], Any]], n: int, warm: int = 2) -> list[list[float]]:
+    """Times of each of ``fns`` run in turn ``n`` times (ms), so drift hits all of them alike.
+
+    The machines we measure on change speed by up to a third within minutes; timing one recipe
+    after the other let that drift into their ratio (peer ratios 1.6–3.6 on one machine).
+    """
+    for _ in range(warm):
+        for fn in fns:
+            fn()
+    out: list[list[float]] = [[] for _ in fns]
+    for _ in range(n):
+        for times, fn in zip(out, fns, strict=True):
+            t0 = time.perf_counter()
+            fn()
+            times.append((time.perf_counter() - t0) * 1e3)
     return out
 
 
@@ -273,17 +292,14 @@ def bench_copilot(
         cond = torch.randn(1, pc.global_cond_dim)
         seed_t = torch.rand(1, pc.horizon, pc.action_dim) * 2 - 1
         gen = torch.Generator().manual_seed(seed)
-        peer = _time(
-            lambda: _peer_plan(policy.model, cond, seed_t, k_sw, k_sw, pc.n_obs_steps, gen),
-            max(20, n_plans // 2),
-            warm=2,
-        )
-        ours = _time(
-            lambda: policy.sampler.plan(
-                cond, seed_t, k_sw=k_sw, k_ip=k_sw, n_known=pc.n_obs_steps, generator=gen
+        peer, ours = _time_interleaved(
+            (
+                lambda: _peer_plan(policy.model, cond, seed_t, k_sw, k_sw, pc.n_obs_steps, gen),
+                lambda: policy.sampler.plan(
+                    cond, seed_t, k_sw=k_sw, k_ip=k_sw, n_known=pc.n_obs_steps, generator=gen
+                ),
             ),
             max(20, n_plans // 2),
-            warm=2,
         )
         result["peer_plan_gamma0.3_p50_ms"] = percentiles(peer)[0]
         result["peer_ratio"] = percentiles(peer)[0] / percentiles(ours)[0]

@@ -242,6 +242,8 @@ def bench_copilot(
     ``achieved_gflops``, ``peer_ratio`` (peer time / ours; None without diffusers),
     ``peak_rss_mb``, plus the settings used.
     """
+    if threads < 1 or n_plans < 1:
+        raise ValueError(f"threads and plans must be >= 1, got {threads}, {n_plans}")
     torch.set_num_threads(threads)
     if checkpoint is not None:
         ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)

@@ -143,6 +143,8 @@ def train(
     """
     if steps < 1:
         raise TrainingError(f"steps must be >= 1, got {steps}")
+    if threads is not None and threads < 1:
+        raise TrainingError(f"threads must be >= 1, got {threads}")
     obs_dim, action_dim = int(demos.obs.shape[1]), int(demos.actions.shape[1])
     if config is None:
         config = DiffusionConfig.for_kind(kind, obs_dim, action_dim)

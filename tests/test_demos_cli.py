@@ -132,6 +132,8 @@ def test_cli_evaluate_takes_the_real_time_settings() -> None:
         (("evaluate", "intersection", "--copilot", "disco", "--replan", "0"), "replan_interval"),
         (("evaluate", "intersection", "--copilot", "disco", "--delay", "-1"), "inference_delay"),
         (("serve", "--port", "-5"), "port"),
+        (("bench", "copilot", "--threads", "0"), "threads and plans must be >= 1"),
+        (("bench", "copilot", "--plans", "-1"), "threads and plans must be >= 1"),
     ],
 )
 def test_cli_bad_input_is_one_line_exit_2(args: tuple[str, ...], message: str) -> None:

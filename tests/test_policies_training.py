@@ -116,6 +116,8 @@ def test_training_rejects_mismatched_dims() -> None:
         train(demos, _tiny(), steps=1, progress=False)
     with pytest.raises(TrainingError, match="steps"):
         train(demos, None, steps=0, progress=False)
+    with pytest.raises(TrainingError, match="threads"):
+        train(demos, None, steps=1, threads=0, progress=False)
 
 
 def test_config_validation() -> None:

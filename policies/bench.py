@@ -119,7 +119,8 @@ def _time_interleaved(fns: Sequence[Callable[[], Any]], n: int, warm: int = 2) -
 def time_forward(
     config: DiffusionConfig, threads: int = 2, n: int = 200, seed: int = 0
 ) -> dict[str, float]:
-    """Latency of one denoiser step (fast body) and one eager full forward, batch 1."""
+    """Latency of one denoiser step, batch 1: the live path's (the fused C loop's forward;
+    None without the kernels), the frozen TorchScript body's and one eager full forward."""
     torch.set_num_threads(threads)
     policy = _random_policy(config, seed)
     model = policy.model
@@ -131,9 +132,13 @@ def time_forward(
     with torch.inference_mode():
         fast = percentiles(_time(lambda: sampler._body(x, film), n))
         eager = percentiles(_time(lambda: model.unet(x, k, cond), n))
+    loop = sampler.live_loop()
+    fused = percentiles(_time(lambda: loop.forward(x, film), n)) if loop else (None, None)
     return {
         "params_k": sum(p.numel() for p in model.parameters()) / 1e3,
         "mflops": forward_flops(model) / 1e6,
+        "fused_p50_ms": fused[0],
+        "fused_p99_ms": fused[1],
         "fast_p50_ms": fast[0],
         "fast_p99_ms": fast[1],
         "eager_p50_ms": eager[0],
@@ -154,6 +159,8 @@ def network_size_table(
         cfg = DiffusionConfig(obs_dim=obs_dim, action_dim=action_dim, down_dims=dims)
         row: dict[str, Any] = {"down_dims": dims, **time_forward(cfg, threads, n)}
         row["plan30_est_ms"] = 30 * row["fast_p50_ms"]
+        if row["fused_p50_ms"] is not None:
+            row["plan30_fused_est_ms"] = 30 * row["fused_p50_ms"]
         rows.append(row)
     return rows
 
@@ -240,7 +247,7 @@ def bench_copilot(
     Keys: ``disco_plan_gamma0.3_p50_ms``, ``disco_plan_gamma0.3_p99_ms``,
     ``disco_plan_gamma1_p99_ms``, ``state_based_step_p99_ms``, ``forward_mflops``,
     ``achieved_gflops``, ``peer_ratio`` (peer time / ours; None without diffusers),
-    ``peak_rss_mb``, plus the settings used.
+    ``peak_rss_mb``, plus the settings used and ``plan_path``, the path a live plan took.
     """
     if threads < 1 or n_plans < 1:
         raise ValueError(f"threads and plans must be >= 1, got {threads}, {n_plans}")
@@ -273,6 +280,11 @@ def bench_copilot(
     mflops = forward_flops(policy.model) / 1e6
     result: dict[str, Any] = {
         "threads": threads,
+        "plan_path": (
+            "fused C loop (one thread)"
+            if policy.sampler.live_loop() is not None
+            else "frozen TorchScript"
+        ),
         "down_dims": pc.down_dims,
         "params": sum(p.numel() for p in policy.model.parameters()),
         "disco_plan_gamma0.3_p50_ms": p03[0],

@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from policies.diffusion.engine import ChannelsLastBody
+from policies.diffusion.loop import FusedReverseLoop
 from policies.diffusion.modeling import DiffusionModel, UnetBody
 from policies.schedule import ddpm_step, q_sample_scalar
 
@@ -49,9 +50,10 @@ MKLDNN_MIN_BATCH = 12
 #: Batch size from which a fast sampler runs its body on the channels-last engine with fused
 #: kernels (:mod:`policies.diffusion.engine`) instead of the frozen TorchScript loop. Measured
 #: (intersection network, 30-step plan, one thread): batch 4: 18 vs 30 ms, 64: 110 vs 190 ms,
-#: 500: 0.71 vs 1.1 s. At batch 1 (a live plan) it would win too (9.4 vs 11.9 ms), but the
-#: TorchScript loop stays there: it runs without the interpreter lock, which the study's control
-#: loop shares with its copilot's planning thread.
+#: 500: 0.71 vs 1.1 s. A batch-1 plan (a live copilot) takes the fused reverse loop instead
+#: (:mod:`policies.diffusion.loop`): one C call for the whole plan, which holds no interpreter
+#: lock — the engine, stepped from Python, would hold it between its operations, and the study's
+#: control loop shares that lock with its copilot's planning thread.
 ENGINE_MIN_BATCH = 2
 
 
@@ -236,6 +238,8 @@ class Sampler:
         self._loop: torch.nn.Module | None = None
         self._engine: ChannelsLastBody | None = None
         self._engine_tried = False  # built on the first batched plan (a live copilot never is)
+        self._fused: FusedReverseLoop | None = None
+        self._fused_tried = False  # built on the first batch-1 plan
         self._level_film_rev = self._level_film.flip(0).contiguous()  # levels K-1 … 0
         self._warm: set[int] = set()
         if self.fast:
@@ -257,6 +261,14 @@ class Sampler:
             self._engine_tried = True
             self._engine = ChannelsLastBody.create(self.model.unet.body)
         return self._engine
+
+    def live_loop(self) -> FusedReverseLoop | None:
+        """The fused C reverse loop for batch-1 plans (None: the frozen TorchScript loop)."""
+        if self.fast and not self._fused_tried:
+            self._fused_tried = True
+            cfg = self.model.config
+            self._fused = FusedReverseLoop.create(self.model.unet.body, cfg.horizon, cfg.action_dim)
+        return self._fused
 
     def warmup(self, batch_size: int) -> None:
         """Run the frozen body a few times at this batch size.
@@ -412,8 +424,11 @@ class Sampler:
         if known is None or n_known == 0:
             known = x.new_zeros(x.shape[0], 0, x.shape[2])
         clip = sched.clip_sample_range if sched.clip_sample else -1.0
-        assert self._loop is not None
-        return self._loop(
+        loop = self.live_loop() if x.shape[0] == 1 else None
+        if loop is None:
+            assert self._loop is not None
+            loop = self._loop
+        return loop(
             x,
             films,
             [c.sqrt_one_minus_alpha_prod for c in cs],

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from policies.bench import _time_interleaved, bench_copilot
+import os
+
+from policies.bench import _time_interleaved, bench_copilot, time_forward
+from policies.diffusion.configuration import DiffusionConfig
+from policies.diffusion.engine import load_kernels
 
 
 def test_interleaved_timing_runs_the_recipes_in_turn() -> None:
@@ -28,3 +32,17 @@ def test_bench_copilot_reports_the_named_keys() -> None:
         assert isinstance(result[key], float) and result[key] > 0, key
     assert result["down_dims"] == (8, 16)
     assert result["disco_plan_gamma0.3_p50_ms"] <= result["disco_plan_gamma0.3_p99_ms"]
+    fused = load_kernels() is not None
+    assert fused or not os.environ.get("CI")
+    assert result["plan_path"] == ("fused C loop (one thread)" if fused else "frozen TorchScript")
+
+
+def test_time_forward_times_the_live_torchscript_and_eager_forwards() -> None:
+    cfg = DiffusionConfig(obs_dim=4, action_dim=2, down_dims=(8, 16), n_groups=4)
+    row = time_forward(cfg, threads=1, n=3)
+    keys = ["fast_p50_ms", "fast_p99_ms", "eager_p50_ms", "eager_p99_ms"]
+    if load_kernels() is not None:
+        keys += ["fused_p50_ms", "fused_p99_ms"]
+    for key in keys:
+        assert isinstance(row[key], float) and row[key] > 0, key
+    assert row["mflops"] > 0 and row["params_k"] > 0

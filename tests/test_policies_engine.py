@@ -1,8 +1,9 @@
-"""The batched inference engine: fused C kernels and the channels-last U-Net body.
+"""The inference engines: fused C kernels, the channels-last U-Net body (batched plans) and the
+fused C reverse loop (live, batch-1 plans).
 
-Exactness is what matters: the engine must compute the network's function (GroupNorm → Mish →
+Exactness is what matters: each must compute the network's function (GroupNorm → Mish →
 FiLM / + residual, the U-Net's wiring) to float32 rounding, on every shape the configs allow,
-and the sampler must give the same plans with and without it.
+and the sampler must give the same plans with and without them.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import os
 import platform
 import subprocess
 import sys
+import threading
 
 import pytest
 import torch
@@ -20,6 +22,7 @@ import torch.nn.functional as F
 
 from policies.diffusion import engine as E
 from policies.diffusion.configuration import DiffusionConfig
+from policies.diffusion.loop import FusedReverseLoop
 from policies.diffusion.modeling import DiffusionModel
 from policies.sampler import PlanNoise, Sampler
 
@@ -317,8 +320,9 @@ def test_without_a_compiler_the_sampler_falls_back(
             assert E.load_kernels() is None
             assert why in E.kernel_status() and "TorchScript only" in E.kernel_status()
             sampler = Sampler(model, fast=True)
-            assert sampler.batched_engine() is None
+            assert sampler.batched_engine() is None and sampler.live_loop() is None
             assert sampler.plan(cond, None, k_sw=5, generator=g).shape == (3, cfg.horizon, 3)
+            assert sampler.plan(cond[:1], None, k_sw=5, generator=g).shape == (1, cfg.horizon, 3)
         finally:
             for k in env:
                 monkeypatch.delenv(k)
@@ -436,6 +440,7 @@ def test_a_damaged_cached_library_is_rebuilt(
 _FAULTS_SCRIPT = """
 import resource, torch
 from policies.diffusion import engine as E
+from policies.diffusion.loop import FusedReverseLoop
 from policies.diffusion.configuration import DiffusionConfig
 from policies.diffusion.modeling import DiffusionModel
 torch.set_num_threads(1)
@@ -511,3 +516,192 @@ def test_positional_channels_run_the_same_on_the_engine_and_torchscript(lib: cty
     torch.testing.assert_close(frozen(x, film), want, atol=1e-6, rtol=1e-6)
     with pytest.raises(E.EngineError, match="rows"):
         engine(torch.randn(5, 8, 3), film)
+
+
+# ------------------------------------------------------------------ the fused (batch-1) loop
+LOOP_NETWORKS = {
+    **NETWORKS,
+    "positional channels": {"down_dims": (8, 16), "n_groups": 4, "positional_channels": 4},
+    # 24 = one vector + 8 leftover channels, 48 = three vectors: the kernel's uneven paths
+    "uneven widths": {"down_dims": (24, 48), "n_groups": 4},
+    "wide": {"action_dim": 7, "down_dims": (64, 128)},  # 64-channel tiles, several of them
+}
+
+
+def _fused(model: DiffusionModel, lib: ctypes.CDLL) -> FusedReverseLoop:
+    cfg = model.config
+    return FusedReverseLoop(model.unet.body, cfg.horizon, cfg.action_dim, lib)
+
+
+@pytest.mark.parametrize("name", [*sorted(LOOP_NETWORKS), "state-based"])
+def test_fused_forward_equals_the_unet_body(kernels: ctypes.CDLL, name: str) -> None:
+    if name == "state-based":  # O = P = 1, 1x1 convolutions, one level of 128 channels
+        torch.manual_seed(3)
+        model = DiffusionModel(DiffusionConfig.state_based(obs_dim=5, action_dim=7)).eval()
+    else:
+        model = _model(**LOOP_NETWORKS[name])
+    cfg, body = model.config, model.unet.body
+    fused = _fused(model, kernels)
+    g = torch.Generator().manual_seed(7)
+    for _ in range(3):
+        x = torch.randn(1, cfg.horizon, cfg.action_dim, generator=g)
+        film = torch.randn(1, model.unet.film_dim, 1, generator=g)
+        with torch.inference_mode():
+            want = body(x, film)
+        got = fused.forward(x, film)
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def _scripted(model: DiffusionModel) -> Sampler:
+    sampler = Sampler(model, fast=True)
+    sampler._fused_tried = True  # never build it: the frozen TorchScript loop at batch 1
+    sampler._fused = None
+    return sampler
+
+
+@pytest.mark.parametrize("kind", ["epsilon", "sample", "v_prediction", "hybrid", "no clip"])
+def test_fused_loop_plans_the_same_as_the_scripted_loop(lib: ctypes.CDLL, kind: str) -> None:
+    extra = {"clip_sample": False} if kind == "no clip" else {"prediction_type": kind}
+    model = _model(down_dims=(16, 32), n_groups=4, **extra)
+    cfg = model.config
+    fused, scripted = Sampler(model, fast=True), _scripted(model)
+    assert fused.live_loop() is not None and scripted.live_loop() is None
+    g = torch.Generator().manual_seed(0)
+    cond = torch.randn(1, cfg.global_cond_dim, generator=g)
+    seed = torch.rand(1, cfg.horizon, cfg.action_dim, generator=g) * 2 - 1
+    for k_sw, k_ip in [(30, 15), (30, 30), (100, 0), (100, 100), (2, 1), (1, 1), (1, 0)]:
+        noise = PlanNoise.draw(seed.shape, k_sw, k_ip, g)
+        kw = {"k_sw": k_sw, "k_ip": k_ip, "n_known": cfg.n_obs_steps, "noise": noise}
+        got, want = fused.plan(cond, seed, **kw), scripted.plan(cond, seed, **kw)
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
+        if k_ip == k_sw:  # ρ = 1: the user's past rows come back bit for bit
+            assert torch.equal(got[:, : cfg.n_obs_steps], seed[:, : cfg.n_obs_steps])
+    noise = PlanNoise.draw(seed.shape, 100, 0, g)  # Diffusion Policy: from pure noise
+    torch.testing.assert_close(
+        fused.plan(cond, None, k_sw=100, noise=noise),
+        scripted.plan(cond, None, k_sw=100, noise=noise),
+        atol=1e-5,
+        rtol=1e-4,
+    )
+
+
+def test_live_plans_take_the_fused_loop_and_batches_do_not(
+    lib: ctypes.CDLL, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    model = _model(down_dims=(8, 16), n_groups=4)
+    cfg = model.config
+    sampler = Sampler(model, fast=True)
+    calls: list[int] = []
+    real = FusedReverseLoop.__call__
+
+    def spy(self: FusedReverseLoop, x: torch.Tensor, *args: object) -> torch.Tensor:
+        calls.append(x.shape[0])
+        return real(self, x, *args)
+
+    monkeypatch.setattr(FusedReverseLoop, "__call__", spy)
+    g = torch.Generator().manual_seed(0)
+    for b in (1, 3, 1):
+        cond = torch.randn(b, cfg.global_cond_dim, generator=g)
+        sampler.plan(cond, None, k_sw=10, generator=g)
+    assert calls == [1, 1]
+
+
+def test_fused_loop_is_a_snapshot_and_refresh_rebuilds_it(lib: ctypes.CDLL) -> None:
+    model = _model(down_dims=(8, 16), n_groups=4)
+    cfg = model.config
+    sampler = Sampler(model, fast=True)
+    g = torch.Generator().manual_seed(0)
+    cond = torch.randn(1, cfg.global_cond_dim, generator=g)
+    noise = PlanNoise.draw((1, cfg.horizon, cfg.action_dim), 20, 0, g)
+    before = sampler.plan(cond, None, k_sw=20, noise=noise)
+    with torch.no_grad():
+        for p in model.unet.body.parameters():
+            p.mul_(1.5)
+    torch.testing.assert_close(
+        sampler.plan(cond, None, k_sw=20, noise=noise), before, atol=0, rtol=0
+    )
+    sampler.refresh()
+    after = sampler.plan(cond, None, k_sw=20, noise=noise)
+    assert not torch.allclose(after, before, atol=1e-3)
+    torch.testing.assert_close(
+        after, _scripted(model).plan(cond, None, k_sw=20, noise=noise), atol=1e-5, rtol=1e-4
+    )
+
+
+def test_fused_loop_refuses_what_it_does_not_run(lib: ctypes.CDLL) -> None:
+    model = _model(down_dims=(8, 16), n_groups=4)
+    fused = _fused(model, lib)
+    film = torch.randn(1, model.unet.film_dim)
+    with pytest.raises(E.EngineError, match="float32 \\(1, 16, 3\\)"):
+        fused.forward(torch.randn(2, 16, 3), film)
+    with pytest.raises(E.EngineError, match="FiLM must hold"):
+        fused.forward(torch.randn(1, 16, 3), film[:, :-1])
+    x = torch.randn(1, 16, 3)
+    films = torch.randn(5, 1, model.unet.film_dim, 1)
+    steps, known = torch.randn(4, 1, 16, 3), x[:, :6]
+    good = (films, *([[1.0] * 5] * 5), steps, known, [1.0] * 5, [0.0] * 5)
+    assert fused(x, *good, torch.randn(4, 1, 16, 3), 5, 1.0, [0] * 5).shape == x.shape
+    with pytest.raises(E.EngineError, match="inpainting noise"):  # 3 draws for 4 steps
+        fused(x, *good, torch.randn(3, 1, 16, 3), 5, 1.0, [0] * 5)
+    with pytest.raises(E.EngineError, match="output kind"):
+        fused(x, *good, torch.randn(4, 1, 16, 3), 5, 1.0, [0, 1, 2, 3, 0])
+    with pytest.raises(E.EngineError, match="step noise"):
+        fused(
+            x,
+            films,
+            *([[1.0] * 5] * 5),
+            steps[:3],
+            known,
+            [1.0] * 5,
+            [0.0] * 5,
+            torch.randn(4, 1, 16, 3),
+            5,
+            1.0,
+            [0] * 5,
+        )
+    body = model.unet.body
+    body.down[0][2].padding_mode = "reflect"
+    with pytest.raises(E.EngineError, match="padding mode"):
+        _fused(model, lib)
+    assert FusedReverseLoop.create(body, 16, 3) is None  # the sampler then keeps TorchScript
+
+
+def test_a_fused_plan_does_not_hold_the_interpreter_lock(lib: ctypes.CDLL) -> None:
+    """While one thread is inside a fused plan, another runs Python (the study's control loop
+    shares the lock with its copilot's planning thread). With a 30 s switch interval a lock
+    held through the C call would let the main thread run only after the planner finished."""
+    model = _model(down_dims=(32, 64))
+    cfg = model.config
+    sampler = Sampler(model, fast=True)
+    loop = sampler.live_loop()
+    assert loop is not None
+    g = torch.Generator().manual_seed(0)
+    cond = torch.randn(1, cfg.global_cond_dim, generator=g)
+    noise = PlanNoise.draw((1, cfg.horizon, cfg.action_dim), 100, 0, g)
+    films = sampler.film(list(range(99, -1, -1)), cond)
+    args = (noise.forward, films, *([[1.0] * 100] * 4), [0.0] * 100, noise.steps)
+    args += (noise.forward[:, :0], [1.0] * 100, [0.0] * 100, noise.inpaint, 0, 1.0, [0] * 100)
+    plan = loop.prepare(*args)  # no torch call between the plans (torch releases the lock too)
+    started, ran, done = threading.Event(), threading.Event(), threading.Event()
+
+    def planner() -> None:
+        started.set()
+        for _ in range(40):
+            loop.run(plan)
+            if ran.is_set():
+                break
+        done.set()
+
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(30.0)
+    try:
+        thread = threading.Thread(target=planner)
+        thread.start()
+        started.wait()
+        ran_while_planning = not done.is_set()
+        ran.set()
+        thread.join()
+    finally:
+        sys.setswitchinterval(before)
+    assert ran_while_planning

@@ -227,7 +227,7 @@ def test_other_predictions_reproduce_the_diffusers_trajectory(
             n_known=N_OBS,
             noise=PlanNoise(noise.forward[:1], noise.steps[:, :1], noise.inpaint[:, :1]),
         )
-        torch.testing.assert_close(one, traj[-1][:1], rtol=1e-4, atol=1e-5)  # batch 1: scripted
+        torch.testing.assert_close(one, traj[-1][:1], rtol=1e-4, atol=1e-5)  # batch 1: fused C loop
 
 
 def test_pure_noise_sampling_is_diffusion_policy(model: DiffusionModel, fast: Sampler) -> None:

@@ -53,6 +53,9 @@ from policies.diffusion.modeling import (
 )
 
 SOURCE = Path(__file__).with_name("kernels.c")
+#: Every C source of the library: the fused kernels, and the batch-1 reverse loop built on them
+#: (:mod:`policies.diffusion.loop`).
+SOURCES: tuple[Path, ...] = (SOURCE, Path(__file__).with_name("loop.c"))
 CL = torch.channels_last
 MAX_CHANNELS = 4096  # DISCO_MAX_CHANNELS in kernels.c
 _LOCK = threading.Lock()
@@ -120,16 +123,19 @@ def _private_temp_dir() -> Path:
 
 
 def _compile(cc: list[str], out: Path) -> None:
-    """Compile ``kernels.c`` into ``out`` atomically (concurrent workers may race here)."""
+    """Compile :data:`SOURCES` into ``out`` atomically (concurrent workers may race here)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-        obj, lib = Path(tmp) / "k.o", Path(tmp) / "k.so"
+        objs = [Path(tmp) / f"{src.stem}.o" for src in SOURCES]
+        lib = Path(tmp) / "k.so"
         # -ffast-math only when compiling: linking with it would add crtfastmath.o, which turns
         # on flush-to-zero for the whole process when the library is loaded.
-        for cmd in (
-            [*cc, *_flags(), "-c", str(SOURCE), "-o", str(obj)],
-            [*cc, "-shared", str(obj), "-o", str(lib), "-lm"],
-        ):
+        cmds = [
+            [*cc, *_flags(), "-c", str(src), "-o", str(obj)]
+            for src, obj in zip(SOURCES, objs, strict=True)
+        ]
+        cmds.append([*cc, "-shared", *map(str, objs), "-o", str(lib), "-lm"])
+        for cmd in cmds:
             done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
             if done.returncode != 0:
                 raise EngineError(f"{' '.join(cmd)} failed: {done.stderr.strip()[:500]}")
@@ -167,7 +173,8 @@ def load_kernels() -> ctypes.CDLL | None:
                 text=True,
                 timeout=30,
             ).stdout
-            parts = [SOURCE.read_text(), " ".join(_flags()), version, target, _cpu_flags()]
+            parts = [*(src.read_text() for src in SOURCES), " ".join(_flags()), version]
+            parts += [target, _cpu_flags()]
             key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
             path = cache_dir() / f"disco_kernels_{key}.so"
             if not path.is_file():
@@ -191,6 +198,15 @@ def load_kernels() -> ctypes.CDLL | None:
                 getattr(lib, name).restype = ctypes.c_float
             lib.disco_mish_array.argtypes = [p, p, i64]
             lib.disco_mish_array.restype = None
+            lib.disco_op_fields.argtypes = []
+            lib.disco_op_fields.restype = i64
+            lib.disco_unet_forward.argtypes = [p, i64, p, i64, p, i64, i64, p, p, p]
+            lib.disco_unet_forward.restype = ctypes.c_int
+            lib.disco_reverse_loop.argtypes = [
+                *(p, i64, p, i64, p, i64, i64, i64, p, p, i64, p, p, p, p, i64, i64, p, p, i64),
+                ctypes.c_float,
+            ]
+            lib.disco_reverse_loop.restype = ctypes.c_int
             lib.disco_kernel_path.argtypes = []
             lib.disco_kernel_path.restype = ctypes.c_char_p
             kind = lib.disco_kernel_path().decode()

@@ -425,6 +425,11 @@ class Sampler:
             known = x.new_zeros(x.shape[0], 0, x.shape[2])
         clip = sched.clip_sample_range if sched.clip_sample else -1.0
         loop = self.live_loop() if x.shape[0] == 1 else None
+        tensors = (x, films, noise.steps, known, noise.inpaint)
+        if loop is not None and not all(
+            t.dtype == torch.float32 and t.device.type == "cpu" for t in tensors
+        ):
+            loop = None  # explicit noise of another dtype: TorchScript promotes it, C cannot
         if loop is None:
             assert self._loop is not None
             loop = self._loop

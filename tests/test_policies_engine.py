@@ -440,7 +440,6 @@ def test_a_damaged_cached_library_is_rebuilt(
 _FAULTS_SCRIPT = """
 import resource, torch
 from policies.diffusion import engine as E
-from policies.diffusion.loop import FusedReverseLoop
 from policies.diffusion.configuration import DiffusionConfig
 from policies.diffusion.modeling import DiffusionModel
 torch.set_num_threads(1)
@@ -627,6 +626,57 @@ def test_fused_loop_is_a_snapshot_and_refresh_rebuilds_it(lib: ctypes.CDLL) -> N
     torch.testing.assert_close(
         after, _scripted(model).plan(cond, None, k_sw=20, noise=noise), atol=1e-5, rtol=1e-4
     )
+
+
+def test_the_portable_build_runs_the_narrower_loop_vectors(kernels: ctypes.CDLL) -> None:
+    """Native AVX-512 builds use 16 lanes; the portable build takes the 8-lane tiles (4 without
+    AVX), so the paths CPUs without AVX-512 compile are the ones the forward tests compare."""
+    flags = f" {E._cpu_flags()} "
+    lanes = kernels.disco_loop_vector_lanes()
+    if kernels.disco_kernel_path() == b"avx512":
+        assert lanes == 16
+    else:
+        assert lanes == (8 if " avx " in flags else 4)
+
+
+def test_other_dtypes_fall_back_to_torchscript_and_the_loop_refuses_them(lib: ctypes.CDLL) -> None:
+    model = _model(down_dims=(8, 16), n_groups=4)
+    cfg = model.config
+    fused, scripted = Sampler(model, fast=True), _scripted(model)
+    g = torch.Generator().manual_seed(0)
+    cond = torch.randn(1, cfg.global_cond_dim, generator=g)
+    seed = torch.rand(1, cfg.horizon, cfg.action_dim, generator=g) * 2 - 1
+    noise = PlanNoise.draw(seed.shape, 20, 10, g)
+    double = PlanNoise(noise.forward, noise.steps.double(), noise.inpaint.double())
+    kw = {"k_sw": 20, "k_ip": 10, "n_known": cfg.n_obs_steps, "noise": double}
+    torch.testing.assert_close(fused.plan(cond, seed, **kw), scripted.plan(cond, seed, **kw))
+    loop = fused.live_loop()
+    assert loop is not None
+    x = torch.randn(1, 16, 3)
+    films = torch.randn(3, 1, model.unet.film_dim, 1)
+    steps, ip = torch.randn(2, 1, 16, 3), torch.randn(2, 1, 16, 3)
+    coefs = [[1.0] * 3] * 5
+    with pytest.raises(E.EngineError, match="films must be float32"):
+        loop.prepare(
+            x, films.half(), *coefs, steps, x[:, :6], [1.0] * 3, [0.0] * 3, ip, 3, 1.0, [0] * 3
+        )
+    with pytest.raises(E.EngineError, match="values per step"):  # no inpainting coefficients
+        loop.prepare(x, films, *coefs, steps, x[:, :6], [], [], ip, 3, 1.0, [0] * 3)
+    with pytest.raises(E.EngineError, match="step noise must be"):  # enough values, wrong shape
+        loop.prepare(
+            x,
+            films,
+            *coefs,
+            steps.reshape(1, 2, 16, 3),
+            x[:, :6],
+            [1.0] * 3,
+            [0.0] * 3,
+            ip,
+            3,
+            1.0,
+            [0] * 3,
+        )
+    assert FusedReverseLoop.create(model.unet.body.double(), 16, 3) is None
 
 
 def test_fused_loop_refuses_what_it_does_not_run(lib: ctypes.CDLL) -> None:

@@ -198,6 +198,8 @@ def load_kernels() -> ctypes.CDLL | None:
                 getattr(lib, name).restype = ctypes.c_float
             lib.disco_mish_array.argtypes = [p, p, i64]
             lib.disco_mish_array.restype = None
+            lib.disco_loop_vector_lanes.argtypes = []
+            lib.disco_loop_vector_lanes.restype = i64
             lib.disco_op_fields.argtypes = []
             lib.disco_op_fields.restype = i64
             lib.disco_unet_forward.argtypes = [p, i64, p, i64, p, i64, i64, p, p, p]
@@ -210,7 +212,8 @@ def load_kernels() -> ctypes.CDLL | None:
             lib.disco_kernel_path.argtypes = []
             lib.disco_kernel_path.restype = ctypes.c_char_p
             kind = lib.disco_kernel_path().decode()
-            status = f"fused C kernels, {kind} path ({path})"
+            lanes = lib.disco_loop_vector_lanes()
+            status = f"fused C kernels, {kind} path, live loop {lanes}-lane vectors ({path})"
         except (EngineError, OSError, AttributeError, subprocess.SubprocessError) as exc:
             lib, status = None, f"TorchScript only: {exc}"
         _STATE["lib"], _STATE["status"] = lib, status

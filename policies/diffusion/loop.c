@@ -11,9 +11,8 @@
  *
  * Activations are channels-last rows (L, C); every slot of the workspace has zero rows before and
  * after its L rows, so a convolution reads its zero padding instead of testing bounds. Weights
- * come as one float blob, each convolution's as [k][C_in][C_out] so 16 output channels are one
- * vector. Vectors are GCC's generic vector type: AVX-512 with -march=native where the CPU has it,
- * two AVX2 or four SSE registers elsewhere.
+ * come as one float blob, each convolution's as [k][C_in][C_out] so VL output channels are one
+ * vector. Vectors are GCC's generic vector type, as wide as the target's registers (VL below).
  */
 #include <stdint.h>
 #include <stdlib.h>
@@ -24,15 +23,35 @@ int disco_group_norm_mish(float *y, const float *x, int64_t B, int64_t L, int64_
                           const float *restrict scale, const float *restrict shift,
                           int64_t film_stride, const float *res); /* kernels.c */
 
-typedef float v16 __attribute__((vector_size(64)));
+/* The vector: as wide as the target's registers (GCC splits a wider generic vector through the
+ * stack: measured 15x slower for a 64-byte vector on an AVX2 target). ACC is how many vector
+ * accumulators a convolution tile keeps in registers beside its weight vectors (32 registers
+ * with AVX-512, 16 otherwise). DISCO_PORTABLE (the test build of the plain paths) takes the
+ * 8-lane AVX code where the CPU has it, so the narrower tiles are tested on AVX-512 machines too. */
+#if defined(__AVX512F__) && !defined(DISCO_PORTABLE)
+#define VL 16
+#define ACC 16
+#elif defined(__AVX__)
+#define VL 8
+#define ACC 12
+#else
+#define VL 4
+#define ACC 12
+#endif
+/* rows per tile for NV vectors of output channels: ACC / NV accumulators, at most 8 rows */
+#define ROWS(NV) ((ACC / (NV)) > 8 ? 8 : (ACC / (NV)))
 
-static inline v16 load16(const float *p) {
-  v16 v;
+typedef float vf __attribute__((vector_size(4 * VL)));
+
+static inline vf loadv(const float *p) {
+  vf v;
   memcpy(&v, p, sizeof v);
   return v;
 }
 
-static inline void store16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
+static inline void storev(float *p, vf v) { memcpy(p, &v, sizeof v); }
+
+int64_t disco_loop_vector_lanes(void) { return VL; }
 
 /* Operation records: DISCO_OP_FIELDS int64 each (the layout loop.py writes). */
 enum { OP_INPUT = 1, OP_CONV = 2, OP_CONVT = 3, OP_NORM = 4, OP_CAT = 5 };
@@ -44,14 +63,14 @@ enum {
 
 int64_t disco_op_fields(void) { return DISCO_OP_FIELDS; }
 
-/* NR output rows x NV vectors of 16 output channels from c0 on: every tap j, input channel ci
+/* NR output rows x NV vectors of VL output channels from c0 on: every tap j, input channel ci
  * feeds NR x NV FMAs from NV weight loads (the accumulators stay in registers). */
 static inline __attribute__((always_inline)) void conv_tile(
     float *out, const float *in, int64_t l0, const int NR, const int NV, int64_t c0, int64_t Cin,
     int64_t Cout, int64_t K, int64_t stride, int64_t pad, const float *W, const float *bias) {
-  v16 acc[8][4]; /* NR <= 8, NV <= 4: constants after inlining, so all in registers */
+  vf acc[8][4]; /* NR <= 8, NV <= 4: constants after inlining, so all in registers */
   for (int v = 0; v < NV; ++v) {
-    const v16 b = load16(bias + c0 + 16 * v);
+    const vf b = loadv(bias + c0 + VL * v);
     for (int r = 0; r < NR; ++r) acc[r][v] = b;
   }
   for (int64_t j = 0; j < K; ++j) {
@@ -59,8 +78,8 @@ static inline __attribute__((always_inline)) void conv_tile(
     for (int r = 0; r < NR; ++r) rows[r] = in + ((l0 + r) * stride + j - pad) * Cin;
     const float *wj = W + j * Cin * Cout + c0;
     for (int64_t ci = 0; ci < Cin; ++ci) {
-      v16 w[4];
-      for (int v = 0; v < NV; ++v) w[v] = load16(wj + ci * Cout + 16 * v);
+      vf w[4];
+      for (int v = 0; v < NV; ++v) w[v] = loadv(wj + ci * Cout + VL * v);
       for (int r = 0; r < NR; ++r) {
         const float a = rows[r][ci];
         for (int v = 0; v < NV; ++v) acc[r][v] += a * w[v];
@@ -68,14 +87,14 @@ static inline __attribute__((always_inline)) void conv_tile(
     }
   }
   for (int r = 0; r < NR; ++r)
-    for (int v = 0; v < NV; ++v) store16(out + (l0 + r) * Cout + c0 + 16 * v, acc[r][v]);
+    for (int v = 0; v < NV; ++v) storev(out + (l0 + r) * Cout + c0 + VL * v, acc[r][v]);
 }
 
-#define DISCO_TILES(NRBIG, NV)                                                                   \
+#define DISCO_TILES(NV)                                                                          \
   do {                                                                                           \
     int64_t l = 0;                                                                               \
-    for (; l + (NRBIG) <= Lout; l += (NRBIG))                                                    \
-      conv_tile(out, in, l, (NRBIG), (NV), c0, Cin, Cout, K, stride, pad, W, bias);              \
+    for (; l + ROWS(NV) <= Lout; l += ROWS(NV))                                                  \
+      conv_tile(out, in, l, ROWS(NV), (NV), c0, Cin, Cout, K, stride, pad, W, bias);             \
     for (; l < Lout; ++l) conv_tile(out, in, l, 1, (NV), c0, Cin, Cout, K, stride, pad, W, bias); \
   } while (0)
 
@@ -84,15 +103,15 @@ static inline __attribute__((always_inline)) void conv_tile(
 static void conv(float *out, const float *in, int64_t Lout, int64_t Cin, int64_t Cout, int64_t K,
                  int64_t stride, int64_t pad, const float *W, const float *bias) {
   int64_t c0 = 0;
-  for (; c0 + 64 <= Cout; c0 += 64) DISCO_TILES(4, 4);
-  switch ((Cout - c0) / 16) {
-    case 3: DISCO_TILES(4, 3); c0 += 48; break;
-    case 2: DISCO_TILES(8, 2); c0 += 32; break;
-    case 1: DISCO_TILES(8, 1); c0 += 16; break;
+  for (; c0 + 4 * VL <= Cout; c0 += 4 * VL) DISCO_TILES(4);
+  switch ((Cout - c0) / VL) {
+    case 3: DISCO_TILES(3); c0 += 3 * VL; break;
+    case 2: DISCO_TILES(2); c0 += 2 * VL; break;
+    case 1: DISCO_TILES(1); c0 += VL; break;
     default: break;
   }
   if (c0 == Cout) return;
-  /* the last Cout % 16 channels (the output layer's action dimensions, odd widths) */
+  /* the last Cout % VL channels (the output layer's action dimensions, odd widths) */
   for (int64_t l = 0; l < Lout; ++l) {
     float *o = out + l * Cout;
     for (int64_t co = c0; co < Cout; ++co) o[co] = bias[co];
@@ -123,15 +142,15 @@ static void conv_transpose(float *out, const float *in, int64_t Lin, int64_t Lou
       const float *irow = in + i * Cin;
       const float *wj = W + j * Cin * Cout;
       int64_t c0 = 0;
-      for (; c0 + 32 <= Cout; c0 += 32) {
-        v16 a0 = load16(orow + c0), a1 = load16(orow + c0 + 16);
+      for (; c0 + 2 * VL <= Cout; c0 += 2 * VL) {
+        vf a0 = loadv(orow + c0), a1 = loadv(orow + c0 + VL);
         for (int64_t ci = 0; ci < Cin; ++ci) {
           const float a = irow[ci];
-          a0 += a * load16(wj + ci * Cout + c0);
-          a1 += a * load16(wj + ci * Cout + c0 + 16);
+          a0 += a * loadv(wj + ci * Cout + c0);
+          a1 += a * loadv(wj + ci * Cout + c0 + VL);
         }
-        store16(orow + c0, a0);
-        store16(orow + c0 + 16, a1);
+        storev(orow + c0, a0);
+        storev(orow + c0 + VL, a1);
       }
       for (int64_t ci = 0; ci < Cin; ++ci) {
         const float a = irow[ci];

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policies.diffusion.engine import EngineError, load_kernels
+from policies.diffusion.engine import MAX_CHANNELS, EngineError, load_kernels
 from policies.diffusion.modeling import ConditionalResidualBlock1D, Conv1dBlock, UnetBody
 
 # operation codes and record fields: the enums at the top of loop.c
@@ -110,7 +110,7 @@ class _Builder:
 
     def norm_mish(self, m: nn.GroupNorm, dst: int, film: int = -1, res: int = -1) -> int:
         rows, c = self.slots[dst]
-        if not m.affine or m.num_channels != c or c % m.num_groups:
+        if not m.affine or m.num_channels != c or c % m.num_groups or c > MAX_CHANNELS:
             raise EngineError(f"unsupported GroupNorm {m} on {c} channels")
         if res >= 0 and self.slots[res] != (rows, c):
             raise EngineError(f"residual {self.slots[res]} does not match {(rows, c)}")
@@ -155,8 +155,15 @@ class FusedReverseLoop:
             raise EngineError("loop.c and loop.py disagree on the operation record")
         self._lib = lib
         self.horizon, self.action_dim = int(horizon), int(action_dim)
+        for t in (*body.parameters(), *body.buffers()):
+            if t.dtype != torch.float32 or t.device.type != "cpu":
+                raise EngineError(
+                    f"the fused loop runs float32 CPU networks, not {t.dtype} {t.device}"
+                )
         b = _Builder()
         pc = body.positional_channels
+        if pc and tuple(body.positions.shape) != (pc, self.horizon):
+            raise EngineError(f"row encodings {tuple(body.positions.shape)} for P = {self.horizon}")
         h = b.slot(self.horizon, self.action_dim + pc)
         pos = b.weights(body.positions.detach().T) if pc else -1  # (P, pc) rows
         b.op(OP_INPUT, h, l_out=self.horizon, c_in=self.action_dim, c_in2=pc, w=pos)
@@ -266,14 +273,34 @@ class FusedReverseLoop:
         clip_range: float,
         prediction: list[int],
     ) -> PreparedPlan:
-        """Check and lay out one plan's arguments for :meth:`run` (no plan is computed)."""
+        """Check and lay out one plan's arguments for :meth:`run` (no plan is computed).
+
+        Everything the C loop reads is checked here — shapes, lengths, float32 on the CPU — so a
+        bad argument is an :class:`EngineError`, never a read out of bounds.
+        """
         self._check_sample(x)
         n = len(s1)
-        if films.numel() != n * self.film_dim or step_noise.numel() < (n - 1) * x.numel():
-            raise EngineError("FiLM or step noise does not match the number of steps")
-        n_known = known.shape[1]
-        if known.shape != (1, n_known, self.action_dim) or n_known > self.horizon:
-            raise EngineError(f"known rows must be (1, ≤ {self.horizon}, {self.action_dim})")
+        P, A = self.horizon, self.action_dim
+        tensors = {"films": films, "step noise": step_noise, "known": known, "ip": ip_noise}
+        for name, t in tensors.items():
+            if t.dtype != torch.float32 or t.device.type != "cpu":
+                raise EngineError(f"{name} must be float32 on the CPU, got {t.dtype} {t.device}")
+        per_step = (s1, s2, c0, c1, std, ip_a, ip_s, prediction)
+        if n < 1 or any(len(v) != n for v in per_step):
+            raise EngineError(f"need {n} ≥ 1 values per step for every coefficient")
+        if not set(prediction) <= {0, 1, 2}:
+            raise EngineError(f"need one output kind (0, 1 or 2) per step, got {prediction}")
+        if films.numel() != n * self.film_dim:
+            raise EngineError(f"FiLM must hold {n} x {self.film_dim} values")
+        if n > 1 and (
+            step_noise.dim() != 4
+            or step_noise.shape[0] < n - 1
+            or tuple(step_noise.shape[1:]) != (1, P, A)
+        ):
+            raise EngineError(f"step noise must be (≥ {n - 1}, 1, {P}, {A})")
+        n_known = known.shape[1] if known.dim() == 3 else -1
+        if known.shape != (1, n_known, A) or n_known > P:
+            raise EngineError(f"known rows must be (1, ≤ {P}, {A})")
         n_ip = min(k_ip, n - 1)
         if (
             n_known
@@ -283,12 +310,10 @@ class FusedReverseLoop:
                 or ip_noise.shape[0] < n_ip
                 or ip_noise.shape[1] != 1
                 or ip_noise.shape[2] < n_known
-                or ip_noise.shape[3] != self.action_dim
+                or ip_noise.shape[3] != A
             )
         ):
             raise EngineError("inpainting noise does not cover the inpainting steps")
-        if len(prediction) != n or not set(prediction) <= {0, 1, 2}:
-            raise EngineError(f"need one output kind (0, 1 or 2) per step, got {prediction}")
         keep = (
             x.clone(memory_format=torch.contiguous_format),
             films.contiguous(),
@@ -300,6 +325,7 @@ class FusedReverseLoop:
             ip_noise.contiguous(),
         )
         out, films, coef, kinds, step_noise, known, ip, ip_noise = keep
+        keep += (self._ops, self._slots, self._blob)  # the network, should this loop be dropped
         argv = (
             *self._net(),
             self.film_dim,

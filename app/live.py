@@ -166,10 +166,12 @@ class TrialRun:
 
     @property
     def loop(self) -> dict[str, Any]:
-        """Where the control loop runs: ``process`` (its pid and scheduling) or ``thread``."""
+        """Where the control loop runs: ``process`` (its pid and scheduling, and the copilot
+        planner thread's) or ``thread``."""
         if self.process is None:
             return {"where": "thread", "pid": os.getpid(), "priority": "normal"}
-        return {"where": "process", "pid": self.process.pid, "priority": self.process.priority}
+        p = self.process
+        return {"where": "process", "pid": p.pid, "priority": p.priority, "planner": p.planner}
 
     def time_left_s(self, now: float) -> float | None:
         if self.phase != "running" or self.started is None:

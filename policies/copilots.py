@@ -279,6 +279,7 @@ class BatchCopilot:
         self._gen = torch.Generator().manual_seed(int(config.seed))
         self._row_gens: list[torch.Generator] | None = None
         self._wall: WallClockScheduler | None = None
+        self._planner_priority = 0
         self._scheduler: PlanScheduler | None = None
         self._epoch = 0
         self._n: int | None = None
@@ -310,6 +311,23 @@ class BatchCopilot:
     def scheduler(self) -> PlanScheduler | None:
         """The plan scheduler of this episode (DiSCo; virtual or wall clock)."""
         return self._scheduler
+
+    @property
+    def planner_priority(self) -> int:
+        """``SCHED_FIFO`` priority the wall-clock planner thread takes before its next plan
+        (0: normal scheduling); see :class:`~policies.realtime.WallClockScheduler`."""
+        return self._planner_priority
+
+    @planner_priority.setter
+    def planner_priority(self, priority: int) -> None:
+        self._planner_priority = max(int(priority), 0)
+        if self._wall is not None:
+            self._wall.priority = self._planner_priority
+
+    @property
+    def planner_obtained(self) -> str | None:
+        """What the planner thread got when it raised itself (None: not yet, or no planner)."""
+        return None if self._wall is None else self._wall.obtained
 
     # ------------------------------------------------------------------------- lifecycle
     def reset(
@@ -358,7 +376,7 @@ class BatchCopilot:
         if self.config.kind == "disco":
             if self.config.clock == "wall":
                 if self._wall is None:
-                    self._wall = WallClockScheduler(self._make_plan)
+                    self._wall = WallClockScheduler(self._make_plan, self._planner_priority)
                 self._scheduler = self._wall
             else:
                 self._scheduler = VirtualClockScheduler(self._make_plan, self.delay)
@@ -590,6 +608,20 @@ class Copilot:
     @property
     def config(self) -> CopilotConfig:
         return self.batch.config
+
+    @property
+    def planner_priority(self) -> int:
+        """See :attr:`BatchCopilot.planner_priority`."""
+        return self.batch.planner_priority
+
+    @planner_priority.setter
+    def planner_priority(self, priority: int) -> None:
+        self.batch.planner_priority = priority
+
+    @property
+    def planner_obtained(self) -> str | None:
+        """See :attr:`BatchCopilot.planner_obtained`."""
+        return self.batch.planner_obtained
 
     def reset(self, first_obs: np.ndarray, seed: int | None = None) -> None:
         self.batch.reset(np.asarray(first_obs, dtype=np.float32)[None, :], seed=seed)

@@ -17,13 +17,15 @@ of which plan plays at each frame (:mod:`policies.copilots`).
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
-import torch
+if TYPE_CHECKING:  # annotations only: the web server imports this module (raise_priority)
+    import torch  # without loading torch, which its trial processes use and it does not
 
 
 class SchedulerError(RuntimeError):
@@ -97,11 +99,37 @@ class VirtualClockScheduler:
         self._pending = []
 
 
-class WallClockScheduler:
-    """One worker thread; at most one pending request; finished plans picked up by poll."""
+def raise_priority(priority: int) -> str:
+    """Put the calling thread under ``SCHED_FIFO`` at ``priority`` (threads it starts later
+    begin at normal priority); returns what it got."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return "normal"
+    policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
+        return f"SCHED_FIFO {priority}"
+    except (PermissionError, OSError):
+        return "normal (no permission for SCHED_FIFO)"
 
-    def __init__(self, planner: Planner) -> None:
+
+class WallClockScheduler:
+    """One worker thread; at most one pending request; finished plans picked up by poll.
+
+    ``priority`` > 0 (settable at any time, e.g. once the control loop has raised its own) makes
+    the worker put itself under ``SCHED_FIFO`` at that priority before its next plan. Why: the
+    worker holds the interpreter lock (and this scheduler's lock) between its C calls, and a
+    worker at normal priority preempted there by other programs — a participant's browser —
+    made a real-time control loop in the same process wait for it: single periods 27–167 ms
+    late in 6 of 21 `disco bench web --copilot disco` runs, none in 5 runs with the worker at
+    ``SCHED_FIFO`` 8. A plan takes a few ms of one core (the fused C loop), so a real-time
+    worker costs the other programs little. ``obtained`` says what it runs at.
+    """
+
+    def __init__(self, planner: Planner, priority: int = 0) -> None:
         self.planner = planner
+        self.priority = int(priority)
+        self.obtained = "normal"  # the worker's scheduling (raised only: never lowered again)
+        self._applied = 0
         self._cond = threading.Condition()
         self._pending: PlanRequest | None = None
         self._done: PlanResult | None = None
@@ -121,6 +149,9 @@ class WallClockScheduler:
                 if self._closed:
                     return
                 request, self._pending = self._pending, None
+            if self.priority > 0 and self.priority != self._applied:
+                self._applied = self.priority
+                self.obtained = raise_priority(self.priority)
             t0 = time.perf_counter()
             try:
                 plan = self.planner(request)

@@ -261,6 +261,21 @@ class _AdaptedCopilot:
             "counters": getattr(info, "counters", None) or {},
         }
 
+    @property
+    def planner_priority(self) -> int:
+        """The real-time priority of the copilot's planner thread (0: normal; DiSCo only)."""
+        return int(getattr(self.inner, "planner_priority", 0))
+
+    @planner_priority.setter
+    def planner_priority(self, priority: int) -> None:
+        if hasattr(self.inner, "planner_priority"):
+            self.inner.planner_priority = priority
+
+    @property
+    def planner_obtained(self) -> str | None:
+        """What the planner thread got when it raised itself (None: not yet, or no planner)."""
+        return getattr(self.inner, "planner_obtained", None)
+
     def close(self) -> None:
         close = getattr(self.inner, "close", None)
         if close is not None:

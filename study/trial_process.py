@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
-import os
 import queue
 import signal
 import threading
@@ -44,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from policies.realtime import raise_priority
 from study.errors import CopilotUnavailableError
 from study.runner import (
     CopilotFrame,
@@ -77,6 +77,7 @@ PRELOAD = [
     "sim.panda",
     "policies.copilots",
     "study.runner",
+    "study.trial_preload",  # the fused C library, loaded once for every trial process
 ]
 
 _HEADER = 6  # version, seq, t, keys, connected, written at — then the action
@@ -204,19 +205,6 @@ class RealtimeWallClock(WallClock):
         super().wait_until(t)
 
 
-def raise_priority(priority: int) -> str:
-    """Put the calling thread under ``SCHED_FIFO`` at ``priority`` (threads it starts later
-    begin at normal priority); returns what it got."""
-    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
-        return "normal"
-    policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
-    try:
-        os.sched_setscheduler(0, policy, os.sched_param(priority))
-        return f"SCHED_FIFO {priority}"
-    except (PermissionError, OSError):
-        return "normal (no permission for SCHED_FIFO)"
-
-
 class _Outbox:
     """The child's sending side: a local queue and a sender thread, so a frame never waits on
     the pipe; a parent that is gone makes the send fail (the child holds no read end)."""
@@ -293,6 +281,9 @@ def _child(plan: TrialPlan, array: Any, dim: int, conn: Any, go: Any, abort: Any
             return
         started, priority = message
         out.priority = max(priority - 1, 0)
+        # the planner just below the sender: at normal priority, a planner preempted while it
+        # held the interpreter lock made the loop wait (policies.realtime.WallClockScheduler)
+        copilot.planner_priority = max(priority - 2, 0)
         ticks = _ForwardTicks()
         clock = RealtimeWallClock(ticks, priority)
         control = _FlagControl(abort, go, stop)
@@ -301,7 +292,9 @@ def _child(plan: TrialPlan, array: Any, dim: int, conn: Any, go: Any, abort: Any
             frame: int, obs: Any, executed: Any, info: dict[str, Any], cframe: CopilotFrame
         ) -> None:
             poses = env.poses() if has_poses else None
+            planner = copilot.planner_obtained
             msg = ("frame", frame, obs, executed, info, cframe, ticks.last, poses, clock.obtained)
+            msg += (planner,)
             out.put(msg)
 
         source = MirroredInput(array, dim)
@@ -391,6 +384,8 @@ class TrialProcess:
         self.source = source
         self.mirror = InputMirror(ctx, dim)
         self.priority = "not started"  # what the loop thread got (reported by the child)
+        # what the copilot's planner thread got: "none" without one (no DiSCo), else as above
+        self.planner = "none"
         self.realtime_priority = REALTIME_PRIORITY  # what it asks for (0: normal scheduling)
         self.stats = FrameHookStats()
         self._in, child_out = ctx.Pipe(duplex=False)
@@ -526,8 +521,9 @@ class TrialProcess:
             self._end(5.0)
 
     def _frame(self, msg: tuple, on_frame: FrameCallback | None, ticks: TickStats | None) -> None:
-        _, frame, obs, executed, info, cframe, tick, poses, priority = msg
+        _, frame, obs, executed, info, cframe, tick, poses, priority, planner = msg
         self.priority = priority or self.priority
+        self.planner = planner or self.planner
         self.stats.frames += 1
         if ticks is not None and tick is not None:
             ticks.record(*tick)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -151,4 +152,44 @@ def test_slow_planner_never_blocks_the_loop_and_stutters_are_counted() -> None:
     assert counters["stutters"] == 2 and counters["warmup_frames"] == 12
     assert counters["plans_used"] == 2
     gated.permits.release(10)
+    cop.close()
+
+
+def _scheduling() -> int:
+    return os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="POSIX scheduling only")
+def test_the_planner_raises_itself_to_the_priority_asked_before_its_next_plan() -> None:
+    seen: list[int] = []
+    wall = WallClockScheduler(lambda req: seen.append(_scheduling()) or req.frame)
+    try:
+        wall.submit(_request(0))
+        _wait(lambda: wall.completed == 1, "plan@0")
+        assert seen == [os.SCHED_OTHER] and wall.obtained == "normal"
+        wall.priority = 3
+        wall.submit(_request(1))
+        _wait(lambda: wall.completed == 2, "plan@1")
+        if wall.obtained == "SCHED_FIFO 3":
+            assert seen[-1] == os.SCHED_FIFO
+        else:  # no permission (not root, no CAP_SYS_NICE, no rtprio limit): it says so
+            assert wall.obtained.startswith("normal (no permission") and seen[-1] == os.SCHED_OTHER
+    finally:
+        wall.close()
+    assert _scheduling() == os.SCHED_OTHER  # the calling thread was never touched
+
+
+def test_the_copilot_passes_its_planner_priority_to_the_planner_thread() -> None:
+    cfg = CopilotConfig(kind="disco", gamma=K_SW / 100, rho=1.0, beta=0.0, clock="wall")
+    cop = make_batch_copilot(cfg, _checkpoint())
+    assert cop.planner_obtained is None  # no planner thread before the first reset
+    cop.planner_priority = 2
+    cop.reset(np.zeros((1, 4)))
+    wall = cop.scheduler
+    assert isinstance(wall, WallClockScheduler) and wall.priority == 2
+    cop.planner_priority = 4  # also after the thread exists
+    assert wall.priority == 4 and cop.planner_priority == 4
+    cop.step(np.zeros((1, 4)), np.zeros((1, 2)))
+    _wait(lambda: wall.completed == 1, "the first plan")
+    assert cop.planner_obtained == wall.obtained != "normal"
     cop.close()

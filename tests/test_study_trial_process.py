@@ -15,13 +15,21 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
+from policies.realtime import raise_priority
 from study.config import ConditionConfig
 from study.corruption import CorruptionConfig
 from study.db import open_database, transaction
 from study.errors import CopilotUnavailableError
 from study.models import Trial
 from study.pages import Flow, run_next_trial
-from study.runner import LiveInput, TickStats, TrialControl, TrialPlan, WallClock
+from study.runner import (
+    CopilotFrame,
+    LiveInput,
+    TickStats,
+    TrialControl,
+    TrialPlan,
+    WallClock,
+)
 from study.store import add_participant, create_study
 from study.testing import quick_study
 from study.trial_process import (
@@ -30,7 +38,6 @@ from study.trial_process import (
     TrialProcess,
     TrialProcessError,
     context,
-    raise_priority,
 )
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="needs a fork server")
@@ -82,7 +89,30 @@ def test_a_trial_runs_in_the_child_with_the_parents_input() -> None:
     assert all("poses" in info for _, info in frames)  # the viewer's poses come with each frame
     assert len(ticks) == 6 and ticks.summary(0.1)["jitter_p99_ms"] < 100.0
     assert proc.priority.startswith(("SCHED_FIFO", "normal"))
+    assert proc.planner == "none"  # No Copilot: no planner thread
     assert proc.stats.frames == 6 and proc.stats.hook_errors == 0
+
+
+def test_a_disco_trial_runs_its_planner_just_below_the_sender() -> None:
+    """The planner thread takes SCHED_FIFO (loop priority - 2) where the loop got it: at normal
+    priority, preempted while holding the interpreter lock, it made the loop wait."""
+    disco = ConditionConfig(label="DiSCo", copilot="disco")
+    source = LiveInput(2, stale_after_s=None)
+    source.push([0.0, 0.5], seq=1, t=0.0)
+    proc = TrialProcess(_plan(condition=disco, time_limit_s=1.0), source, 2)
+    proc.wait_ready()
+    frames: list[CopilotFrame] = []
+    result = proc.run(
+        _plan(condition=disco, time_limit_s=1.0),
+        TrialControl(),
+        lambda f, o, e, info, c: frames.append(c),
+    )
+    assert result.status == "completed" and frames[-1].counters["plans_used"] >= 1
+    want = f"SCHED_FIFO {proc.realtime_priority - 2}"
+    if proc.priority.startswith("SCHED_FIFO"):
+        assert proc.planner == want
+    else:  # no permission for real-time scheduling: the planner says so too
+        assert proc.planner.startswith("normal")
 
 
 def test_the_parents_abort_stops_the_child_with_the_parents_reason() -> None:

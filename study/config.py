@@ -51,22 +51,42 @@ _PARAMS: dict[str, dict[str, Any]] = {
 class ConditionConfig(BaseModel):
     """One experimental condition: a label the experimenter reads and a copilot with parameters.
 
-    ``gamma`` (diffusion ratio), ``rho`` (inpainting ratio), ``beta`` (blending ratio) are in
-    [0, 1]; ``seeding`` is ``user`` (user-centric anchoring) or ``hybrid``; ``replan_interval``
-    in frames (None: the copilot's default, every O frames); ``checkpoint`` the policy file (None:
-    ``<checkpoint dir>/<task>-<diffusion|state-based>.pt``, see :mod:`study.runner`).
+    ``copilot`` picks who acts: the participant alone (``none``), the State-Based Copilot
+    (``state-based``) or DiSCo (``disco``). A parameter left out takes the task's preset, so a
+    condition needs only its label and copilot; a parameter that does not apply to the copilot
+    (``rho`` for ``state-based``, anything for ``none``) is an error. Each condition is one table
+    of the ``[[conditions]]`` array.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
 
     label: str = Field(min_length=1, max_length=80)
+    """The condition's name in the admin pages and the exported tables (the participant never
+    sees it); unique within the study."""
     copilot: CopilotKind = "none"
+    """``none``: the (corrupted) input drives the robot; ``state-based``: the State-Based
+    Copilot, one partially diffused action per frame; ``disco``: DiSCo, a partially diffused
+    action sequence with the past inputs inpainted."""
     gamma: float | None = Field(default=None, ge=0.0, le=1.0)
+    """Diffusion ratio γ in [0, 1] (``state-based``, ``disco``): how much of the reverse
+    diffusion runs from the noised input, 0 keeping the input and 1 sampling the policy alone."""
     rho: float | None = Field(default=None, ge=0.0, le=1.0)
+    """Inpainting ratio ρ in [0, 1] (``disco``): the share of those diffusion steps at which
+    the past inputs are inpainted into the plan, 0 none and 1 all."""
     beta: float | None = Field(default=None, ge=0.0, le=1.0)
+    """Blending ratio β in [0, 1] (``disco``): the robot executes β · input + (1 − β) · plan,
+    so 0 executes the plan and 1 the input alone."""
     seeding: Literal["user", "hybrid"] | None = None
+    """How a DiSCo plan is seeded (``disco``): ``user`` (user-centric anchoring: the recent
+    inputs, the last one repeated) or ``hybrid`` (the recent inputs, then the previous plan)."""
     replan_interval: int | None = Field(default=None, ge=1)
+    """Frames between DiSCo plan requests (``disco``); left out: the copilot's real-time preset."""
     checkpoint: str | None = Field(default=None, min_length=1)
+    """The policy file (``state-based``, ``disco``). A relative path is resolved from the
+    working directory of the ``disco`` process that runs the trials (``disco serve``, ``disco
+    bots``), not from the config file's folder. Left out: ``<task>-diffusion.pt`` (DiSCo) or
+    ``<task>-state-based.pt`` in ``$DISCO_CHECKPOINT_DIR``, else in the shipped
+    ``policies/checkpoints/``."""
 
     @model_validator(mode="before")
     @classmethod
@@ -101,16 +121,30 @@ def _default_conditions() -> tuple[ConditionConfig, ...]:
 
 
 class CorruptionSettings(BaseModel):
-    """The corruption applied to every input (see :mod:`study.corruption`): a preset + overrides."""
+    """The corruption applied to every input (see :mod:`study.corruption`): a preset + overrides.
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    Each frame the input is, in this order, delayed (with probability ``delay_prob`` the action
+    of ``delay_frames`` frames earlier is used), has one element negated (with probability
+    ``negate_prob``), and has element ``pedal_index`` zeroed (with probability
+    ``pedal_zero_prob``). ``kind`` names the preset; any other field given overrides it.
+    Practice trials are corrupted the same way.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
 
     kind: Literal["none", "paper", "broken-pedal"] = "paper"
+    """The preset: ``paper`` (delay and negation as in the paper), ``broken-pedal`` (the
+    intersection's throttle zeroed often, nothing else) or ``none`` (the input as given)."""
     delay_frames: int | None = Field(default=None, ge=0, le=100)
+    """How many frames a delayed input lags."""
     delay_prob: float | None = Field(default=None, ge=0.0, le=1.0)
+    """Probability that a frame's input is the delayed one."""
     negate_prob: float | None = Field(default=None, ge=0.0, le=1.0)
+    """Probability that one element of the input, chosen uniformly, is negated."""
     pedal_index: int | None = Field(default=None, ge=0)
+    """The action element the broken pedal zeroes (must exist in the task's action)."""
     pedal_zero_prob: float | None = Field(default=None, ge=0.0, le=1.0)
+    """Probability that element ``pedal_index`` is zeroed."""
 
     def runtime(self) -> CorruptionConfig:
         """The :class:`CorruptionConfig` the runner uses."""
@@ -120,12 +154,16 @@ class CorruptionSettings(BaseModel):
 
 class QuestionnaireSchedule(BaseModel):
     """When each instrument is asked. ``every-block``: after the last trial of each condition
-    block (only meaningful, and only allowed, with the ``blocked`` order scheme)."""
+    block (only meaningful, and only allowed, with the ``blocked`` order scheme). Practice trials
+    have no questionnaire; the wording of every item is fixed in :mod:`study.questionnaires`."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
 
     ease_control_effect: Literal["every-trial", "never"] = "every-trial"
+    """The paper's Ease, Control and Effect items (1–5), asked after each main trial or never."""
     nasa_tlx: Literal["every-trial", "every-block", "never"] = "every-trial"
+    """The five NASA-TLX-based items (1–7; Frustration with reversed anchors): after each main
+    trial, after each condition block (``order_scheme = "blocked"`` only), or never."""
 
 
 class PracticeConfig(BaseModel):
@@ -135,18 +173,26 @@ class PracticeConfig(BaseModel):
     live participant and a fast bot. ``duration_s = 0`` skips practice.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
 
     duration_s: float = Field(default=300.0, ge=0.0, le=3600.0)
+    """Seconds of practice: practice trials run until their summed trial time reaches this (the
+    trial that crosses it finishes); 0 skips practice."""
     condition: ConditionConfig = Field(
         default_factory=lambda: ConditionConfig(label="Practice", copilot="none")
     )
+    """The condition practice trials run under (a ``[practice.condition]`` table); its label
+    must differ from every main condition's."""
 
 
 class ConsentConfig(BaseModel):
-    """The consent text shown first; its version is stored with the participant's consent."""
+    """The consent text shown first; its version is stored with the participant's consent.
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    Replace the text with the one your ethics board approved and bump ``version`` whenever it
+    changes, so each stored consent says which text was agreed to.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
 
     text: str = (
         "You are invited to take part in a study of shared control of a simulated robot. "
@@ -154,30 +200,63 @@ class ConsentConfig(BaseModel):
         "Taking part is voluntary and you may stop at any time. Your answers are stored under "
         "a code, not your name."
     )
+    """The consent text the participant reads and agrees to before anything else."""
     version: str = "1"
+    """A version name for ``text``, stored with each consent."""
 
 
 class StudyConfig(BaseModel):
-    """A whole study. Only ``task`` is required."""
+    """A whole study: the top level of the config file. Only ``task`` is required.
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    Each participant's session runs consent → demographics → practice → instructions → the main
+    trials, each followed by its questionnaire. Every condition gets ``trials_per_condition``
+    main trials, their goals balanced over the task's goals, in the order ``order_scheme``
+    gives. A study stores this config with the task-dependent defaults filled in; after the
+    first session only ``name`` may change.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
 
     task: str
+    """The task every trial runs: ``intersection``, ``block-choice`` or ``drawers``."""
     name: str = ""
+    """The study's name in the admin pages and exports."""
     conditions: tuple[ConditionConfig, ...] = Field(default_factory=_default_conditions)
+    """The experimental conditions, 1 to 12 (``[[conditions]]`` tables)."""
     trials_per_condition: int = Field(default=4, ge=1, le=200)
+    """Main trials per condition and participant; a multiple of the number of goals meets each
+    goal equally often in every condition."""
     time_limit_s: float | None = Field(default=None, gt=0.0, le=3600.0)
+    """Seconds before a trial times out (unsuccessful)."""
     goals: tuple[str, ...] | None = Field(default=None, min_length=1)
+    """The goals trials are drawn from (a subset of the task's goals, no duplicates)."""
     corruption: CorruptionSettings = Field(default_factory=CorruptionSettings)
+    """The corruption applied to every input (a ``[corruption]`` table)."""
     order_scheme: OrderScheme = "randomized-interleaved"
+    """The condition order: ``randomized-interleaved`` (rounds holding every condition once, each
+    round freshly shuffled), ``latin-square`` (rounds following a balanced Latin square row,
+    counterbalanced across participants) or ``blocked`` (all trials of a condition in a row,
+    block order from a balanced Latin square)."""
     rerun_aborted: Literal["end-of-round", "end-of-session", "never"] = "end-of-round"
+    """Where an aborted main trial (experimenter abort, disconnect, crash) is re-run: at the end
+    of its round (or block), at the end of the session, or never."""
     max_attempts: int = Field(default=3, ge=1, le=10)
+    """The most attempts one planned trial gets, the first included."""
     questionnaires: QuestionnaireSchedule = Field(default_factory=QuestionnaireSchedule)
+    """When each questionnaire is asked (a ``[questionnaires]`` table)."""
     practice: PracticeConfig = Field(default_factory=PracticeConfig)
+    """The practice before the main trials (a ``[practice]`` table)."""
     demographics: tuple[FormField, ...] = Field(default_factory=default_demographics)
+    """The demographics form's fields (``[[demographics]]`` tables); giving any replaces the
+    whole default form."""
     consent: ConsentConfig = Field(default_factory=ConsentConfig)
+    """The consent page (a ``[consent]`` table)."""
     instructions: str | None = None
+    """The instructions page's text, paragraphs separated by blank lines; left out: a generic
+    text naming the number of trials. The controls and a device check are always shown."""
     seed: int | None = Field(default=None, ge=0, lt=2**63)
+    """The study's random seed, from which each participant's order, goals and trial scenes are
+    derived; give one to make a study reproducible."""
 
     @field_validator("task")
     @classmethod
@@ -259,8 +338,21 @@ class StudyConfig(BaseModel):
         return self.model_dump(mode="json")
 
 
+_BOUND_MESSAGES = {
+    "greater_than_equal": ("ge", "≥"),
+    "less_than_equal": ("le", "≤"),
+    "greater_than": ("gt", ">"),
+    "less_than": ("lt", "<"),
+}
+
+
 def format_validation_error(exc: ValidationError) -> str:
     """Pydantic's errors as ``field.path: message`` joined by ``; ``."""
+    return "; ".join(validation_problems(exc))
+
+
+def validation_problems(exc: ValidationError) -> list[str]:
+    """Pydantic's errors, one ``field.path: message (got value)`` string each."""
     parts = []
     for err in exc.errors():
         loc = ""
@@ -272,13 +364,19 @@ def format_validation_error(exc: ValidationError) -> str:
         msg = str(err["msg"]).removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown field"
+        elif err["type"] in _BOUND_MESSAGES and "ctx" in err:
+            key, sign = _BOUND_MESSAGES[err["type"]]
+            bound = err["ctx"][key]
+            if isinstance(bound, float) and bound.is_integer():
+                bound = int(bound)
+            msg = f"must be {sign} {bound}"
         shown = f"{loc}: {msg}" if loc else msg
         if "input" in err and err["type"] not in ("missing", "extra_forbidden") and loc:
             value = err["input"]
             if not isinstance(value, dict | list):
                 shown += f" (got {value!r})"
         parts.append(shown)
-    return "; ".join(parts)
+    return parts
 
 
 def load_study_config(path: str | Path) -> StudyConfig:

@@ -149,22 +149,37 @@ def check_answers(instruments: list[str], answers: Mapping[str, object]) -> dict
 class Choice(BaseModel):
     """One option of a choice field: the stored value and what the participant reads."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
     value: str
+    """What is stored (and exported) when this option is chosen."""
     label: str
+    """What the participant reads."""
 
 
 class FormField(BaseModel):
-    """One field of the demographics form. Unanswered optional fields are stored as declined."""
+    """One field of the demographics form. Unanswered optional fields are stored as declined.
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    Each field is one table of the ``[[demographics]]`` array; the answers are exported with the
+    participants. A choice field lists its options as ``[[demographics.choices]]`` tables.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
     name: str = Field(min_length=1, pattern=r"^[a-z][a-z0-9_]*$")
+    """The answer's key in the export: lower case letters, digits and ``_``, starting with a
+    letter; unique within the form."""
     prompt: str
+    """The question the participant reads."""
     kind: Literal["integer", "choice", "text"] = "text"
+    """``integer`` (a whole number, within ``min`` / ``max``), ``choice`` (one of ``choices``)
+    or ``text`` (free text, at most 500 characters)."""
     choices: tuple[Choice, ...] = ()
+    """The options of a ``choice`` field (required for it, not allowed otherwise)."""
     min: int | None = None
+    """The smallest accepted answer of an ``integer`` field; left out: no bound."""
     max: int | None = None
+    """The largest accepted answer of an ``integer`` field; left out: no bound."""
     required: bool = False
+    """Whether an answer is required; an optional field left empty is stored as declined."""
 
     @model_validator(mode="after")
     def _consistent(self) -> FormField:

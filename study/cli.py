@@ -2,8 +2,10 @@
 
 They are plain typer commands; :func:`register` adds them to the ``disco`` app. ``python -m
 study.cli`` runs them on their own (what the crash test starts as a subprocess). Every command
-takes ``--db URL`` (default ``$DISCO_DATABASE_URL``, else ``sqlite:///./disco.db``), upgrades
-the schema first (``disco db upgrade`` does only that) and prints one JSON object.
+that uses the database takes ``--db URL`` (default ``$DISCO_DATABASE_URL``, else
+``sqlite:///./disco.db``), upgrades the schema first (``disco db upgrade`` does only that) and
+prints one JSON object. ``disco study validate`` and ``disco study config-doc`` open no database
+and print text.
 """
 
 from __future__ import annotations
@@ -72,6 +74,45 @@ def study_create(
     cfg = load_study_config(config)
     engine = open_database(db)
     _print({"study_id": create_study(engine, cfg)})
+
+
+@study_app.command("validate")
+def study_validate(
+    files: Annotated[list[Path], typer.Argument(metavar="FILE", help="study configs (.toml or .json)")],
+    skip_checkpoints: Annotated[
+        bool,
+        typer.Option("--skip-checkpoints", help="do not load the copilot conditions' checkpoints"),
+    ] = False,
+) -> None:
+    """Check study configs without creating anything (no database is opened).
+
+    Prints "FILE: field.path: problem" for each problem and exits with code 2 if there is any;
+    otherwise one "FILE: OK: ..." line per file (and any "FILE: warning: ..." lines). Relative
+    checkpoint paths are resolved from the working directory, as the server does.
+    """
+    from study.validate import validate_files
+
+    reports = validate_files(files, checkpoints=not skip_checkpoints)
+    for report in reports:
+        for line in report.lines():
+            typer.echo(line)
+    if not all(report.ok for report in reports):
+        raise typer.Exit(2)
+
+
+@study_app.command("config-doc")
+def study_config_doc(
+    out: Annotated[
+        Path | None, typer.Option("--out", help="write here (default: standard output)")
+    ] = None,
+) -> None:
+    """Print (or write) the study-config reference generated from the config models."""
+    from study.config_doc import render, write
+
+    if out is None:
+        typer.echo(render(), nl=False)
+    else:
+        typer.echo(str(write(out)))
 
 
 @study_app.command("participants")

@@ -80,7 +80,7 @@ class ConditionConfig(BaseModel):
     """How a DiSCo plan is seeded (``disco``): ``user`` (user-centric anchoring: the recent
     inputs, the last one repeated) or ``hybrid`` (the recent inputs, then the previous plan)."""
     replan_interval: int | None = Field(default=None, ge=1)
-    """Frames between DiSCo plan requests (``disco``); left out: the copilot's real-time preset."""
+    """Frames between DiSCo plan requests (``disco``): 1 plans every frame."""
     checkpoint: str | None = Field(default=None, min_length=1)
     """The policy file (``state-based``, ``disco``). A relative path is resolved from the
     working directory of the ``disco`` process that runs the trials (``disco serve``, ``disco
@@ -167,7 +167,9 @@ class QuestionnaireSchedule(BaseModel):
 
 
 class PracticeConfig(BaseModel):
-    """The practice period before the trials (the paper gave 5 minutes), stored but flagged.
+    """The practice period before the main trials (the paper gave 5 minutes). Practice trials
+    are stored flagged as practice, have no questionnaire and are left out of exports unless
+    asked for.
 
     Practice time is the simulated time of finished practice trials, so it means the same for a
     live participant and a fast bot. ``duration_s = 0`` skips practice.

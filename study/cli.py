@@ -78,7 +78,9 @@ def study_create(
 
 @study_app.command("validate")
 def study_validate(
-    files: Annotated[list[Path], typer.Argument(metavar="FILE", help="study configs (.toml or .json)")],
+    files: Annotated[
+        list[Path], typer.Argument(metavar="FILE", help="study configs (.toml or .json)")
+    ],
     skip_checkpoints: Annotated[
         bool,
         typer.Option("--skip-checkpoints", help="do not load the copilot conditions' checkpoints"),

@@ -26,8 +26,8 @@ COMMAND = "disco study config-doc --out docs/configuration.md"
 DOC_PATH = Path("docs/configuration.md")
 
 TASK_PRESET = "task preset"
-# Defaults that a model states as "left out" (None or a factory) but that mean something the
-# generator computes or names (see _default_text).
+# The condition fields whose default, when left out, is the task's copilot preset (the models
+# store None for them; see _default_text for the other defaults that are not a plain value).
 _COPILOT_PARAMS = ("gamma", "rho", "beta", "seeding", "replan_interval")
 
 
@@ -180,7 +180,9 @@ def _section(model: type[BaseModel], where: list[str]) -> list[str]:
             long_defaults.append((name, default))
             default = "see below"
         meaning = _rst_to_md(" ".join(info.description.split()))
-        out.append(f"| `{name}` | {_cell(_type_text(info))} | {_cell(default)} | {_cell(meaning)} |")
+        out.append(
+            f"| `{name}` | {_cell(_type_text(info))} | {_cell(default)} | {_cell(meaning)} |"
+        )
     for name, text in long_defaults:
         out += ["", f"Default `{name}`:", "", f"> {text}"]
     out.append("")
@@ -260,9 +262,9 @@ def _toml_value(value: Any) -> str:
 
 def _default_text(model: type[BaseModel], name: str, info: FieldInfo) -> str:
     """The default as the reader needs it: a value, *task preset*, or what "left out" means."""
+    from sim.tasks import TASK_NAMES
     from study.config import ConditionConfig, CorruptionSettings, task_facts
     from study.corruption import CorruptionConfig
-    from sim.tasks import TASK_NAMES
 
     if info.is_required():
         return "**required**"
@@ -287,7 +289,9 @@ def _default_text(model: type[BaseModel], name: str, info: FieldInfo) -> str:
         return "a generic text"
     value = info.get_default(call_default_factory=True)
     if isinstance(value, BaseModel):
-        given = {k: getattr(value, k) for k in value.model_fields_set}
+        given = {
+            k: getattr(value, k) for k in type(value).model_fields if k in value.model_fields_set
+        }
         if not given:
             return "all defaults"
         return ", ".join(f"`{k} = {_toml_value(v)}`" for k, v in given.items())

@@ -26,6 +26,7 @@ from pydantic import ValidationError
 from study.config import ConditionConfig, StudyConfig, task_facts, validation_problems
 from study.errors import StudyConfigError
 
+_CORRUPT = re.compile(r"(is corrupt or truncated): .*", re.DOTALL)
 _TOML_POSITION = re.compile(r"^(?P<msg>.*) \(at line (?P<line>\d+), column (?P<col>\d+)\)$")
 
 
@@ -46,8 +47,8 @@ class ValidationReport:
 
     def lines(self) -> list[str]:
         """The report as printed: one ``FILE: problem`` line each, or a one-line summary."""
-        out = [f"{self.path}: {p}" for p in self.problems]
-        out += [f"{self.path}: warning: {w}" for w in self.warnings]
+        out = [f"{self.path}: {_one_line(p)}" for p in self.problems]
+        out += [f"{self.path}: warning: {_one_line(w)}" for w in self.warnings]
         if self.ok:
             out.append(f"{self.path}: OK: {self.summary()}")
         return out
@@ -70,6 +71,10 @@ class ValidationReport:
             f"= {n * cfg.trials_per_condition} trials of ≤ {limit:g} s, {len(goals)} goals, "
             f"{cfg.order_scheme}, {practice}{checked}"
         )
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
 
 
 def check_study_config(path: str | Path, *, checkpoints: bool = True) -> ValidationReport:
@@ -113,12 +118,18 @@ def _read(report: ValidationReport) -> dict[str, Any] | None:
     try:
         data = tomllib.loads(text) if suffix == ".toml" else json.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        m = _TOML_POSITION.match(str(exc))
-        where = f"line {m['line']}, column {m['col']}: " if m else ""
-        report.problems.append(f"{where}TOML syntax error: {m['msg'] if m else exc}")
+        message, where = str(exc), ""
+        if m := _TOML_POSITION.match(message):
+            message, where = m["msg"], f"line {m['line']}, column {m['col']}: "
+        elif message.endswith(" (at end of document)"):
+            message = message.removesuffix(" (at end of document)")
+            where = f"line {max(1, len(text.splitlines()))} (end of file): "
+        report.problems.append(f"{where}TOML syntax error: {message}")
         return None
     except json.JSONDecodeError as exc:
-        report.problems.append(f"line {exc.lineno}, column {exc.colno}: JSON syntax error: {exc.msg}")
+        report.problems.append(
+            f"line {exc.lineno}, column {exc.colno}: JSON syntax error: {exc.msg}"
+        )
         return None
     if not isinstance(data, dict):
         report.problems.append("expected a table/object at the top level")
@@ -173,7 +184,9 @@ def _check_checkpoints(cfg: StudyConfig, report: ValidationReport) -> None:
             hint = ""
             if not path.is_absolute() and not path.exists():
                 hint = f"; a relative path is resolved from the working directory {Path.cwd()}"
-            report.problems.append(f"{where}.checkpoint{given}: {exc}{hint}")
+            # torch's unpickling errors run to paragraphs of advice that does not apply here
+            message = _CORRUPT.sub(r"\1 (torch.load cannot read it)", str(exc))
+            report.problems.append(f"{where}.checkpoint{given}: {message}{hint}")
             continue
         params = {k: v for k, v in cond.copilot_params().items() if v is not None}
         try:
@@ -195,6 +208,8 @@ def validate_files(paths: list[Path], *, checkpoints: bool = True) -> list[Valid
             reports.append(check_study_config(path, checkpoints=checkpoints))
         except Exception as exc:  # a bug here must still not print a traceback at the user
             reports.append(
-                ValidationReport(Path(path), problems=[f"internal error: {type(exc).__name__}: {exc}"])
+                ValidationReport(
+                    Path(path), problems=[f"internal error: {type(exc).__name__}: {exc}"]
+                )
             )
     return reports

@@ -65,7 +65,8 @@ class ValidationReport:
         practice = (
             f"{cfg.practice.duration_s:g} s practice" if cfg.practice.duration_s else "no practice"
         )
-        checked = "" if not self.checkpoints else f", {len(self.checkpoints)} checkpoints checked"
+        k = len(self.checkpoints)
+        checked = f", {k} checkpoint{'s' * (k != 1)} checked" if k else ""
         return (
             f"{cfg.task}, {n} condition{'s' * (n != 1)} × {cfg.trials_per_condition} trials "
             f"= {n * cfg.trials_per_condition} trials of ≤ {limit:g} s, {len(goals)} goals, "

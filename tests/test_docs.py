@@ -39,6 +39,7 @@ def _anchors(path: Path) -> set[str]:
             title = line.lstrip("#").strip().lower()
             title = re.sub(r"[^\w\- ]", "", title)
             anchors.add(title.replace(" ", "-"))
+    anchors.update(re.findall(r'<a id="([^"]+)"', path.read_text(encoding="utf-8")))
     return anchors
 
 

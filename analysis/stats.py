@@ -1,6 +1,7 @@
 """Rank tests and effect sizes for comparing conditions, on plain numbers.
 
-Conventions (docs/architecture.md, "Data and statistics conventions"), stated once here and repeated in every report:
+Conventions (docs/architecture.md, "Data and statistics conventions"), stated once here and
+repeated in every report:
 
 * Kruskal-Wallis across conditions: ``scipy.stats.kruskal`` (tie-corrected H, chi-square p).
   Effect size epsilon-squared ``eps2 = H / (n - 1)`` (Tomczak & Tomczak 2014), n = trials.

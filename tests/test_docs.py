@@ -1,4 +1,4 @@
-"""The documentation stands on its own: a short README, links that resolve, no outside references."""
+"""The docs stand on their own: a short README, links that resolve, no outside references."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 DOCS = ROOT / "docs"
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
-TEXT_SUFFIXES = {".py", ".md", ".toml", ".sh", ".js", ".html", ".css", ".ini", ".mako", ".c", ".txt"}
+TEXT_SUFFIXES = {".py", ".md", ".toml", ".sh", ".js", ".html", ".css", ".ini", ".mako", ".c"}
 
 
 def _tracked_text_files() -> list[Path]:

@@ -11,10 +11,10 @@ started. It owns
   default) the trial's own process running the control loop (:mod:`study.trial_process`).
 
 :meth:`LiveManager.begin` prepares the session's next trial (practice or main), shows its start
-configuration in the viewer, waits the countdown and runs :func:`study.pages.run_next_trial`
-with a :class:`~study.runner.WallClock` (10 Hz), a :class:`~app.input.BrowserInput` (mirrored
-into the trial process on every accepted frame) and the runner's ``on_frame`` hook pushing the
-bodies' poses to the viewer and the copilot's per-frame
+configuration in the viewer, waits the countdown and runs
+:func:`study.session.trials.run_next_trial` with a :class:`~study.runner.WallClock` (10 Hz), a
+:class:`~app.input.BrowserInput` (mirrored into the trial process on every accepted frame) and
+the runner's ``on_frame`` hook pushing the bodies' poses to the viewer and the copilot's per-frame
 report into the run's :class:`CopilotStats` (plan latency, stutters, warm-up frames, for the
 admin's live list). The arm's input map follows the viewer's camera heading
 (:meth:`app.viewer.SceneView.heading_deg`). Nothing a client does runs on
@@ -23,7 +23,7 @@ channel's newest sample; page and status requests read counters. Practice trials
 own until the practice time is used, then practice ends.
 
 The state that matters (the step, the trial's status, answers) lives in the database through
-:class:`~study.pages.Flow`; what is here is only the in-flight view of it, rebuilt from the
+:class:`~study.session.flow.Flow`; what is here is only the in-flight view of it, rebuilt from the
 database after a restart.
 """
 
@@ -46,7 +46,6 @@ from sim.tasks import task_spec
 from study.db import transaction
 from study.errors import CopilotUnavailableError, NotFoundError, StateError, StudyError
 from study.models import Participant, Study, Trial
-from study.pages import Flow, SessionView, run_next_trial
 from study.runner import (
     CopilotFrame,
     TickStats,
@@ -55,6 +54,10 @@ from study.runner import (
     WallClock,
     make_trial_env,
 )
+from study.session.flow import Flow
+from study.session.steps import DONE, PRACTICE, TRIAL
+from study.session.trials import run_next_trial
+from study.session.views import SessionView
 from study.store import hash_token
 from study.trial_process import REALTIME_PRIORITY, TrialProcess
 from study.trial_process import available as trial_process_available
@@ -405,7 +408,7 @@ class LiveManager:
             view = self.view(live, fresh=True)
             if view.paused:
                 raise StateError("the session is paused by the experimenter; please wait")
-            if view.state not in ("practice", "trial"):
+            if view.state not in (PRACTICE, TRIAL):
                 raise StateError(f"the session is at step {view.state!r}; no trial to start")
             plan = self.flow.prepare(live.session_id)
             run = TrialRun(
@@ -535,13 +538,13 @@ class LiveManager:
             return
         try:
             view = self.view(live, fresh=True)
-            if view.state == "practice" and run.status == "completed":
+            if view.state == PRACTICE and run.status == "completed":
                 if view.practice_remaining_s <= 0:
                     self.flow.finish_practice(live.session_id)
                     self.forget_view(live)
                 elif live.channel.connections > 0 and not view.paused:
                     self.begin(live)
-            elif view.state == "done":
+            elif view.state == DONE:
                 self.stop_viewer(live)
         except StudyError as exc:
             log.info("after trial (session %s): %s", live.session_id, exc)

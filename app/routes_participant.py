@@ -3,7 +3,7 @@
 consent → demographics → practice (free control, a visible countdown of the practice time) →
 instructions (+ a device check) → for each trial: the goal in words and colour, the device
 check, Start, a 3-2-1 countdown, the live view with a time-left HUD, the outcome → the
-questionnaire → … → the end page. The step lives in the database (:class:`study.pages.Flow`),
+questionnaire → … → the end page. The step lives in the database (:class:`study.session.flow.Flow`),
 so a refresh or a reconnect lands on the right page. Every route checks the token (its SHA-256
 against the stored hash); an unknown token gets 404 and nothing else.
 
@@ -25,6 +25,15 @@ from app.web import Form, check_same_origin, read_form, redirect, render
 from study.db import transaction
 from study.errors import NotAwaitingError, NotFoundError, StateError
 from study.models import Trial
+from study.session.steps import (
+    CONSENT,
+    DEMOGRAPHICS,
+    DONE,
+    INSTRUCTIONS,
+    PRACTICE,
+    QUESTIONNAIRE,
+    TRIAL,
+)
 from study.store import get_study, study_config
 
 OUTCOME_TEXT = {
@@ -111,18 +120,18 @@ def participant_router() -> APIRouter:
         ctx = _context(request, live, token)
         ctx.update(view=view, state=view.state)
         state = view.state
-        if state == "consent":
+        if state == CONSENT:
             return render(request, "p_consent.html", **ctx)
-        if state == "demographics":
+        if state == DEMOGRAPHICS:
             return render(request, "p_demographics.html", fields=view.demographics, **ctx)
-        if state == "done":
+        if state == DONE:
             return render(request, "p_done.html", **ctx)
-        if state == "questionnaire":
+        if state == QUESTIONNAIRE:
             assert view.trial is not None
             outcome, status, reason = _trial_outcome(request, view.trial.trial_id)
             ctx.update(trial=view.trial, outcome=OUTCOME_TEXT.get(outcome or "", None))
             return render(request, "p_questionnaire.html", **ctx)
-        if state == "instructions":
+        if state == INSTRUCTIONS:
             with transaction(manager.engine) as db:
                 cfg = study_config(get_study(db, view.study_id))
             return render(request, "p_instructions.html", instructions=cfg.instructions, **ctx)
@@ -131,7 +140,7 @@ def participant_router() -> APIRouter:
             return render(request, "p_wait.html", **ctx)
         manager.preview(live)
         run = live.run if live.busy else None
-        if state == "trial":
+        if state == TRIAL:
             assert view.trial is not None
             goal = view.trial.goal
             title = f"Trial {view.position + 1} of {view.n_trials}"
@@ -146,7 +155,7 @@ def participant_router() -> APIRouter:
             title=title,
             goal=goal_prompt(live.task, goal) if goal else None,
             trial_id=trial_id,
-            practice=state == "practice",
+            practice=state == PRACTICE,
             practice_left_s=max(0.0, view.practice_remaining_s),
             last_aborted=last.reason if last is not None and not last.is_practice else None,
         )
@@ -224,7 +233,7 @@ def participant_router() -> APIRouter:
             raise HTTPException(404, "no such trial in this session") from None
         except ValueError as exc:  # AnswerError
             view = manager.view(live, fresh=True)
-            if view.state != "questionnaire" or view.trial is None:
+            if view.state != QUESTIONNAIRE or view.trial is None:
                 return redirect(f"/p/{token}")
             outcome, _, _ = _trial_outcome(request, view.trial.trial_id)
             ctx = _context(request, live, token)

@@ -51,7 +51,7 @@ from study.errors import (
     StudyError,
 )
 from study.models import Study
-from study.pages import Flow, server_start
+from study.session.flow import Flow, server_start
 from study.trial_process import REALTIME_PRIORITY
 from study.trial_process import available as trial_process_available
 

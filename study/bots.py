@@ -26,10 +26,21 @@ from sqlalchemy import Engine, select
 from study.db import transaction
 from study.errors import StateError
 from study.models import Participant, StudySession, Trial
-from study.pages import Flow, SessionView, run_next_trial
 from study.pilots import HumanModel
 from study.questionnaires import FormField, instrument_items
 from study.runner import Clock, SurrogateInput, VirtualClock, WallClock
+from study.session.flow import Flow
+from study.session.steps import (
+    CONSENT,
+    DEMOGRAPHICS,
+    DONE,
+    INSTRUCTIONS,
+    PRACTICE,
+    QUESTIONNAIRE,
+    TRIAL,
+)
+from study.session.trials import run_next_trial
+from study.session.views import SessionView
 from study.store import add_participant, get_study
 
 
@@ -110,23 +121,23 @@ def run_bot_session(
     for _ in range(config.max_steps):
         view = flow.view(session_id)
         state = view.state
-        if state == "done" or view.paused:
+        if state == DONE or view.paused:
             return view
-        if state == "consent":
+        if state == CONSENT:
             flow.consent(session_id, True, actor="bot")
-        elif state == "demographics":
+        elif state == DEMOGRAPHICS:
             answers = synthetic_demographics(view.demographics, seed=session_id)
             flow.submit_demographics(session_id, answers, synthetic=True, actor="bot")
-        elif state == "practice":
+        elif state == PRACTICE:
             if view.practice_remaining_s <= 0:
                 flow.finish_practice(session_id, actor="bot")
             else:
                 _run(flow, session_id, source, clock, on_trial)
-        elif state == "instructions":
+        elif state == INSTRUCTIONS:
             flow.acknowledge_instructions(session_id, actor="bot")
-        elif state == "trial":
+        elif state == TRIAL:
             _run(flow, session_id, source, clock, on_trial)
-        elif state == "questionnaire":
+        elif state == QUESTIONNAIRE:
             assert view.trial is not None
             outcome, seed = _outcome_and_seed(flow.engine, view.trial.trial_id)
             answers = synthetic_answers(view.trial.questionnaires, outcome, seed)
@@ -173,7 +184,7 @@ def unfinished_bot_sessions(engine: Engine, study_id: int) -> list[int]:
             .where(
                 StudySession.study_id == study_id,
                 Participant.is_bot.is_(True),
-                StudySession.state != "done",
+                StudySession.state != DONE,
             )
             .order_by(StudySession.id)
         )

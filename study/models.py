@@ -38,6 +38,8 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
 
+from study.session.steps import STEP_NAMES
+
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
     "uq": "uq_%(table_name)s_%(column_0_N_name)s",
@@ -46,15 +48,7 @@ NAMING_CONVENTION = {
     "pk": "pk_%(table_name)s",
 }
 
-SESSION_STATES: tuple[str, ...] = (
-    "consent",
-    "demographics",
-    "practice",
-    "instructions",
-    "trial",
-    "questionnaire",
-    "done",
-)
+SESSION_STATES: tuple[str, ...] = STEP_NAMES  # the stored values; never rename one
 TRIAL_STATUSES: tuple[str, ...] = ("pending", "running", "completed", "aborted")
 
 

@@ -17,7 +17,7 @@ shuffled cycle. So each condition meets each goal equally often when ``G | T`` (
 differ by more than one otherwise), and over all conditions the goals are balanced to within one.
 
 ``participant_index`` is how many completed, non-pilot sessions the study had when the session
-was created (see :mod:`study.pages`). Everything random comes from ``seed``: the same arguments
+was created (see :mod:`study.session`). Everything random comes from ``seed``: the same arguments
 give the same sequence.
 """
 

@@ -5,8 +5,8 @@ study's corruption (:mod:`study.corruption`, seeded per trial) → the condition
 simulator step → outcome check → one trajectory frame. The loop ends when the task reports an
 outcome, when the server-side deadline passes (outcome ``timeout``), or when it is aborted (the
 experimenter, or the input source disconnecting). :func:`run_trial` knows nothing of the
-database; :func:`study.pages.run_next_trial` wraps it in the session state machine so a finished
-trial is committed with its metrics and frames in one transaction.
+database; :func:`study.session.trials.run_next_trial` wraps it in the session state machine so
+a finished trial is committed with its metrics and frames in one transaction.
 
 Clocks: :class:`WallClock` paces a live trial at the control period and its deadline is wall
 time; :class:`VirtualClock` runs as fast as possible (bots, tests) with time advancing one
@@ -67,7 +67,7 @@ def trial_seeds(seed: int) -> TrialSeeds:
 
 @dataclass(frozen=True)
 class TrialPlan:
-    """Everything needed to run one trial (built from the database by :mod:`study.pages`)."""
+    """Everything needed to run one trial (built from the database by :mod:`study.session`)."""
 
     trial_id: int | None
     task: str

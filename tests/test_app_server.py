@@ -636,7 +636,7 @@ def test_a_restart_records_trials_a_dead_process_left_running(tmp_path: Path) ->
     import subprocess
     import sys
 
-    from study.pages import Flow
+    from study.session.flow import Flow
 
     first = build_server(_settings(tmp_path))
     study_id = _study(first, practice={"duration_s": 0})

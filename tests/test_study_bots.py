@@ -20,8 +20,8 @@ from study.config import StudyConfig
 from study.db import open_database, transaction
 from study.export import LONG_COLUMNS, long_table, participant_table, trajectory_table, write_table
 from study.models import Response, Trial
-from study.pages import Flow
 from study.questionnaires import ECE, TLX
+from study.session.flow import Flow
 from study.store import add_participant, create_study
 from study.testing import quick_study
 

@@ -23,7 +23,7 @@ from study.db import (
 )
 from study.errors import DatabaseError
 from study.models import Base, Event, Participant, Study, StudySession, Trial
-from study.pages import Flow
+from study.session.flow import Flow
 from study.store import add_participant, create_study
 from study.testing import quick_study
 
@@ -162,7 +162,7 @@ def test_cli_commands_register_on_an_app_and_upgrade(tmp_path: Path) -> None:
 
 
 def test_server_start_upgrades_and_recovers(tmp_path: Path) -> None:
-    from study.pages import server_start
+    from study.session.flow import server_start
 
     engine, flow, recovered = server_start(_url(tmp_path, "server.db"))
     assert recovered == [] and current_revision(engine) == head_revision()

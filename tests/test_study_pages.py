@@ -12,10 +12,20 @@ from sqlalchemy import Engine, func, select
 
 from study.db import open_database, transaction
 from study.errors import AnswerError, NotAwaitingError, NotFoundError, StateError
-from study.models import DemographicAnswer, Event, Response, StudySession, Trajectory, Trial
-from study.pages import Flow, run_next_trial
+from study.models import (
+    SESSION_STATES,
+    DemographicAnswer,
+    Event,
+    Response,
+    StudySession,
+    Trajectory,
+    Trial,
+)
 from study.questionnaires import ECE, TLX
 from study.runner import ScriptedInput
+from study.session.flow import Flow
+from study.session.steps import STEP_NAMES, STEPS, step_after
+from study.session.trials import run_next_trial
 from study.store import add_participant, create_study
 from study.testing import LineWorld, quick_study
 
@@ -56,6 +66,34 @@ def _answer(flow: Flow, sid: int) -> None:
     answers = {**(ECE_OK if ECE in v.trial.questionnaires else {})}
     answers |= TLX_OK if TLX in v.trial.questionnaires else {}
     assert flow.submit_answers(sid, v.trial.trial_id, answers)
+
+
+def test_the_step_table_is_the_stored_state_set_and_skips_what_a_study_lacks() -> None:
+    # The stored values: sessions in existing databases carry them, and migration 0001's CHECK.
+    assert (
+        STEP_NAMES
+        == SESSION_STATES
+        == (
+            "consent",
+            "demographics",
+            "practice",
+            "instructions",
+            "trial",
+            "questionnaire",
+            "done",
+        )
+    )
+    assert [s.name for s in STEPS if s.per_trial] == ["trial", "questionnaire"]
+    full = quick_study(practice={"duration_s": 5})
+    bare = quick_study(demographics=[])
+    assert [step_after(full, n) for n in STEP_NAMES[:3]] == [
+        "demographics",
+        "practice",
+        "instructions",
+    ]
+    assert step_after(bare, "consent") == "instructions"
+    assert step_after(bare, "instructions") == "trial"
+    assert step_after(bare, "questionnaire") == "done"
 
 
 def test_steps_run_in_order_and_resume_after_reconnect(tmp_path: Path) -> None:

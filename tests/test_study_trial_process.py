@@ -21,7 +21,6 @@ from study.corruption import CorruptionConfig
 from study.db import open_database, transaction
 from study.errors import CopilotUnavailableError
 from study.models import Trial
-from study.pages import Flow, run_next_trial
 from study.runner import (
     CopilotFrame,
     LiveInput,
@@ -30,6 +29,8 @@ from study.runner import (
     TrialPlan,
     WallClock,
 )
+from study.session.flow import Flow
+from study.session.trials import run_next_trial
 from study.store import add_participant, create_study
 from study.testing import quick_study
 from study.trial_process import (

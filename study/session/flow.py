@@ -1,6 +1,5 @@
-"""The session state machine ("pages"): what a participant does, in order, stored server-side.
-
-    consent → demographics → practice → instructions → (trial → questionnaire)* → done
+"""The session state machine: what a participant does, in the order of
+:data:`study.session.steps.STEPS`, stored server-side.
 
 Every step is one database transaction, and the step and the position (the index of the current
 main trial) live in the ``study_session`` row, so a reconnecting participant resumes exactly
@@ -27,12 +26,9 @@ practice period of 0 s, a trial with no questionnaire due).
 
 from __future__ import annotations
 
-import hashlib
-import os
-import socket
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine, func, select, update
@@ -54,148 +50,22 @@ from study.models import (
     utcnow,
 )
 from study.order import plan_sequence
-from study.questionnaires import (
-    ECE,
-    ITEMS_BY_KEY,
-    TLX,
-    FormField,
-    check_answers,
-    check_demographics,
-    instrument_items,
+from study.questionnaires import ECE, ITEMS_BY_KEY, TLX, check_answers, check_demographics
+from study.runner import TrialPlan, TrialResult
+from study.session.owners import owner_alive, runner_id
+from study.session.seeds import derive_order_seed, main_trial_seed, practice_trial_seed
+from study.session.steps import (
+    CONSENT,
+    DEMOGRAPHICS,
+    DONE,
+    INSTRUCTIONS,
+    PRACTICE,
+    QUESTIONNAIRE,
+    TRIAL,
+    step_after,
 )
-from study.runner import (
-    Clock,
-    EnvFactory,
-    FrameCallback,
-    InputSource,
-    TrialControl,
-    TrialPlan,
-    TrialResult,
-    VirtualClock,
-    make_copilot,
-    make_trial_env,
-    run_trial,
-)
+from study.session.views import SessionView, TrialView, item_views
 from study.trajectory import ENCODING
-
-if TYPE_CHECKING:
-    from study.trial_process import TrialProcess
-
-# --- seeds ---------------------------------------------------------------------------------
-
-
-def derive_order_seed(study_seed: int, participant_code: str) -> int:
-    """A session's order seed from the study seed and the participant's code (reproducible)."""
-    digest = hashlib.sha256(f"{int(study_seed)}:{participant_code}".encode()).digest()
-    return int.from_bytes(digest[:8], "big") >> 2
-
-
-def main_trial_seed(order_seed: int, planned_index: int, attempt: int) -> int:
-    """The seed of attempt ``attempt`` of planned trial ``planned_index``."""
-    ss = np.random.SeedSequence([int(order_seed), 0, planned_index, attempt])
-    return int(ss.generate_state(1)[0])
-
-
-def practice_trial_seed(order_seed: int, k: int) -> int:
-    """The seed of the ``k``-th practice trial."""
-    return int(np.random.SeedSequence([int(order_seed), 1, k]).generate_state(1)[0])
-
-
-def runner_id() -> str:
-    """Who runs a trial: ``host:pid``, so a restart can tell a dead owner from a live one."""
-    return f"{socket.gethostname()}:{os.getpid()}"
-
-
-def _owner_alive(owner: str | None) -> bool:
-    """Whether the process that started a trial still runs (unknown hosts count as alive)."""
-    if not owner or ":" not in owner:
-        return False
-    host, _, pid_text = owner.rpartition(":")
-    if host != socket.gethostname():
-        return True
-    try:
-        pid = int(pid_text)
-    except ValueError:
-        return False
-    if pid == os.getpid():
-        return False  # we are recovering: nothing of ours is running a trial right now
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-# --- views ---------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ItemView:
-    """An item as a page shows it."""
-
-    key: str
-    instrument: str
-    label: str
-    prompt: str
-    scale_min: int
-    scale_max: int
-    anchor_low: str
-    anchor_high: str
-
-
-def _items(instruments: list[str]) -> tuple[ItemView, ...]:
-    return tuple(
-        ItemView(
-            i.key,
-            i.instrument,
-            i.label,
-            i.prompt,
-            i.scale_min,
-            i.scale_max,
-            i.anchor_low,
-            i.anchor_high,
-        )
-        for name in instruments
-        for i in instrument_items(name)
-    )
-
-
-@dataclass(frozen=True)
-class TrialView:
-    """The current trial as the participant page needs it (no condition label: blinding)."""
-
-    trial_id: int
-    position: int | None
-    round: int | None
-    goal: str
-    status: str
-    is_practice: bool
-    questionnaires: tuple[str, ...] = ()
-    items: tuple[ItemView, ...] = ()
-
-
-@dataclass(frozen=True)
-class SessionView:
-    """Where a session stands: everything a page needs to render the current step."""
-
-    session_id: int
-    study_id: int
-    participant: str
-    is_pilot: bool
-    state: str
-    paused: bool
-    ended_early: bool
-    position: int
-    n_trials: int
-    trial: TrialView | None
-    practice_s: float
-    practice_remaining_s: float
-    demographics: tuple[FormField, ...] = ()
-    consent_text: str = ""
-    instructions: str | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def _jsonable(value: Any) -> Any:
@@ -264,17 +134,16 @@ class Flow:
     def _event(
         self,
         db: Session,
-        s: StudySession | None,
+        s: StudySession,
         kind: str,
         actor: str,
         trial: Trial | None = None,
-        study_id: int | None = None,
         **detail: Any,
     ) -> None:
         db.add(
             Event(
-                study_id=s.study_id if s is not None else study_id,
-                session_id=s.id if s is not None else None,
+                study_id=s.study_id,
+                session_id=s.id,
                 trial_id=trial.id if trial is not None else None,
                 actor=actor,
                 kind=kind,
@@ -282,26 +151,17 @@ class Flow:
             )
         )
 
-    def _after_consent(self, cfg: StudyConfig) -> str:
-        return "demographics" if cfg.demographics else self._after_demographics(cfg)
-
-    def _after_demographics(self, cfg: StudyConfig) -> str:
-        return "practice" if cfg.practice.duration_s > 0 else "instructions"
+    def _to_trial_or_done(self, db: Session, s: StudySession) -> None:
+        """The trial loop: the main trial at ``s.position``, or done when none is left."""
+        if s.position >= self._n_main(db, s):
+            s.state, s.completed_at = DONE, utcnow()
+        else:
+            s.state = TRIAL
 
     def _advance(self, db: Session, s: StudySession) -> None:
         """Move past the current main trial: the next one, or done."""
         s.position += 1
-        if s.position >= self._n_main(db, s):
-            s.state = "done"
-            s.completed_at = utcnow()
-        else:
-            s.state = "trial"
-
-    def _start_trials(self, db: Session, s: StudySession) -> None:
-        if self._n_main(db, s) == 0:
-            s.state, s.completed_at = "done", utcnow()
-        else:
-            s.state = "trial"
+        self._to_trial_or_done(db, s)
 
     # -- sessions -----------------------------------------------------------------------
 
@@ -325,7 +185,7 @@ class Flow:
                 .join(Participant, Participant.id == StudySession.participant_id)
                 .where(
                     StudySession.study_id == study.id,
-                    StudySession.state == "done",
+                    StudySession.state == DONE,
                     StudySession.ended_early.is_(False),
                     Participant.is_pilot.is_(False),
                 )
@@ -353,7 +213,7 @@ class Flow:
                 participant_id=p.id,
                 order_seed=int(seed),
                 participant_index=index,
-                state="consent",
+                state=CONSENT,
                 position=0,
                 paused=False,
                 ended_early=False,
@@ -391,13 +251,6 @@ class Flow:
             db.flush()
             return self._view(db, s.id)
 
-    def session_of(self, participant_id: int) -> int | None:
-        """The id of the participant's session, if it has been opened."""
-        with transaction(self.engine) as db:
-            return db.scalar(
-                select(StudySession.id).where(StudySession.participant_id == participant_id)
-            )
-
     def view(self, session_id: int) -> SessionView:
         """The session's current step (what a reconnecting page renders)."""
         with transaction(self.engine) as db:
@@ -411,14 +264,14 @@ class Flow:
         p = db.get(Participant, s.participant_id)
         assert p is not None
         trial_view = None
-        if s.state in ("trial", "questionnaire"):
+        if s.state in (TRIAL, QUESTIONNAIRE):
             t = self._current(db, s)
             if t is not None:
-                due = list(t.questionnaires or []) if s.state == "questionnaire" else []
+                due = list(t.questionnaires or []) if s.state == QUESTIONNAIRE else []
                 trial_view = TrialView(
-                    t.id, t.position, t.round, t.goal, t.status, False, tuple(due), _items(due)
+                    t.id, t.position, t.round, t.goal, t.status, False, tuple(due), item_views(due)
                 )
-        elif s.state == "practice":
+        elif s.state == PRACTICE:
             t = db.scalar(
                 select(Trial).where(
                     Trial.session_id == s.id, Trial.is_practice.is_(True), Trial.status == "running"
@@ -451,17 +304,17 @@ class Flow:
         with transaction(self.engine) as db:
             s = self._session(db, session_id)
             cfg = self._config(db, s.study_id)
-            if s.state != "consent":
+            if s.state != CONSENT:
                 if agree and s.consented_at is not None:
                     return self._view(db, s.id)  # a repeated click
                 raise StateError(f"session {s.id} is at step {s.state!r}, not consent")
             if agree:
                 s.consented_at = utcnow()
                 s.consent_version = cfg.consent.version
-                s.state = self._after_consent(cfg)
+                s.state = step_after(cfg, CONSENT)
                 self._event(db, s, "consented", actor, version=cfg.consent.version)
             else:
-                s.state, s.ended_early, s.completed_at = "done", True, utcnow()
+                s.state, s.ended_early, s.completed_at = DONE, True, utcnow()
                 s.end_reason = "consent declined"
                 self._event(db, s, "consent-declined", actor)
             return self._view(db, s.id)
@@ -490,22 +343,22 @@ class Flow:
                 raise NotAwaitingError(
                     f"session {s.id} already has different demographics; they cannot be changed"
                 )
-            if s.state != "demographics":
+            if s.state != DEMOGRAPHICS:
                 raise NotAwaitingError(f"session {s.id} is at step {s.state!r}, not demographics")
             for item, value in checked.items():
                 db.add(
                     DemographicAnswer(session_id=s.id, item=item, value=value, synthetic=synthetic)
                 )
-            s.state = self._after_demographics(cfg)
+            s.state = step_after(cfg, DEMOGRAPHICS)
             return True
 
     def acknowledge_instructions(self, session_id: int, actor: str = "participant") -> SessionView:
         """The participant has read the instructions: the trials begin."""
         with transaction(self.engine) as db:
             s = self._session(db, session_id)
-            if s.state != "instructions":
+            if s.state != INSTRUCTIONS:
                 raise StateError(f"session {s.id} is at step {s.state!r}, not instructions")
-            self._start_trials(db, s)
+            self._to_trial_or_done(db, s)  # position 0: the first trial
             return self._view(db, s.id)
 
     def finish_practice(self, session_id: int, actor: str = "participant") -> SessionView:
@@ -513,7 +366,7 @@ class Flow:
         with transaction(self.engine) as db:
             s = self._session(db, session_id)
             cfg = self._config(db, s.study_id)
-            if s.state != "practice":
+            if s.state != PRACTICE:
                 raise StateError(f"session {s.id} is at step {s.state!r}, not practice")
             running = db.scalar(
                 select(Trial.id).where(
@@ -527,7 +380,7 @@ class Flow:
                 raise StateError(f"practice has {left:.1f} s left")
             if left > 0:
                 self._event(db, s, "practice-skipped", actor, remaining_s=left)
-            s.state = "instructions"
+            s.state = step_after(cfg, PRACTICE)
             return self._view(db, s.id)
 
     # -- trials -------------------------------------------------------------------------
@@ -564,7 +417,7 @@ class Flow:
             cfg = self._config(db, s.study_id)
             if s.paused:
                 raise StateError(f"session {s.id} is paused")
-            if s.state == "practice":
+            if s.state == PRACTICE:
                 k = int(
                     db.scalar(
                         select(func.count()).where(
@@ -577,7 +430,7 @@ class Flow:
                 goal = goals[(k + s.order_seed) % len(goals)]
                 seed = practice_trial_seed(s.order_seed, k)
                 return self._plan_for(db, s, None, goal, seed, cfg.practice.condition, True)
-            if s.state != "trial":
+            if s.state != TRIAL:
                 raise StateError(f"session {s.id} is at step {s.state!r}; no trial to run")
             t = self._current(db, s)
             if t is None:
@@ -595,7 +448,7 @@ class Flow:
                 raise StateError(f"session {s.id} is paused")
             owner = runner or runner_id()
             if plan.is_practice:
-                if s.state != "practice":
+                if s.state != PRACTICE:
                     raise StateError(f"session {s.id} is at step {s.state!r}, not practice")
                 running = db.scalar(
                     select(Trial.id).where(
@@ -628,7 +481,7 @@ class Flow:
                 db.flush()
                 return replace(plan, trial_id=t.id)
             t = self._current(db, s)
-            if s.state != "trial" or t is None or t.id != plan.trial_id:
+            if s.state != TRIAL or t is None or t.id != plan.trial_id:
                 raise StateError(f"trial {plan.trial_id} is not the session's current trial")
             if t.status != "pending":
                 raise StateError(f"trial {t.id} is {t.status}, not pending")
@@ -668,7 +521,7 @@ class Flow:
             due = self._due(db, s, t, cfg)
             t.questionnaires = due
             if due:
-                s.state = "questionnaire"
+                s.state = QUESTIONNAIRE
             else:
                 self._advance(db, s)
             return self._view(db, s.id)
@@ -735,7 +588,7 @@ class Flow:
         if t.is_practice:
             return None
         new_id = self._schedule_rerun(db, s, t, actor) if rerun else None
-        if s.state == "trial" and s.position == t.position:
+        if s.state == TRIAL and s.position == t.position:
             self._advance(db, s)
         return new_id
 
@@ -817,7 +670,7 @@ class Flow:
                 )
             if t.status != "completed":
                 raise NotAwaitingError(f"trial {t.id} is {t.status}, not awaiting answers")
-            if s.state != "questionnaire" or s.position != t.position:
+            if s.state != QUESTIONNAIRE or s.position != t.position:
                 raise NotAwaitingError(
                     f"session {s.id} is at step {s.state!r} (position {s.position}), "
                     f"not awaiting answers for trial {t.id}"
@@ -848,7 +701,7 @@ class Flow:
         """Pause: no trial starts until :meth:`resume` (a running trial runs to its end)."""
         with transaction(self.engine) as db:
             s = self._session(db, session_id)
-            if s.state == "done":
+            if s.state == DONE:
                 raise StateError(f"session {s.id} is done")
             if not s.paused:
                 s.paused = True
@@ -870,13 +723,13 @@ class Flow:
             raise StateError("ending a session needs a reason")
         with transaction(self.engine) as db:
             s = self._session(db, session_id)
-            if s.state == "done":
+            if s.state == DONE:
                 raise StateError(f"session {s.id} is already done")
             for t in db.scalars(
                 select(Trial).where(Trial.session_id == s.id, Trial.status == "running")
             ):
                 self._abort(db, s, t, f"session ended: {reason}", actor, rerun=False)
-            s.state, s.ended_early, s.end_reason, s.completed_at = "done", True, reason, utcnow()
+            s.state, s.ended_early, s.end_reason, s.completed_at = DONE, True, reason, utcnow()
             self._event(db, s, "session-ended", actor, reason=reason)
             return self._view(db, s.id)
 
@@ -902,89 +755,13 @@ class Flow:
             if session_ids is not None:
                 q = q.where(Trial.session_id.in_(session_ids))
             for t in list(db.scalars(q)):
-                if _owner_alive(t.runner):
+                if owner_alive(t.runner):
                     continue
                 s = self._session(db, t.session_id)
                 self._abort(db, s, t, reason, "system")
                 self._event(db, s, "recovered", "system", trial=t, runner=t.runner)
                 aborted.append(t.id)
         return aborted
-
-
-# --- running a trial through the flow -------------------------------------------------------
-
-
-def run_next_trial(
-    flow: Flow,
-    session_id: int,
-    source: InputSource,
-    clock: Clock | None = None,
-    control: TrialControl | None = None,
-    env_factory: EnvFactory | None = None,
-    on_frame: FrameCallback | None = None,
-    actor: str = "participant",
-    isolate: Callable[[TrialProcess], None] | None = None,
-) -> TrialResult:
-    """Prepare, start, run and commit the session's next trial (practice or main).
-
-    A copilot that is not available fails before anything is written. An exception while the
-    trial runs records it as aborted (``error: ...``) and is re-raised.
-
-    ``isolate``: run the loop in its own process at real-time priority
-    (:mod:`study.trial_process`; wall clock only, ``env_factory`` is not used). The callable
-    gets the :class:`~study.trial_process.TrialProcess` before the trial starts, so the caller
-    can have its input channel call ``publish`` on every sample; ``clock`` supplies the
-    :class:`~study.runner.TickStats` the periods are recorded in.
-    """
-    clock = clock or VirtualClock()
-    if isolate is not None and clock.kind != "wall":
-        raise ValueError("a trial in its own process runs on the wall clock: pass a WallClock")
-    plan = flow.prepare(session_id)
-    proc: TrialProcess | None = None
-    if isolate is not None:
-        from sim.tasks import task_spec
-        from study.trial_process import TrialProcess
-
-        proc = TrialProcess(plan, source, task_spec(plan.task).action_dim)
-        proc.wait_ready()  # CopilotUnavailableError before anything is written
-        copilot = None
-    else:
-        copilot = make_copilot(plan.condition, plan.task, plan.seeds.copilot, clock.kind)
-    try:
-        plan = flow.start(session_id, plan)
-    except BaseException:
-        if proc is not None:
-            proc.cancel()
-        raise
-    assert plan.trial_id is not None
-    factory = env_factory or (lambda task: make_trial_env(task, plan.time_limit_s))
-    try:
-        if proc is not None and isolate is not None:
-            try:
-                isolate(proc)
-            except BaseException:
-                proc.cancel()
-                raise
-            ticks = getattr(clock, "ticks", None)
-            result = proc.run(plan, control or TrialControl(), on_frame, ticks)
-        else:
-            result = run_trial(plan, source, clock, copilot, control, factory, on_frame)
-    except BaseException as exc:
-        flow.abort_trial(plan.trial_id, f"error: {type(exc).__name__}: {exc}", actor="system")
-        raise
-    try:
-        if result.status == "completed":
-            flow.complete_trial(plan.trial_id, result)
-        else:
-            reason = result.abort_reason or "aborted"
-            who = actor if reason == "disconnect" else "admin"
-            flow.abort_trial(plan.trial_id, reason, actor=who, result=result)
-    except StateError:
-        # Someone ended the session or aborted the trial in the database meanwhile: that
-        # decision stands and this result is not stored.
-        flow.log_event(session_id, "result-discarded", "system", trial_id=plan.trial_id)
-        result = replace(result, status="aborted", abort_reason="superseded")
-    return result
 
 
 def server_start(url: str | None = None) -> tuple[Engine, Flow, list[int]]:

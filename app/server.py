@@ -103,7 +103,7 @@ class DiscoServer:
     templates: Jinja2Templates = field(
         default_factory=lambda: Jinja2Templates(directory=str(TEMPLATES_DIR))
     )
-    jobs: Any = None  # app.routes_admin.BotJobs
+    jobs: Any = None  # app.admin.bot_jobs.BotJobs
     replays: Any = None  # app.replay.ReplayManager
 
     @property
@@ -158,8 +158,8 @@ def build_server(settings: ServerSettings) -> DiscoServer:
         url=url,
         recovered=recovered,
     )
+    from app.admin.bot_jobs import BotJobs
     from app.replay import ReplayManager
-    from app.routes_admin import BotJobs
 
     server.jobs = BotJobs(url)
     server.replays = ReplayManager(engine)
@@ -169,7 +169,7 @@ def build_server(settings: ServerSettings) -> DiscoServer:
 # ----------------------------------------------------------------------------- the app
 def create_app(server: DiscoServer) -> FastAPI:
     """The FastAPI application over ``server`` (routes, static files, error pages, guards)."""
-    from app.routes_admin import admin_api_router, admin_router, auth_router
+    from app.admin.routers import admin_api_router, admin_router, auth_router
     from app.routes_participant import participant_router
 
     @asynccontextmanager

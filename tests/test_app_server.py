@@ -254,7 +254,9 @@ def test_admin_creates_studies_links_exports_and_reports_bad_input(
     assert analysis.status_code == 200 and 'id="error-message"' in analysis.text
     api = client.get(f"/api/admin/studies/{study_id}")
     assert api.status_code == 200 and api.json()["task"] == "block-choice"
-    assert client.get("/api/openapi.json").json()["paths"]
+    paths = client.get("/api/openapi.json").json()["paths"]
+    assert "/api/admin/studies/{study_id}" in paths
+    assert not [p for p in paths if p.startswith("/admin")]  # the pages stay out of the schema
 
 
 def test_the_admin_password_is_stored_hashed(tmp_path: Path) -> None:

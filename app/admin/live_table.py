@@ -1,0 +1,62 @@
+"""The live sessions' table (admin page and API): each live session's snapshot, its goal in
+words, and the cells the page shows (copilot latency, stutters, where and how the loop runs)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from app.admin.queries import finished_stutters
+from app.goals import goal_prompt
+
+if TYPE_CHECKING:
+    from app.live import LiveManager
+
+
+def live_rows(manager: LiveManager) -> list[dict[str, Any]]:
+    """One row per live session: the manager's snapshot plus the table's text cells."""
+    rows = []
+    for live in manager.sessions():
+        row = manager.snapshot(live)
+        run = row.get("run")
+        if run and run.get("goal"):
+            run["goal_text"] = goal_prompt(live.task, run["goal"]).plain
+        rows.append(row)
+    last = finished_stutters(manager.engine, [r["session_id"] for r in rows])
+    for r in rows:
+        r["stutters_total"] = int(last.get(r["session_id"]) or 0)
+        r["copilot_text"], r["stutters_text"] = _copilot_texts(r)
+        r["loop_text"] = _loop_text(r)
+    return rows
+
+
+def _copilot_texts(row: dict[str, Any]) -> tuple[str, str]:
+    """The live table's copilot cell (latest plan latency, p50 / p99) and stutters cell (this
+    trial's stutters and warm-up frames, then the finished trials' total)."""
+    run = row.get("run") or {}
+    stats = run.get("copilot_stats") or {}
+    latest = stats.get("latency_ms")
+    if latest is None:
+        latency = "–"
+    else:
+        latency = (
+            f"{latest:.1f} ms (p50 {stats['latency_p50_ms']:.1f} · "
+            f"p99 {stats['latency_p99_ms']:.1f})"
+        )
+    total = f"{row.get('stutters_total', 0)} in finished trials"
+    if not stats:
+        return latency, total
+    trial = f"{stats['stutters']} (warm-up {stats['warmup_frames']})"
+    return latency, f"{trial} · {total}"
+
+
+def _loop_text(row: dict[str, Any]) -> str:
+    """The live table's loop cell: periods per second, and where the loop runs at what
+    scheduling (``10.0 · process, real-time``) — a loop without real-time priority shows it."""
+    run = row.get("run")
+    if not run:
+        return ""
+    hz = run.get("loop_hz")
+    loop = run.get("loop") or {}
+    priority = str(loop.get("priority", ""))
+    sched = "real-time" if priority.startswith("SCHED_FIFO") else "normal priority"
+    return f"{'–' if hz is None else hz} · {loop.get('where', 'thread')}, {sched}"

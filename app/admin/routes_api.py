@@ -1,0 +1,69 @@
+"""The admin JSON API (``/api/admin/...``, in the OpenAPI schema): the same studies, live rows,
+replays, bot runs and session actions as the pages, as JSON."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Depends, Header, Query, Request
+
+from app.admin.actions import ActionName, SessionAction, session_action
+from app.admin.deps import Admin, check_csrf, require_admin, server_of
+from app.admin.live_table import live_rows
+from app.admin.queries import studies_overview, study_detail
+
+
+def admin_api_router() -> APIRouter:
+    """The admin JSON API (in the OpenAPI schema; every route needs a session)."""
+    router = APIRouter(prefix="/api/admin", tags=["admin"], dependencies=[Depends(require_admin)])
+
+    @router.get("/studies")
+    def api_studies(request: Request) -> list[dict[str, Any]]:
+        """Every study with its participant and session counts."""
+        return studies_overview(server_of(request).engine)
+
+    @router.get("/studies/{study_id}")
+    def api_study(request: Request, study_id: int) -> dict[str, Any]:
+        """One study: config, conditions (and whether their copilots can run), participants,
+        the trials that ran (newest first, at most 500; each can be replayed)."""
+        return study_detail(server_of(request).engine, study_id)
+
+    @router.get("/live")
+    def api_live(request: Request) -> list[dict[str, Any]]:
+        """Live sessions: step, trial in flight, condition, input rate and count, viewer pose
+        updates, loop rate, tick jitter (``run.ticks``), copilot plan latency, stutters and
+        warm-up frames (``run.copilot_stats``), stutters of finished trials."""
+        return live_rows(server_of(request).manager)
+
+    @router.get("/trials/{trial_id}/replay")
+    def api_replay(request: Request, trial_id: int) -> dict[str, Any]:
+        """Open (or reuse) the replay of a stored trial: its viewer path and facts (frames,
+        whether the re-simulation matches the stored observations)."""
+        server = server_of(request)
+        replay = server.replays.open(trial_id)
+        return {
+            **replay.data.summary,
+            "token": replay.token,
+            "view_path": f"/view/{replay.token}/",
+            "view_url": server.view_url(request, replay.token),
+        }
+
+    @router.get("/jobs")
+    def api_jobs(request: Request, study: Annotated[int | None, Query()] = None) -> list[dict]:
+        """Pilot bot runs started from the admin page."""
+        return [j.as_dict() for j in server_of(request).jobs.jobs(study)]
+
+    @router.post("/sessions/{session_id}/{action}")
+    def api_act(
+        request: Request,
+        admin: Admin,
+        session_id: int,
+        action: ActionName,
+        body: Annotated[SessionAction, Body()] = SessionAction(),
+        x_csrf_token: Annotated[str | None, Header()] = None,  # for the schema; check_csrf reads it
+    ) -> dict[str, str]:
+        """Pause / resume / abort the running trial (reason) / end the session (reason)."""
+        check_csrf(request, admin)
+        return {"result": session_action(request, session_id, action, body.reason)}
+
+    return router

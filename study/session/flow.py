@@ -92,9 +92,12 @@ def _opt_int(value: Any) -> int | None:
 
 
 class Flow:
-    """The state machine over one database. Methods are thread-safe (one transaction each)."""
+    """The state machine over one database, in the order of :data:`~study.session.steps.STEPS`.
 
-    def __init__(self, engine: Engine):
+    Methods are thread-safe (one transaction each).
+    """
+
+    def __init__(self, engine: Engine) -> None:
         self.engine = engine
         self._configs: dict[int, StudyConfig] = {}
 

@@ -37,7 +37,7 @@ def check_csrf(request: Request, admin: AdminSession, form: Form | None = None) 
 
 
 def safe_next(path: str) -> str:
-    """Only our own admin pages are redirect targets after login."""
+    """Only our own admin pages are redirect targets (after login, after a session action)."""
     if path.startswith("/admin") and not path.startswith("//") and "\\" not in path:
         return path if path != "/admin/login" else "/admin"
     return "/admin"

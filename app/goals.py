@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from app.viewer import GOAL_RGB
+from app.viewer.scene import GOAL_RGB
 
 
 @dataclass(frozen=True)

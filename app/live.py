@@ -5,7 +5,7 @@ started. It owns
 
 * the session's :class:`~app.input.InputChannel` (the ``/input/{token}`` websocket writes into
   it; the control loop reads its newest sample without a lock),
-* one :class:`~app.viewer.LiveViewer` (viser on 127.0.0.1, reached through ``/view/{token}/``),
+* one :class:`~app.viewer.server.LiveViewer` (viser on 127.0.0.1, reached through ``/view/{token}/``),
   built from the task's scene on the first trial and reused for every later one,
 * at most one trial at a time: a thread here that drives it, and (``loop_process``, the
   default) the trial's own process running the control loop (:mod:`study.trial_process`).
@@ -17,7 +17,7 @@ into the trial process on every accepted frame) and the runner's ``on_frame`` ho
 bodies' poses to the viewer and the copilot's per-frame
 report into the run's :class:`CopilotStats` (plan latency, stutters, warm-up frames, for the
 admin's live list). The arm's input map follows the viewer's camera heading
-(:meth:`app.viewer.SceneView.heading_deg`). Nothing a client does runs on
+(:meth:`app.viewer.scene.SceneView.heading_deg`). Nothing a client does runs on
 the loop: input frames are validated on the server's event loop and only replace the
 channel's newest sample; page and status requests read counters. Practice trials chain on their
 own until the practice time is used, then practice ends.
@@ -41,7 +41,7 @@ import numpy as np
 from sqlalchemy import select
 
 from app.input import BrowserInput, InputChannel
-from app.viewer import LiveViewer
+from app.viewer.server import LiveViewer
 from sim.tasks import task_spec
 from study.db import transaction
 from study.errors import CopilotUnavailableError, NotFoundError, StateError, StudyError

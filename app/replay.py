@@ -12,9 +12,10 @@ say the simulator changed since the trial was recorded — reports from which fr
 (``diverged_at``) and by how much (``max_obs_error``). Nothing extra is stored per trial, and
 every trial ever stored can be replayed.
 
-:class:`Replay` shows one trial in its own :class:`~app.viewer.LiveViewer` (127.0.0.1, reached
-through :mod:`app.proxy` at ``/view/<token>/`` with a random token) and plays it at the task's
-control rate (10 Hz) from a thread, with viser GUI controls: Play / Pause and a frame slider.
+:class:`Replay` shows one trial in its own :class:`~app.viewer.server.LiveViewer` (127.0.0.1,
+reached through :mod:`app.proxy` at ``/view/<token>/`` with a random token) and plays it at the
+task's control rate (10 Hz) from a thread, with viser GUI controls: Play / Pause and a frame
+slider.
 :class:`ReplayManager` keeps a few open (the oldest is closed beyond ``max_open``; one left
 alone for ``idle_s`` is closed) and resolves tokens for the proxy.
 """
@@ -31,7 +32,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import Engine, select
 
-from app.viewer import LiveViewer
+from app.viewer.server import LiveViewer
 from sim.scene import Poses, SceneDescription
 from study.db import transaction
 from study.errors import NotFoundError, StateError

@@ -28,7 +28,7 @@ from fastapi.staticfiles import StaticFiles
 
 from app.input import InputChannel, car_action, input_router
 from app.proxy import viser_proxy_router
-from app.viewer import LiveViewer
+from app.viewer.server import LiveViewer
 from sim.tasks import make_env
 
 STATIC = Path(__file__).resolve().parents[1] / "app" / "static"

@@ -24,7 +24,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from app.proxy import VISER_BUILD, VISER_SUBPROTOCOL, viser_proxy_router
-from app.viewer import LiveViewer
+from app.viewer.server import LiveViewer
 from sim.tasks import make_env
 
 WAIT_S = 20.0  # upper bound for anything to arrive (never an assertion on speed)

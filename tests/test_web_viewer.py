@@ -12,18 +12,10 @@ import numpy as np
 import pytest
 import viser
 
-from app.viewer import (
-    GOAL_RGB,
-    ChaseCamera,
-    LiveViewer,
-    SceneBuildError,
-    SceneView,
-    TableCamera,
-    capsule_mesh,
-    table_top,
-    triangulate_polygon,
-    view_heading_deg,
-)
+from app.viewer.cameras import ChaseCamera, TableCamera, table_top, view_heading_deg
+from app.viewer.geometry import SceneBuildError, capsule_mesh, triangulate_polygon
+from app.viewer.scene import GOAL_RGB, SceneView
+from app.viewer.server import LiveViewer
 from sim.intersection import GOALS
 from sim.scene import Body, Geom, SceneDescription
 from sim.tasks import make_env

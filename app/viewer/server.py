@@ -1,0 +1,98 @@
+"""One viser server per session: :class:`LiveViewer` starts it on 127.0.0.1 and a free port (no
+share button, no logo) with the session's :class:`~app.viewer.scene.SceneView` in it; the
+FastAPI app reaches it through :mod:`app.proxy`.
+"""
+
+from __future__ import annotations
+
+import time
+from types import TracebackType
+from typing import Any
+
+import viser
+
+from app.viewer.scene import SceneView
+from sim.scene import Poses, SceneDescription
+
+
+class LiveViewer:
+    """One viser server for one session, on 127.0.0.1 and a free port; use :meth:`start`."""
+
+    def __init__(self, server: viser.ViserServer, view: SceneView, start_s: float) -> None:
+        self.server = server
+        self.view = view
+        self.start_s = start_s
+        self._stopped = False
+
+    @classmethod
+    def start(
+        cls,
+        scene: SceneDescription,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        dark_mode: bool = False,
+        goal: str | None = None,
+        shadows: bool = True,
+        show_panel: bool = False,
+        **view_kwargs: Any,
+    ) -> LiveViewer:
+        """Start a server (no share button, no logo) and build ``scene`` in it.
+
+        ``shadows=False`` turns off the default lights' shadows (much cheaper for software
+        WebGL); ``show_panel=False`` minimises viser's control panel (participants need none).
+        """
+        if not 0 <= port <= 65535:
+            raise ValueError(f"port must be in [0, 65535], got {port}")
+        t0 = time.perf_counter()
+        server = viser.ViserServer(host=host, port=port, verbose=False)
+        try:
+            server.gui.configure_theme(
+                dark_mode=dark_mode,
+                show_logo=False,
+                show_share_button=False,
+                control_layout="floating",
+            )
+            server.scene.configure_default_lights(enabled=True, cast_shadow=shadows)
+            if not show_panel:
+                server.gui.main_panel.minimize()
+            view = SceneView(server, scene, goal=goal, **view_kwargs)
+        except BaseException:
+            server.stop()
+            raise
+        return cls(server, view, time.perf_counter() - t0)
+
+    @property
+    def port(self) -> int:
+        """The bound port (what the proxy's ``resolve`` returns)."""
+        return int(self.server.get_port())
+
+    @property
+    def running(self) -> bool:
+        """False once :meth:`stop` was called."""
+        return not self._stopped
+
+    def update(self, poses: Poses) -> int:
+        """See :meth:`SceneView.update`."""
+        return self.view.update(poses)
+
+    def set_goal(self, goal: str | None) -> None:
+        """See :meth:`SceneView.set_goal`."""
+        self.view.set_goal(goal)
+
+    def stop(self) -> None:
+        """Stop the server (idempotent); connected clients are disconnected."""
+        if not self._stopped:
+            self._stopped = True
+            self.server.stop()
+
+    def __enter__(self) -> LiveViewer:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()

@@ -3,24 +3,25 @@
 A :class:`LiveSession` exists for every participant whose page was opened since the server
 started. It owns
 
-* the session's :class:`~app.input.InputChannel` (the ``/input/{token}`` websocket writes into
-  it; the control loop reads its newest sample without a lock),
-* one :class:`~app.viewer.server.LiveViewer` (viser on 127.0.0.1, reached through ``/view/{token}/``),
-  built from the task's scene on the first trial and reused for every later one,
+* the session's :class:`~app.input.channel.InputChannel` (the ``/input/{token}`` websocket
+  writes into it; the control loop reads its newest sample without a lock),
+* one :class:`~app.viewer.server.LiveViewer` (viser on 127.0.0.1, reached through
+  ``/view/{token}/``), built from the task's scene on the first trial and reused for every
+  later one,
 * at most one trial at a time: a thread here that drives it, and (``loop_process``, the
   default) the trial's own process running the control loop (:mod:`study.trial_process`).
 
 :meth:`LiveManager.begin` prepares the session's next trial (practice or main), shows its start
 configuration in the viewer, waits the countdown and runs :func:`study.pages.run_next_trial`
-with a :class:`~study.runner.WallClock` (10 Hz), a :class:`~app.input.BrowserInput` (mirrored
-into the trial process on every accepted frame) and the runner's ``on_frame`` hook pushing the
-bodies' poses to the viewer and the copilot's per-frame
-report into the run's :class:`CopilotStats` (plan latency, stutters, warm-up frames, for the
-admin's live list). The arm's input map follows the viewer's camera heading
-(:meth:`app.viewer.scene.SceneView.heading_deg`). Nothing a client does runs on
-the loop: input frames are validated on the server's event loop and only replace the
-channel's newest sample; page and status requests read counters. Practice trials chain on their
-own until the practice time is used, then practice ends.
+with a :class:`~study.runner.WallClock` (10 Hz), a :class:`~app.input.mapping.BrowserInput`
+(mirrored into the trial process on every accepted frame) and the runner's ``on_frame`` hook
+pushing the bodies' poses to the viewer and the copilot's per-frame report into the run's
+:class:`CopilotStats` (plan latency, stutters, warm-up frames, for the admin's live list). The
+arm's input map follows the viewer's camera heading
+(:meth:`app.viewer.scene.SceneView.heading_deg`). Nothing a client does runs on the loop: input
+frames are validated on the server's event loop and only replace the channel's newest sample;
+page and status requests read counters. Practice trials chain on their own until the practice
+time is used, then practice ends.
 
 The state that matters (the step, the trial's status, answers) lives in the database through
 :class:`~study.pages.Flow`; what is here is only the in-flight view of it, rebuilt from the
@@ -40,7 +41,8 @@ from typing import Any
 import numpy as np
 from sqlalchemy import select
 
-from app.input import BrowserInput, InputChannel
+from app.input.channel import InputChannel
+from app.input.mapping import BrowserInput
 from app.viewer.server import LiveViewer
 from sim.tasks import task_spec
 from study.db import transaction

@@ -38,7 +38,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.auth import AdminAuth, NeedLogin, PasswordSetup, admin_file_for, setup_password
-from app.input import input_router
+from app.input.websocket import input_router
 from app.live import LiveManager
 from app.proxy import viser_proxy_router
 from study.db import database_url, transaction

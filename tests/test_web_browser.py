@@ -26,7 +26,9 @@ import uvicorn
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
-from app.input import InputChannel, car_action, input_router
+from app.input.channel import InputChannel
+from app.input.mapping import car_action
+from app.input.websocket import input_router
 from app.proxy import viser_proxy_router
 from app.viewer.server import LiveViewer
 from sim.tasks import make_env

@@ -20,18 +20,9 @@ from fastapi import FastAPI
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from app.input import (
-    KEYBOARD_KEYS,
-    BrowserInput,
-    InputChannel,
-    InputMessage,
-    action_for,
-    arm_action,
-    car_action,
-    held_bits,
-    input_router,
-    keyboard_buttons,
-)
+from app.input.channel import KEYBOARD_KEYS, InputChannel, InputMessage, keyboard_buttons
+from app.input.mapping import BrowserInput, action_for, arm_action, car_action, held_bits
+from app.input.websocket import input_router
 
 STATIC = Path(__file__).resolve().parents[1] / "app" / "static"
 WAIT_S = 20.0

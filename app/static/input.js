@@ -1,6 +1,6 @@
 /*
  * disco-study participant input: gamepad (Gamepad API), SpaceMouse (WebHID) and keyboard,
- * sent as stamped, sequenced JSON over our own websocket (see app/input.py for the format).
+ * sent as stamped, sequenced JSON over our own websocket (see app/input/channel.py for the format).
  *
  *   const input = DiscoInput.start({ url: "ws://host/input/TOKEN", hz: 100,
  *                                    display: element, onStats: (s) => ... });
@@ -20,7 +20,7 @@
 (function () {
   "use strict";
 
-  // Must match app/input.py KEYBOARD_KEYS (checked by tests/test_web_input.py).
+  // Must match app/input/channel.py KEYBOARD_KEYS (checked by tests/test_web_input.py).
   const KEYBOARD_KEYS = [
     "KeyW", "KeyA", "KeyS", "KeyD", "KeyQ", "KeyE", "KeyR", "KeyF",
     "ArrowUp", "ArrowDown", "ArrowLeft", "ArrowRight", "Space", "ShiftLeft", "ShiftRight",

@@ -16,49 +16,24 @@ wrong types are rejected.
 (a token bucket per connection, default 240 frames/s sustained, burst 240), JSON, schema, then
 sequence (a ``seq`` not above the connection's last is dropped as out of order; a jump counts
 the missing numbers as gaps) — and counts each drop by reason; it never raises. The control
-loop calls :meth:`InputChannel.latest` (no lock: it reads one reference).
-
-Action maps (all results go through :func:`sim.actions.sanitize_action`):
-
-Car ``(steer, throttle)``, positive steer = left:
-  gamepad: left stick x → steer (right = negative), right stick y (up) and triggers
-  (RT − LT) → throttle / brake; SpaceMouse: push right/left → steer, push forward/back →
-  throttle / brake; keyboard: W / ↑ throttle, S / ↓ brake, A / ← left, D / → right.
-
-Arm ``(dx, dy, dz, droll, dpitch, dyaw, dgripper)``: each device gives motion in the view's frame
-(forward = away from you, left, up; roll about the forward axis, tip about the left axis;
-dgripper > 0 closes), turned about +z into the world frame by the fixed camera's heading
-(``heading_deg``: 0 when the camera looks along +x; the Panda view looks along +y, so forward is
-+y and left is −x):
-  gamepad: left stick → x / y, right stick y → z, right stick x → yaw, D-pad ←/→ roll, D-pad ↑/↓
-  tip the gripper forward / back, RT close, LT open (also A close, B open);
-  SpaceMouse: translate the cap → x / y / z, tilt / twist → roll / pitch / yaw, left button
-  close, right button open;
-  keyboard: W / S forward / back, A / D left / right, R / F up / down, Q / E yaw left / right,
-  ← / → roll, ↑ / ↓ tip forward / back, Space close, Shift open.
+loop calls :meth:`InputChannel.latest` (no lock: it reads one reference). The websocket that
+feeds it is :mod:`app.input.websocket`; what a sample means for a task is
+:mod:`app.input.mapping`.
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import json
 import logging
 import math
 import threading
 import time
 from collections import deque
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
-import numpy as np
-from fastapi import APIRouter, WebSocket
-from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from starlette.websockets import WebSocketState
-
-from sim.actions import sanitize_action
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +72,14 @@ KEYBOARD_KEYS: tuple[str, ...] = (
 
 Axis = Annotated[float, Field(ge=-1.0, le=1.0)]
 ButtonValue = bool | Annotated[float, Field(ge=0.0, le=1.0)]
+
+
+def keyboard_buttons(held: Sequence[str]) -> list[bool]:
+    """The ``buttons`` list the page sends for the held key codes (for tests and bots)."""
+    unknown = [k for k in held if k not in KEYBOARD_KEYS]
+    if unknown:
+        raise ValueError(f"unknown key codes {unknown}; known: {list(KEYBOARD_KEYS)}")
+    return [k in held for k in KEYBOARD_KEYS]
 
 
 class InputMessage(BaseModel):
@@ -151,13 +134,8 @@ class InputStats:
     gap_events: int = 0
     rate_hz: float = 0.0  # accepted frames per second over the last window (or since the first)
     connections: int = 0  # open now
-    connections_total: int = 0
     last_seq: int | None = None
     last_error: str = ""
-
-    def as_dict(self) -> dict[str, Any]:
-        """Plain dict (JSON-ready)."""
-        return asdict(self)
 
 
 @dataclass
@@ -225,7 +203,6 @@ class InputChannel:
             self._next_id += 1
             self._open.add(self._next_id)
             self._stats.connections = len(self._open)
-            self._stats.connections_total += 1
         return Connection(self._next_id, float(self.burst), self.clock())
 
     def disconnect(self, conn: Connection) -> None:
@@ -345,239 +322,3 @@ class InputChannel:
     def clear(self) -> None:
         """Forget the latest sample (e.g. between trials); counters stay."""
         self._latest = None
-
-
-# ----------------------------------------------------------------------------- websocket
-async def _deny(websocket: WebSocket, reason: str) -> None:
-    if "websocket.http.response" in websocket.scope.get("extensions", {}):
-        await websocket.send_denial_response(PlainTextResponse(reason, status_code=403))
-    else:
-        await websocket.close(code=1008, reason=reason)
-
-
-def input_websocket_endpoint(
-    resolve: Callable[[str], InputChannel | None], *, ack_interval_s: float = 0.25
-) -> Callable[[WebSocket, str], Awaitable[None]]:
-    """A FastAPI websocket endpoint ``(websocket, token)`` feeding ``resolve(token)``'s channel.
-
-    ``None`` from ``resolve`` refuses the handshake (403). Every ``ack_interval_s`` (on an
-    accepted frame) the page gets ``{"type": "stats", ...}`` back (for the device check).
-    """
-
-    async def endpoint(websocket: WebSocket, token: str) -> None:
-        try:
-            channel = resolve(token)
-        except Exception:
-            log.exception("input resolve(%r) failed", token)
-            channel = None
-        if channel is None:
-            await _deny(websocket, "unknown or expired session")
-            return
-        await websocket.accept()
-        conn = channel.connect()
-        last_ack = 0.0
-        try:
-            while True:
-                msg = await websocket.receive()
-                if msg["type"] == "websocket.disconnect":
-                    break
-                data = msg.get("text")
-                if data is None:
-                    data = msg.get("bytes")
-                dropped = channel.submit(data, conn)
-                now = time.monotonic()
-                if dropped is None and now - last_ack >= ack_interval_s:
-                    last_ack = now
-                    s = channel.stats()
-                    ack = {
-                        "type": "stats",
-                        "seq": conn.last_seq,
-                        "received": s.received,
-                        "rate_hz": s.rate_hz,
-                        "dropped": s.dropped,
-                        "gaps": s.gaps,
-                    }
-                    await websocket.send_text(json.dumps(ack))
-        except (asyncio.CancelledError, KeyboardInterrupt):
-            raise
-        except Exception as exc:  # disconnect mid-send, transport errors: end this socket only
-            log.debug("input socket ended: %r", exc)
-        finally:
-            channel.disconnect(conn)
-            if websocket.client_state == WebSocketState.CONNECTED:
-                with contextlib.suppress(Exception):
-                    await websocket.close()
-
-    return endpoint
-
-
-def input_router(
-    resolve: Callable[[str], InputChannel | None], *, path: str = "/input/{token}"
-) -> APIRouter:
-    """A router with the input websocket at ``path`` (must contain ``{token}``)."""
-    if "{token}" not in path:
-        raise ValueError(f"path must contain '{{token}}', got {path!r}")
-    router = APIRouter()
-    router.add_api_websocket_route(path, input_websocket_endpoint(resolve))
-    return router
-
-
-# ----------------------------------------------------------------------------- action maps
-GAMEPAD_DEADZONE = 0.12
-SPACEMOUSE_DEADZONE = 0.05
-
-
-def _dz(x: float, dead: float) -> float:
-    """Deadzone with rescaling, so the output still spans [-1, 1]."""
-    if abs(x) <= dead:
-        return 0.0
-    return math.copysign((abs(x) - dead) / (1.0 - dead), x)
-
-
-def _keys(sample: InputSample, *codes: str) -> float:
-    return 1.0 if any(sample.key(c) for c in codes) else 0.0
-
-
-def car_action(sample: InputSample | None) -> np.ndarray:
-    """``(steer, throttle)`` from any device (zeros for ``None``); see the module docstring."""
-    if sample is None:
-        return np.zeros(2)
-    s = sample
-    if s.device == "gamepad":
-        steer = -_dz(s.axis(0), GAMEPAD_DEADZONE)
-        throttle = -_dz(s.axis(3), GAMEPAD_DEADZONE) + s.button(7) - s.button(6)
-    elif s.device == "spacemouse":
-        steer = -_dz(s.axis(0), SPACEMOUSE_DEADZONE)
-        throttle = -_dz(s.axis(1), SPACEMOUSE_DEADZONE)
-    else:
-        steer = _keys(s, "KeyA", "ArrowLeft") - _keys(s, "KeyD", "ArrowRight")
-        throttle = _keys(s, "KeyW", "ArrowUp") - _keys(s, "KeyS", "ArrowDown")
-    return sanitize_action([steer, throttle], 2)
-
-
-def arm_action(sample: InputSample | None, heading_deg: float = 0.0) -> np.ndarray:
-    """``(dx, dy, dz, droll, dpitch, dyaw, dgripper)`` in the world frame (zeros for ``None``)
-    for a view heading ``heading_deg``; see the module docstring."""
-    if sample is None:
-        return np.zeros(7)
-    a = sanitize_action(_arm_view_action(sample), 7)
-    return view_to_world(a, heading_deg) if heading_deg else a
-
-
-def view_to_world(action: np.ndarray, heading_deg: float) -> np.ndarray:
-    """An arm action in the view's frame turned about +z by ``heading_deg`` into the world
-    frame: (dx, dy) and (droll, dpitch) rotate, the rest is unchanged."""
-    h = math.radians(float(heading_deg))
-    c, s = round(math.cos(h), 12), round(math.sin(h), 12)  # exact at multiples of 90°
-    out = np.array(action, dtype=np.float64)
-    for i, j in ((0, 1), (3, 4)):
-        x, y = out[i], out[j]
-        out[i], out[j] = c * x - s * y, s * x + c * y
-    return sanitize_action(out, 7)
-
-
-def _arm_view_action(s: InputSample) -> list[float]:
-    """The arm action in the view's frame (module docstring)."""
-    if s.device == "gamepad":
-        d = GAMEPAD_DEADZONE
-        a = [
-            -_dz(s.axis(1), d),
-            -_dz(s.axis(0), d),
-            -_dz(s.axis(3), d),
-            s.button(15) - s.button(14),
-            s.button(13) - s.button(12),
-            -_dz(s.axis(2), d),
-            s.button(7) - s.button(6) + s.button(0) - s.button(1),
-        ]
-    elif s.device == "spacemouse":
-        d = SPACEMOUSE_DEADZONE
-        tx, ty, tz, rx, ry, rz = (_dz(s.axis(i), d) for i in range(6))
-        a = [-ty, -tx, -tz, -ry, -rx, -rz, s.button(0) - s.button(1)]
-    else:
-        k = _keys
-        a = [
-            k(s, "KeyW") - k(s, "KeyS"),
-            k(s, "KeyA") - k(s, "KeyD"),
-            k(s, "KeyR") - k(s, "KeyF"),
-            k(s, "ArrowRight") - k(s, "ArrowLeft"),
-            k(s, "ArrowDown") - k(s, "ArrowUp"),
-            k(s, "KeyQ") - k(s, "KeyE"),
-            k(s, "Space") - k(s, "ShiftLeft", "ShiftRight"),
-        ]
-    return a
-
-
-def action_for(action_dim: int, sample: InputSample | None, heading_deg: float = 0.0) -> np.ndarray:
-    """The task action for ``sample``: 2 → :func:`car_action`, 7 → :func:`arm_action` (with
-    the view heading ``heading_deg``)."""
-    if action_dim == 2:
-        return car_action(sample)
-    if action_dim == 7:
-        return arm_action(sample, heading_deg)
-    raise ValueError(f"no input map for a {action_dim}-D action (known: 2 car, 7 arm)")
-
-
-def held_bits(sample: InputSample | None) -> int:
-    """Buttons held (value > 0.5) as a bit mask: bit i = button i."""
-    if sample is None:
-        return 0
-    return sum(1 << i for i, b in enumerate(sample.buttons) if b > 0.5)
-
-
-class BrowserInput:
-    """The study runner's input source (``study.runner.InputSource``) over an
-    :class:`InputChannel`: the newest sample mapped to the task action (the arm's for the view
-    heading ``heading_deg``); zeros when the input is older than ``max_age_s``; disconnected
-    once no socket has been open for ``grace_s``."""
-
-    def __init__(
-        self,
-        channel: InputChannel,
-        action_dim: int,
-        *,
-        max_age_s: float = 0.5,
-        grace_s: float = 3.0,
-        heading_deg: float = 0.0,
-    ) -> None:
-        from study.runner import InputSample as RunnerSample
-
-        action_for(action_dim, None)  # validates action_dim
-        self.channel = channel
-        self.action_dim = action_dim
-        self.max_age_s = max_age_s
-        self.grace_s = grace_s
-        self.heading_deg = float(heading_deg)
-        self._sample_cls = RunnerSample
-        self._t_begin = channel.clock()
-
-    def begin(self, plan: Any, obs: np.ndarray) -> None:
-        """A trial starts: stale input from before it is ignored."""
-        self.channel.clear()
-        self._t_begin = self.channel.clock()
-
-    def latest(self, obs: np.ndarray) -> Any:
-        """The runner's ``InputSample`` for now."""
-        s = self.channel.latest(self.max_age_s)
-        return self._sample_cls(
-            action=action_for(self.action_dim, s, self.heading_deg),
-            seq=s.seq if s else 0,
-            t=s.t if s else 0.0,
-            keys=held_bits(s),
-        )
-
-    def connected(self) -> bool:
-        """False once no input socket has been open for ``grace_s`` (counted from the last
-        disconnect, or from the start of the trial if none was ever open)."""
-        if self.channel.connections > 0:
-            return True
-        last = self.channel.last_disconnect
-        since = self._t_begin if last is None else max(last, self._t_begin)
-        return self.channel.clock() - since < self.grace_s
-
-
-def keyboard_buttons(held: Sequence[str]) -> list[bool]:
-    """The ``buttons`` list the page sends for the held key codes (for tests and bots)."""
-    unknown = [k for k in held if k not in KEYBOARD_KEYS]
-    if unknown:
-        raise ValueError(f"unknown key codes {unknown}; known: {list(KEYBOARD_KEYS)}")
-    return [k in held for k in KEYBOARD_KEYS]

@@ -197,7 +197,6 @@ class LiveSession:
     participant: str
     study_id: int
     task: str
-    token_key: str
     is_pilot: bool
     channel: InputChannel = field(default_factory=InputChannel)
     viewer: LiveViewer | None = None
@@ -206,7 +205,6 @@ class LiveSession:
     thread: threading.Thread | None = None
     preview_key: tuple | None = None
     trials_run: int = 0
-    opened_at: float = field(default_factory=time.monotonic)
     last_active: float = field(default_factory=time.monotonic)
     lock: threading.Lock = field(default_factory=threading.Lock)
     viewer_lock: threading.Lock = field(default_factory=threading.Lock)
@@ -293,7 +291,6 @@ class LiveManager:
                     participant=code,
                     study_id=study_id,
                     task=task,
-                    token_key=key,
                     is_pilot=bool(pilot),
                 )
                 self._by_token[key] = live

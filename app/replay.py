@@ -177,7 +177,7 @@ class Replay:
         d = data
         title = f"**Trial {d.trial_id}** · {d.participant} · {d.condition} · goal *{d.goal}*"
         result = d.outcome or d.status
-        self._title = gui.add_markdown(f"{title} · {result}")
+        gui.add_markdown(f"{title} · {result}")
         if d.diverged_at is not None:
             gui.add_markdown(
                 f"⚠ the re-simulation differs from the stored frames from frame {d.diverged_at} "

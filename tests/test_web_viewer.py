@@ -236,7 +236,7 @@ def test_chase_camera_target() -> None:
 def test_live_viewer_start_and_stop(intersection: Any) -> None:
     v = LiveViewer.start(intersection.scene(), goal="right", dark_mode=True)
     try:
-        assert v.port > 0 and v.start_s > 0 and v.running
+        assert v.port > 0 and v.running
         with urllib.request.urlopen(f"http://127.0.0.1:{v.port}/", timeout=20) as r:
             assert r.status == 200  # viser's own client: the server is up on that port
         assert v.update(intersection.poses()) == 2

@@ -25,12 +25,16 @@ dgripper > 0 closes), turned about +z into the world frame by the fixed camera's
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from app.input.channel import InputChannel, InputSample
 from sim.actions import sanitize_action
+
+if TYPE_CHECKING:  # study.runner loads the simulators: only its types here
+    from study.runner import InputSample as RunnerSample
+    from study.runner import TrialPlan
 
 GAMEPAD_DEADZONE = 0.12
 SPACEMOUSE_DEADZONE = 0.05
@@ -159,12 +163,12 @@ class BrowserInput:
         self._sample_cls = RunnerSample
         self._t_begin = channel.clock()
 
-    def begin(self, plan: Any, obs: np.ndarray) -> None:
+    def begin(self, plan: TrialPlan, obs: np.ndarray) -> None:
         """A trial starts: stale input from before it is ignored."""
         self.channel.clear()
         self._t_begin = self.channel.clock()
 
-    def latest(self, obs: np.ndarray) -> Any:
+    def latest(self, obs: np.ndarray) -> RunnerSample:
         """The runner's ``InputSample`` for now."""
         s = self.channel.latest(self.max_age_s)
         return self._sample_cls(

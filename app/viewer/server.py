@@ -5,7 +5,6 @@ FastAPI app reaches it through :mod:`app.proxy`.
 
 from __future__ import annotations
 
-import time
 from types import TracebackType
 from typing import Any
 
@@ -18,10 +17,9 @@ from sim.scene import Poses, SceneDescription
 class LiveViewer:
     """One viser server for one session, on 127.0.0.1 and a free port; use :meth:`start`."""
 
-    def __init__(self, server: viser.ViserServer, view: SceneView, start_s: float) -> None:
+    def __init__(self, server: viser.ViserServer, view: SceneView) -> None:
         self.server = server
         self.view = view
-        self.start_s = start_s
         self._stopped = False
 
     @classmethod
@@ -44,7 +42,6 @@ class LiveViewer:
         """
         if not 0 <= port <= 65535:
             raise ValueError(f"port must be in [0, 65535], got {port}")
-        t0 = time.perf_counter()
         server = viser.ViserServer(host=host, port=port, verbose=False)
         try:
             server.gui.configure_theme(
@@ -60,7 +57,7 @@ class LiveViewer:
         except BaseException:
             server.stop()
             raise
-        return cls(server, view, time.perf_counter() - t0)
+        return cls(server, view)
 
     @property
     def port(self) -> int:

@@ -3,24 +3,25 @@
 A :class:`LiveSession` exists for every participant whose page was opened since the server
 started. It owns
 
-* the session's :class:`~app.input.InputChannel` (the ``/input/{token}`` websocket writes into
-  it; the control loop reads its newest sample without a lock),
-* one :class:`~app.viewer.LiveViewer` (viser on 127.0.0.1, reached through ``/view/{token}/``),
-  built from the task's scene on the first trial and reused for every later one,
+* the session's :class:`~app.input.channel.InputChannel` (the ``/input/{token}`` websocket
+  writes into it; the control loop reads its newest sample without a lock),
+* one :class:`~app.viewer.server.LiveViewer` (viser on 127.0.0.1, reached through
+  ``/view/{token}/``), built from the task's scene on the first trial and reused for every
+  later one,
 * at most one trial at a time: a thread here that drives it, and (``loop_process``, the
   default) the trial's own process running the control loop (:mod:`study.trial_process`).
 
 :meth:`LiveManager.begin` prepares the session's next trial (practice or main), shows its start
-configuration in the viewer, waits the countdown and runs
-:func:`study.session.trials.run_next_trial` with a :class:`~study.runner.WallClock` (10 Hz), a
-:class:`~app.input.BrowserInput` (mirrored into the trial process on every accepted frame) and
-the runner's ``on_frame`` hook pushing the bodies' poses to the viewer and the copilot's per-frame
-report into the run's :class:`CopilotStats` (plan latency, stutters, warm-up frames, for the
-admin's live list). The arm's input map follows the viewer's camera heading
-(:meth:`app.viewer.SceneView.heading_deg`). Nothing a client does runs on
-the loop: input frames are validated on the server's event loop and only replace the
-channel's newest sample; page and status requests read counters. Practice trials chain on their
-own until the practice time is used, then practice ends.
+configuration in the viewer, waits the countdown and runs :func:`study.session.trials.run_next_trial`
+with a :class:`~study.runner.WallClock` (10 Hz), a :class:`~app.input.mapping.BrowserInput`
+(mirrored into the trial process on every accepted frame) and the runner's ``on_frame`` hook
+pushing the bodies' poses to the viewer and the copilot's per-frame report into the run's
+:class:`CopilotStats` (plan latency, stutters, warm-up frames, for the admin's live list). The
+arm's input map follows the viewer's camera heading
+(:meth:`app.viewer.scene.SceneView.heading_deg`). Nothing a client does runs on the loop: input
+frames are validated on the server's event loop and only replace the channel's newest sample;
+page and status requests read counters. Practice trials chain on their own until the practice
+time is used, then practice ends.
 
 The state that matters (the step, the trial's status, answers) lives in the database through
 :class:`~study.session.flow.Flow`; what is here is only the in-flight view of it, rebuilt from the
@@ -40,8 +41,9 @@ from typing import Any
 import numpy as np
 from sqlalchemy import select
 
-from app.input import BrowserInput, InputChannel
-from app.viewer import LiveViewer
+from app.input.channel import InputChannel
+from app.input.mapping import BrowserInput
+from app.viewer.server import LiveViewer
 from sim.tasks import task_spec
 from study.db import transaction
 from study.errors import CopilotUnavailableError, NotFoundError, StateError, StudyError
@@ -198,7 +200,6 @@ class LiveSession:
     participant: str
     study_id: int
     task: str
-    token_key: str
     is_pilot: bool
     channel: InputChannel = field(default_factory=InputChannel)
     viewer: LiveViewer | None = None
@@ -207,7 +208,6 @@ class LiveSession:
     thread: threading.Thread | None = None
     preview_key: tuple | None = None
     trials_run: int = 0
-    opened_at: float = field(default_factory=time.monotonic)
     last_active: float = field(default_factory=time.monotonic)
     lock: threading.Lock = field(default_factory=threading.Lock)
     viewer_lock: threading.Lock = field(default_factory=threading.Lock)
@@ -294,7 +294,6 @@ class LiveManager:
                     participant=code,
                     study_id=study_id,
                     task=task,
-                    token_key=key,
                     is_pilot=bool(pilot),
                 )
                 self._by_token[key] = live

@@ -13,8 +13,8 @@ started. It owns
 
 :meth:`LiveManager.begin` prepares the session's next trial (practice or main), shows its start
 configuration in the viewer, waits the countdown and runs
-:func:`study.session.trials.run_next_trial` with a :class:`~study.runner.WallClock` (10 Hz), a :class:`~app.input.mapping.BrowserInput`
-(mirrored into the trial process on every accepted frame) and the runner's ``on_frame`` hook
+:func:`study.session.trials.run_next_trial` with a :class:`~study.runner.WallClock` (10 Hz),
+a :class:`~app.input.mapping.BrowserInput` (mirrored into the trial process on every accepted frame) and the runner's ``on_frame`` hook
 pushing the bodies' poses to the viewer and the copilot's per-frame report into the run's
 :class:`CopilotStats` (plan latency, stutters, warm-up frames, for the admin's live list). The
 arm's input map follows the viewer's camera heading

@@ -13,15 +13,15 @@ started. It owns
 
 :meth:`LiveManager.begin` prepares the session's next trial (practice or main), shows its start
 configuration in the viewer, waits the countdown and runs
-:func:`study.session.trials.run_next_trial` with a :class:`~study.runner.WallClock` (10 Hz),
-a :class:`~app.input.mapping.BrowserInput` (mirrored into the trial process on every accepted frame) and the runner's ``on_frame`` hook
-pushing the bodies' poses to the viewer and the copilot's per-frame report into the run's
-:class:`CopilotStats` (plan latency, stutters, warm-up frames, for the admin's live list). The
-arm's input map follows the viewer's camera heading
+:func:`study.session.trials.run_next_trial` with a :class:`~study.runner.WallClock` (10 Hz), a
+:class:`~app.input.mapping.BrowserInput` (mirrored into the trial process on every accepted frame)
+and the runner's ``on_frame`` hook pushing the bodies' poses to the viewer and the copilot's
+per-frame report into the run's :class:`CopilotStats` (plan latency, stutters, warm-up frames, for
+the admin's live list). The arm's input map follows the viewer's camera heading
 (:meth:`app.viewer.scene.SceneView.heading_deg`). Nothing a client does runs on the loop: input
-frames are validated on the server's event loop and only replace the channel's newest sample;
-page and status requests read counters. Practice trials chain on their own until the practice
-time is used, then practice ends.
+frames are validated on the server's event loop and only replace the channel's newest sample; page
+and status requests read counters. Practice trials chain on their own until the practice time is
+used, then practice ends.
 
 The state that matters (the step, the trial's status, answers) lives in the database through
 :class:`~study.session.flow.Flow`; what is here is only the in-flight view of it, rebuilt from the

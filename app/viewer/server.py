@@ -51,6 +51,9 @@ class LiveViewer:
                 control_layout="floating",
             )
             server.scene.configure_default_lights(enabled=True, cast_shadow=shadows)
+            # viser's default HDRI environment light washes the scene's colours out (the brown
+            # table and the blocks rendered nearly white); the default lights alone show them.
+            server.scene.configure_environment_map(None)
             if not show_panel:
                 server.gui.main_panel.minimize()
             view = SceneView(server, scene, goal=goal, **view_kwargs)

@@ -36,6 +36,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .kernels import load_library
+from .raycast import SegmentGrid, build_segment_grid, cast_rays, ray_directions
+
 GOALS: tuple[str, ...] = ("u-turn", "left", "right", "straight")
 ROADS: tuple[str, ...] = ("south", "east", "north", "west")
 #: The range sensor's rays, degrees from the heading (right to left), and its reach in metres.
@@ -479,33 +482,25 @@ class IntersectionGeometry:
 
         Exact: separating-axis tests against every forbidden box (the solid centre lines are
         zero-width boxes, so touching one counts) and rectangle-to-point distance for the kerb
-        discs. Vectorized over the ``(N,)`` inputs.
+        discs. Vectorized over the ``(N,)`` inputs; runs in C when the kernels are available
+        (:mod:`sim.intersection.kernels`, the same expressions, bit-identical results), else in
+        numpy (:func:`rectangle_hits_numpy`).
         """
-        a, b = half_length, half_width
-        c, s = np.abs(cos_yaw)[:, None], np.abs(sin_yaw)[:, None]
-        ex = a * c + b * s  # rectangle half extent along world x
-        ey = a * s + b * c
-        bx = self.forbidden_boxes
-        hx = 0.5 * (bx[:, 1] - bx[:, 0])
-        hy = 0.5 * (bx[:, 3] - bx[:, 2])
-        dx = 0.5 * (bx[:, 0] + bx[:, 1]) - cx[:, None]
-        dy = 0.5 * (bx[:, 2] + bx[:, 3]) - cy[:, None]
-        cc, ss = cos_yaw[:, None], sin_yaw[:, None]
-        sep = (np.abs(dx) > ex + hx) | (np.abs(dy) > ey + hy)
-        sep |= np.abs(dx * cc + dy * ss) > a + hx * c + hy * s  # car's long axis
-        sep |= np.abs(dy * cc - dx * ss) > b + hx * s + hy * c  # car's lateral axis
-        hit_box = ~sep.all(axis=1)
-
-        d = self.forbidden_discs
-        px = d[:, 0] - cx[:, None]
-        py = d[:, 1] - cy[:, None]
-        lon = px * cc + py * ss
-        lat = py * cc - px * ss
-        qx = np.abs(lon) - a
-        qy = np.abs(lat) - b
-        dist2 = np.maximum(qx, 0.0) ** 2 + np.maximum(qy, 0.0) ** 2
-        hit_disc = (dist2 < d[:, 2] ** 2).any(axis=1)
-        return hit_box | hit_disc
+        lib = load_library()
+        if lib is None:
+            return rectangle_hits_numpy(
+                self.forbidden_boxes, self.forbidden_discs, cx, cy, cos_yaw, sin_yaw,
+                half_length, half_width,
+            )  # fmt: skip
+        arrays = [np.ascontiguousarray(v, dtype=np.float64) for v in (cx, cy, cos_yaw, sin_yaw)]
+        boxes = np.ascontiguousarray(self.forbidden_boxes)
+        discs = np.ascontiguousarray(self.forbidden_discs)
+        out = np.empty(len(arrays[0]), dtype=np.uint8)
+        lib.disco_rectangle_hits(
+            len(out), *(v.ctypes.data for v in arrays), float(half_length), float(half_width),
+            boxes.ctypes.data, len(boxes), discs.ctypes.data, len(discs), out.ctypes.data,
+        )  # fmt: skip
+        return out.view(np.bool_)
 
     def ranges(
         self,
@@ -521,26 +516,25 @@ class IntersectionGeometry:
 
         A MetaDrive-style side detector: with positions normalized over the whole map, a 0.3 m
         drift in the lane is invisible to a policy; these readings resolve it. ``(N, R)``.
+        The heading is ``atan2(sin_yaw, cos_yaw)``; the rays are cast against
+        :attr:`line_segments` (the kerb arcs as their polyline chords) by
+        :func:`~sim.intersection.raycast.cast_rays`, which walks a grid of the segments built
+        once per ``max_range`` and returns exactly what testing every ray against every segment
+        returns.
         """
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-        yaw = np.arctan2(sin_yaw, cos_yaw)
-        th = yaw[:, None] + np.radians(np.asarray(angles_deg, np.float64))[None]
-        dx, dy = np.cos(th)[:, :, None], np.sin(th)[:, :, None]  # (N, R, 1)
-        seg = self.line_segments
-        ex, ey = seg[:, 1, 0] - seg[:, 0, 0], seg[:, 1, 1] - seg[:, 0, 1]  # (S,)
-        out = np.empty(th.shape)
-        for lo in range(0, len(x), 256):  # bounded temporaries: (256, R, S)
-            hi = lo + 256
-            ax = (seg[:, 0, 0] - x[lo:hi, None])[:, None, :]  # (n, 1, S)
-            ay = (seg[:, 0, 1] - y[lo:hi, None])[:, None, :]
-            ddx, ddy = dx[lo:hi], dy[lo:hi]
-            den = ddx * ey - ddy * ex
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = (ax * ey - ay * ex) / den  # distance along the ray
-                u = (ax * ddy - ay * ddx) / den  # position along the segment
-            ok = (np.abs(den) > 1e-12) & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
-            out[lo:hi] = np.where(ok, t, np.inf).min(axis=2)
-        return np.minimum(out, max_range)
+        dx, dy = ray_directions(
+            np.asarray(cos_yaw, np.float64), np.asarray(sin_yaw, np.float64), angles_deg
+        )
+        return cast_rays(self.segment_grid(max_range), x, y, dx, dy)
+
+    def segment_grid(self, max_range: float = RANGE_MAX_M) -> SegmentGrid:
+        """The solid-line segments bucketed for rays of up to ``max_range`` (built once)."""
+        grids: dict[float, SegmentGrid] = self.__dict__.setdefault("_segment_grids", {})
+        key = float(max_range)
+        if key not in grids:
+            grids[key] = build_segment_grid(self.line_segments, key)
+        return grids[key]
 
     def exit_reached(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Index into :data:`GOALS` of the exit region each point is in, -1 for none."""
@@ -548,6 +542,45 @@ class IntersectionGeometry:
         xx, yy = x[:, None], y[:, None]
         inside = (xx >= eb[:, 0]) & (xx <= eb[:, 1]) & (yy >= eb[:, 2]) & (yy <= eb[:, 3])
         return np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+
+
+def rectangle_hits_numpy(
+    boxes: np.ndarray,
+    discs: np.ndarray,
+    cx: np.ndarray,
+    cy: np.ndarray,
+    cos_yaw: np.ndarray,
+    sin_yaw: np.ndarray,
+    half_length: float,
+    half_width: float,
+) -> np.ndarray:
+    """:meth:`IntersectionGeometry.rectangle_hits` in numpy, against ``(M, 4)`` boxes (xmin,
+    xmax, ymin, ymax) and ``(K, 3)`` discs (cx, cy, r)."""
+    a, b = half_length, half_width
+    c, s = np.abs(cos_yaw)[:, None], np.abs(sin_yaw)[:, None]
+    ex = a * c + b * s  # rectangle half extent along world x
+    ey = a * s + b * c
+    bx = boxes
+    hx = 0.5 * (bx[:, 1] - bx[:, 0])
+    hy = 0.5 * (bx[:, 3] - bx[:, 2])
+    dx = 0.5 * (bx[:, 0] + bx[:, 1]) - cx[:, None]
+    dy = 0.5 * (bx[:, 2] + bx[:, 3]) - cy[:, None]
+    cc, ss = cos_yaw[:, None], sin_yaw[:, None]
+    sep = (np.abs(dx) > ex + hx) | (np.abs(dy) > ey + hy)
+    sep |= np.abs(dx * cc + dy * ss) > a + hx * c + hy * s  # car's long axis
+    sep |= np.abs(dy * cc - dx * ss) > b + hx * s + hy * c  # car's lateral axis
+    hit_box = ~sep.all(axis=1)
+
+    d = discs
+    px = d[:, 0] - cx[:, None]
+    py = d[:, 1] - cy[:, None]
+    lon = px * cc + py * ss
+    lat = py * cc - px * ss
+    qx = np.abs(lon) - a
+    qy = np.abs(lat) - b
+    dist2 = np.maximum(qx, 0.0) ** 2 + np.maximum(qy, 0.0) ** 2
+    hit_disc = (dist2 < d[:, 2] ** 2).any(axis=1)
+    return hit_box | hit_disc
 
 
 def _signed_area(poly: np.ndarray) -> float:

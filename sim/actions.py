@@ -24,5 +24,7 @@ def sanitize_action(action: object, dim: int, *, batch: bool = False) -> np.ndar
     expected = f"(N, {dim})" if batch else f"({dim},)"
     if (batch and (a.ndim != 2 or a.shape[1] != dim)) or (not batch and a.shape != (dim,)):
         raise ActionShapeError(f"action has shape {a.shape}, expected {expected}")
-    a = np.nan_to_num(a, nan=0.0, posinf=1.0, neginf=-1.0)
-    return np.clip(a, -1.0, 1.0)
+    if not np.isfinite(a).all():
+        a = np.nan_to_num(a, nan=0.0, posinf=1.0, neginf=-1.0)
+    # clip without np.clip's wrapper (a fresh array either way; no NaN is left here)
+    return np.minimum(np.maximum(a, -1.0), 1.0)

@@ -30,14 +30,16 @@ are added as zero-width boxes. A car crashes when its footprint rectangle touche
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import raycast
 from .kernels import load_library
-from .raycast import SegmentGrid, build_segment_grid, cast_rays, ray_directions
+from .raycast import SectorTable, build_sector_table
 
 GOALS: tuple[str, ...] = ("u-turn", "left", "right", "straight")
 ROADS: tuple[str, ...] = ("south", "east", "north", "west")
@@ -492,15 +494,15 @@ class IntersectionGeometry:
                 self.forbidden_boxes, self.forbidden_discs, cx, cy, cos_yaw, sin_yaw,
                 half_length, half_width,
             )  # fmt: skip
-        arrays = [np.ascontiguousarray(v, dtype=np.float64) for v in (cx, cy, cos_yaw, sin_yaw)]
-        boxes = np.ascontiguousarray(self.forbidden_boxes)
-        discs = np.ascontiguousarray(self.forbidden_discs)
-        out = np.empty(len(arrays[0]), dtype=np.uint8)
+        cx, cy, c, s = (np.ascontiguousarray(v, np.float64) for v in (cx, cy, cos_yaw, sin_yaw))
+        (boxes, boxes_at), (discs, discs_at) = self._c_arrays["boxes"], self._c_arrays["discs"]
+        out = np.empty(len(cx), dtype=np.bool_)
         lib.disco_rectangle_hits(
-            len(out), *(v.ctypes.data for v in arrays), float(half_length), float(half_width),
-            boxes.ctypes.data, len(boxes), discs.ctypes.data, len(discs), out.ctypes.data,
+            len(out), cx.ctypes.data, cy.ctypes.data, c.ctypes.data, s.ctypes.data,
+            float(half_length), float(half_width), boxes_at, len(boxes), discs_at, len(discs),
+            out.ctypes.data,
         )  # fmt: skip
-        return out.view(np.bool_)
+        return out
 
     def ranges(
         self,
@@ -518,30 +520,58 @@ class IntersectionGeometry:
         drift in the lane is invisible to a policy; these readings resolve it. ``(N, R)``.
         The heading is ``atan2(sin_yaw, cos_yaw)``; the rays are cast against
         :attr:`line_segments` (the kerb arcs as their polyline chords) by
-        :func:`~sim.intersection.raycast.cast_rays`, which walks a grid of the segments built
-        once per ``max_range`` and returns exactly what testing every ray against every segment
-        returns.
+        :func:`~sim.intersection.raycast.ranges`, which looks up candidate segments in a
+        table built once per geometry and ``max_range`` and returns exactly what testing every
+        ray against every segment returns.
         """
-        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-        dx, dy = ray_directions(
-            np.asarray(cos_yaw, np.float64), np.asarray(sin_yaw, np.float64), angles_deg
-        )
-        return cast_rays(self.segment_grid(max_range), x, y, dx, dy)
+        table = self.sector_table(max_range)
+        return raycast.ranges(table, x, y, cos_yaw, sin_yaw, tuple(angles_deg))
 
-    def segment_grid(self, max_range: float = RANGE_MAX_M) -> SegmentGrid:
-        """The solid-line segments bucketed for rays of up to ``max_range`` (built once)."""
-        grids: dict[float, SegmentGrid] = self.__dict__.setdefault("_segment_grids", {})
-        key = float(max_range)
-        if key not in grids:
-            grids[key] = build_segment_grid(self.line_segments, key)
-        return grids[key]
+    def sector_table(self, max_range: float = RANGE_MAX_M) -> SectorTable:
+        """The solid-line segments' candidate lists for rays of up to ``max_range``."""
+        return _sector_table(self.line_segments.tobytes(), float(max_range))
+
+    @functools.cached_property
+    def _c_arrays(self) -> dict[str, tuple[np.ndarray, int]]:
+        """Contiguous float64 copies of the static arrays the C kernels read, with their
+        addresses (looking an address up costs more than some of the kernels)."""
+        out = {}
+        for name, a in (
+            ("boxes", self.forbidden_boxes),
+            ("discs", self.forbidden_discs),
+            ("exits", self.exit_bounds),
+        ):
+            c = np.ascontiguousarray(a, np.float64)
+            out[name] = (c, c.ctypes.data)
+        return out
 
     def exit_reached(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Index into :data:`GOALS` of the exit region each point is in, -1 for none."""
-        eb = self.exit_bounds
-        xx, yy = x[:, None], y[:, None]
-        inside = (xx >= eb[:, 0]) & (xx <= eb[:, 1]) & (yy >= eb[:, 2]) & (yy <= eb[:, 3])
-        return np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+        """Index into :data:`GOALS` of the exit region each point is in (the first, in
+        :data:`GOALS` order, if regions overlap), -1 for none; in C when the kernels are
+        available, else :func:`exit_reached_numpy`."""
+        lib = load_library()
+        if lib is None:
+            return exit_reached_numpy(self.exit_bounds, x, y)
+        x, y = np.ascontiguousarray(x, np.float64), np.ascontiguousarray(y, np.float64)
+        exits, exits_at = self._c_arrays["exits"]
+        out = np.empty(len(x), dtype=np.int64)
+        lib.disco_exit_reached(
+            len(x), x.ctypes.data, y.ctypes.data, exits_at, len(exits), out.ctypes.data
+        )
+        return out
+
+
+def exit_reached_numpy(eb: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:meth:`IntersectionGeometry.exit_reached` in numpy, for ``(G, 4)`` regions ``eb``."""
+    xx, yy = x[:, None], y[:, None]
+    inside = (xx >= eb[:, 0]) & (xx <= eb[:, 1]) & (yy >= eb[:, 2]) & (yy <= eb[:, 3])
+    return np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+
+
+@functools.lru_cache(maxsize=8)
+def _sector_table(segments: bytes, max_range: float) -> SectorTable:
+    """One table per set of segments and range, shared by every world of that geometry."""
+    return build_sector_table(np.frombuffer(segments).reshape(-1, 2, 2), max_range)
 
 
 def rectangle_hits_numpy(

@@ -1,4 +1,4 @@
-/* C kernels of the intersection: the range sensor's grid walk (see sim/intersection/raycast.py
+/* C kernels of the intersection: the range sensor's table lookup (sim/intersection/raycast.py
  * for the method and why it is exact) and the footprint-versus-off-road test.
  *
  * Build: no -ffast-math and -ffp-contract=off, so every product, difference and quotient is
@@ -7,82 +7,101 @@
 #include <math.h>
 #include <stdint.h>
 
-/* One ray against one segment, the same expressions in the same order as the numpy reference:
- * ax, ay: segment start minus origin; den = dx*ey - dy*ex; t = (ax*ey - ay*ex)/den;
- * u = (ax*dy - ay*dx)/den; a hit needs |den| > 1e-12, t >= 0 and 0 <= u <= 1.
- * Returns t if it is a hit nearer than best, else best. Before dividing, candidates that
- * certainly fail are dropped by division-free tests that are only necessary conditions:
- * a quotient of two numbers of opposite sign, the numerator above 1e-290 in size, is a normal
- * negative number (for any |den| below 1e17), so t >= 0 or u >= 0 fails; |num| > |den|*bound*(1 +
- * 1e-9) makes the exact quotient exceed bound by far more than rounding, so its rounded value
- * is >= bound (rounding is monotonic): u <= 1, or t < best, fails. */
+/* One ray against one segment, as the numpy reference computes it: ax, ay = segment start
+ * minus origin; den = dx*ey - dy*ex; t = (ax*ey - ay*ex)/den; u = (ax*dy - ay*dx)/den; a hit
+ * needs |den| > 1e-12, t >= 0 and 0 <= u <= 1. Returns t if it is a hit nearer than best, else
+ * best: the same expressions with the same rounding, so the same float the reference finds.
+ * Written without branches (the compiler selects instead of jumping): which candidates hit is
+ * data-dependent, and mispredicted jumps cost more than the two divisions. */
 static inline double nearer_hit(const double *s, double x, double y, double dx, double dy,
                                 double best) {
     double ax = s[0] - x, ay = s[1] - y, ex = s[2], ey = s[3];
     double den = dx * ey - dy * ex;
-    if (!(fabs(den) > 1e-12)) return best;
-    double tn = ax * ey - ay * ex, un = ax * dy - ay * dx;
-    if (den > 0.0 ? (tn < -1e-290 || un < -1e-290) : (tn > 1e-290 || un > 1e-290)) return best;
-    double aden = fabs(den) * (1.0 + 1e-9);
-    if (fabs(un) > aden || fabs(tn) > aden * best) return best;
-    double t = tn / den, u = un / den;
-    if (t >= 0.0 && u >= 0.0 && u <= 1.0 && t < best) return t;
-    return best;
+    double t = (ax * ey - ay * ex) / den;
+    double u = (ax * dy - ay * dx) / den;
+    int hit = (fabs(den) > 1e-12) & (t >= 0.0) & (u >= 0.0) & (u <= 1.0) & (t < best);
+    return hit ? t : best;
 }
 
-static double cast_one(double x, double y, double dx, double dy, const double *seg,
-                       const int32_t *start, const int32_t *items, int64_t nx, int64_t ny,
-                       double gx0, double gy0, double h, double max_range, double margin) {
-    double fx = (x - gx0) / h, fy = (y - gy0) / h;
+/* One ray: the segments of its (cell, sector) list, nearest bound first, until a bound exceeds
+ * the nearest hit found (bounds are lower bounds on any hit's distance, less margin). Starting
+ * from best = max_range returns min(nearest hit, max_range), as the reference's final cap. */
+static double cast_one(double x, double y, double th, double dx, double dy, const double *seg,
+                       const int32_t *start, const int32_t *items, const double *bound,
+                       int64_t nx, int64_t ny, int64_t sectors, double gx0, double gy0,
+                       double inv_h, double max_range, double margin) {
+    /* the cell and the sector: their rounding is covered by the table's widening */
+    double fx = (x - gx0) * inv_h, fy = (y - gy0) * inv_h;
     /* outside the grid (or NaN): every segment is farther than max_range */
     if (!(fx >= 0.0 && fx < (double)nx && fy >= 0.0 && fy < (double)ny)) return max_range;
     if (!(isfinite(dx) && isfinite(dy))) return max_range;
-    int64_t ix = (int64_t)fx, iy = (int64_t)fy;
-    /* the walk (2-D DDA): tx, ty are where the ray crosses the next grid line of each axis;
-     * its own rounding only decides which cells are visited, not any distance returned */
-    int64_t sx = dx > 0.0 ? 1 : -1, sy = dy > 0.0 ? 1 : -1;
-    double tx = INFINITY, ty = INFINITY, stepx = INFINITY, stepy = INFINITY;
-    if (dx != 0.0) {
-        stepx = h / fabs(dx);
-        tx = (gx0 + (double)(ix + (dx > 0.0)) * h - x) / dx;
+    /* th / 2π, shifted positive; far from 0 the angle of (dx, dy) itself, which th rounds to */
+    double turns = fabs(th) < 1e4 ? th * 0.15915494309189535 + 1e4
+                                   : atan2(dy, dx) * 0.15915494309189535 + 1.0;
+    int64_t k = (int64_t)((turns - (double)(int64_t)turns) * (double)sectors);
+    if (k < 0) k = 0;
+    if (k >= sectors) k = sectors - 1;
+    int64_t list = (((int64_t)fy * nx) + (int64_t)fx) * sectors + k;
+    double best = max_range;
+    for (int32_t j = start[list]; j < start[list + 1]; ++j) {
+        if (bound[j] > best + margin) break;
+        best = nearer_hit(seg + 4 * (int64_t)items[j], x, y, dx, dy, best);
     }
-    if (dy != 0.0) {
-        stepy = h / fabs(dy);
-        ty = (gy0 + (double)(iy + (dy > 0.0)) * h - y) / dy;
-    }
-    double best = INFINITY;
-    for (;;) {
-        int64_t c = iy * nx + ix;
-        for (int32_t k = start[c]; k < start[c + 1]; ++k)
-            best = nearer_hit(seg + 4 * (int64_t)items[k], x, y, dx, dy, best);
-        double t_next = tx < ty ? tx : ty; /* where the ray enters the next cell */
-        /* nothing in a later cell can be nearer than t_next (less the rounding margin) */
-        if (best < t_next - margin || t_next > max_range + margin) break;
-        if (tx < ty) {
-            ix += sx;
-            tx += stepx;
-        } else {
-            iy += sy;
-            ty += stepy;
-        }
-        if (ix < 0 || ix >= nx || iy < 0 || iy >= ny) break; /* no segments out there */
-    }
-    return best < max_range ? best : max_range;
+    return best;
 }
 
-/* out[i*r + j]: distance from (x[i], y[i]) along (dx, dy)[i*r + j] to the nearest segment,
- * capped at max_range. seg: (S, 4) start x, start y, end - start (x, y); cell c of the
- * nx-by-ny grid (row-major, y outer) holds items[start[c] .. start[c+1]). */
-void disco_cast_rays(int64_t n, int64_t r, const double *x, const double *y, const double *dx,
-                     const double *dy, const double *seg, const int32_t *start,
-                     const int32_t *items, int64_t nx, int64_t ny, double gx0, double gy0,
-                     double h, double max_range, double margin, double *out) {
+/* out[i*r + j]: distance from (x[i], y[i]) along the ray of angle th[i*r + j], direction
+ * (dx, dy)[i*r + j], to the nearest segment, capped at max_range. seg: (S, 4) start x, start
+ * y, end - start (x, y); list ((iy*nx + ix)*sectors + k) is items[start[l] .. start[l+1]),
+ * with lower bounds bound[..] on the segments' distances from cell (ix, iy). */
+void disco_cast_rays(int64_t n, int64_t r, const double *x, const double *y, const double *th,
+                     const double *dx, const double *dy, const double *seg,
+                     const int32_t *start, const int32_t *items, const double *bound,
+                     int64_t nx, int64_t ny, int64_t sectors, double gx0, double gy0, double h,
+                     double max_range, double margin, double *out) {
     for (int64_t i = 0; i < n; ++i)
         for (int64_t j = 0; j < r; ++j) {
             int64_t k = i * r + j;
-            out[k] = cast_one(x[i], y[i], dx[k], dy[k], seg, start, items, nx, ny, gx0, gy0,
-                              h, max_range, margin);
+            out[k] = cast_one(x[i], y[i], th[k], dx[k], dy[k], seg, start, items, bound, nx,
+                              ny, sectors, gx0, gy0, 1.0 / h, max_range, margin);
         }
+}
+
+/* Ray angles and directions as numpy computes them in ray_directions: th = atan2(sin_yaw,
+ * cos_yaw) + angle, then cos(th), sin(th) from the C library. Bit-identical to numpy only where
+ * numpy's atan2 / cos / sin are the C library's: kernels.py checks that on a sample before
+ * using it, and keeps numpy's otherwise. */
+static inline void ray_direction(double c, double s, double angle, double *th, double *dx,
+                                 double *dy) {
+    double t = atan2(s, c) + angle;
+    *th = t;
+    *dx = cos(t);
+    *dy = sin(t);
+}
+
+void disco_ray_directions(int64_t n, int64_t r, const double *cos_yaw, const double *sin_yaw,
+                          const double *angles, double *th, double *dx, double *dy) {
+    for (int64_t i = 0; i < n; ++i)
+        for (int64_t j = 0; j < r; ++j)
+            ray_direction(cos_yaw[i], sin_yaw[i], angles[j], th + i * r + j, dx + i * r + j,
+                          dy + i * r + j);
+}
+
+/* disco_ray_directions then disco_cast_rays, without the intermediate arrays. */
+void disco_ranges(int64_t n, int64_t r, const double *x, const double *y, const double *cos_yaw,
+                  const double *sin_yaw, const double *angles, const double *seg,
+                  const int32_t *start, const int32_t *items, const double *bound, int64_t nx,
+                  int64_t ny, int64_t sectors, double gx0, double gy0, double h,
+                  double max_range, double margin, double *out) {
+    for (int64_t i = 0; i < n; ++i) {
+        double yaw = atan2(sin_yaw[i], cos_yaw[i]);
+        for (int64_t j = 0; j < r; ++j) {
+            double th = yaw + angles[j];
+            out[i * r + j] = cast_one(x[i], y[i], th, cos(th), sin(th), seg, start, items,
+                                      bound, nx, ny, sectors, gx0, gy0, 1.0 / h, max_range,
+                                      margin);
+        }
+    }
 }
 
 /* Which rectangles touch a box or a disc: IntersectionGeometry.rectangle_hits, the same
@@ -115,5 +134,19 @@ void disco_rectangle_hits(int64_t n, const double *cx, const double *cy, const d
             hit = qx * qx + qy * qy < d[2] * d[2];
         }
         out[i] = (uint8_t)hit;
+    }
+}
+
+/* Index of the first region (m, 4: xmin, xmax, ymin, ymax; closed) holding each point, -1 for
+ * none: IntersectionGeometry.exit_reached. */
+void disco_exit_reached(int64_t n, const double *x, const double *y, const double *bounds,
+                        int64_t m, int64_t *out) {
+    for (int64_t i = 0; i < n; ++i) {
+        int64_t found = -1;
+        for (int64_t j = 0; j < m && found < 0; ++j) {
+            const double *b = bounds + 4 * j;
+            if (x[i] >= b[0] && x[i] <= b[1] && y[i] >= b[2] && y[i] <= b[3]) found = j;
+        }
+        out[i] = found;
     }
 }

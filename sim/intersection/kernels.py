@@ -1,5 +1,6 @@
-"""The intersection's C kernels (:file:`kernels.c`): the range sensor's grid walk and the
-footprint-versus-off-road test, each computing exactly what its numpy counterpart computes.
+"""The intersection's C kernels (:file:`kernels.c`): the range sensor's table lookup, the
+footprint-versus-off-road test and the exit-region test, each computing exactly what its numpy
+counterpart computes.
 
 Compiled at first use with the system's C compiler (``$CC``, else ``cc``) into the per-user
 kernel cache (``$DISCO_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/disco-study/kernels``, the
@@ -95,11 +96,18 @@ def _build_and_load() -> ctypes.CDLL:
         _compile(cc, path)
         lib = ctypes.CDLL(str(path))
     i64, f64, p = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
-    lib.disco_cast_rays.argtypes = [i64, i64, p, p, p, p, p, p, p, i64, i64, f64, f64, f64]
-    lib.disco_cast_rays.argtypes += [f64, f64, p]
+    lib.disco_cast_rays.argtypes = [i64, i64, p, p, p, p, p, p, p, p, p, i64, i64, i64]
+    lib.disco_cast_rays.argtypes += [f64, f64, f64, f64, f64, p]
     lib.disco_cast_rays.restype = None
+    lib.disco_ray_directions.argtypes = [i64, i64, p, p, p, p, p, p]
+    lib.disco_ray_directions.restype = None
+    lib.disco_ranges.argtypes = [i64, i64, p, p, p, p, p, p, p, p, p, i64, i64, i64]
+    lib.disco_ranges.argtypes += [f64, f64, f64, f64, f64, p]
+    lib.disco_ranges.restype = None
     lib.disco_rectangle_hits.argtypes = [i64, p, p, p, p, f64, f64, p, i64, p, i64, p]
     lib.disco_rectangle_hits.restype = None
+    lib.disco_exit_reached.argtypes = [i64, p, p, p, i64, p]
+    lib.disco_exit_reached.restype = None
     _STATE["path"] = str(path)
     return lib
 

@@ -64,6 +64,10 @@ RANGE_FIELDS: tuple[str, ...] = tuple(_range_field(a) for a in RANGE_ANGLES_DEG)
 OBS_FIELDS: tuple[str, ...] = CAR_FIELDS + RANGE_FIELDS
 ACTION_FIELDS: tuple[str, ...] = ("steer", "throttle")
 OBS_DIM = len(OBS_FIELDS)
+_RUNNING, _TIMEOUT, _SUCCESS, _WRONG, _CRASH = (
+    np.int8(o)
+    for o in (Outcome.RUNNING, Outcome.TIMEOUT, Outcome.SUCCESS, Outcome.WRONG, Outcome.CRASH)
+)
 ACTION_DIM = len(ACTION_FIELDS)
 
 
@@ -319,15 +323,14 @@ class IntersectionWorld:
         c, s = np.cos(self.yaw), np.sin(self.yaw)
         crash = self._hits(self.x, self.y, c, s)
         reached = self.geometry.exit_reached(self.x, self.y)
-        outcome = np.full(self.n, Outcome.RUNNING, dtype=np.int8)
-        outcome[self.steps >= self.config.max_steps] = Outcome.TIMEOUT
         arrived = reached >= 0
-        outcome[arrived] = Outcome.WRONG
-        outcome[arrived & (reached == self.goal_idx)] = Outcome.SUCCESS
-        outcome[crash] = Outcome.CRASH
-        finished = running & (outcome != Outcome.RUNNING)
-        self.outcome[finished] = outcome[finished]
-        self.reached[finished & arrived & ~crash] = reached[finished & arrived & ~crash]
+        # precedence: crash > success / wrong > timeout > running
+        timeout = np.where(self.steps >= self.config.max_steps, _TIMEOUT, _RUNNING)
+        exited = np.where(reached == self.goal_idx, _SUCCESS, _WRONG)
+        outcome = np.where(crash, _CRASH, np.where(arrived, exited, timeout))
+        finished = running & (outcome != _RUNNING)
+        np.copyto(self.outcome, outcome, where=finished)
+        np.copyto(self.reached, reached, where=finished & arrived & ~crash)
         return WorldStep(self._obs(c, s), self.outcome.copy(), finished)
 
     # ------------------------------------------------------------------ views

@@ -4,7 +4,10 @@ The actions are precomputed, so only the world step is timed: ``actions="expert"
 the batch with the expert and records its actions, then replays them from the same reset (the
 replay follows the same trajectories, since the world is deterministic); ``actions="random"``
 uses uniform random actions (most cars crash and freeze early — frozen cars cost the same).
-numpy's element-wise kernels run on one thread, so this is a one-core figure.
+numpy's element-wise kernels and the C kernels (:mod:`sim.intersection.kernels`: range sensor,
+footprint and exit tests) run on one thread, so this is a one-core figure; ``kernels`` in the
+result says whether the C kernels ran (without a C compiler the numpy fallback is far slower).
+The range sensor's candidate table is built, and the kernels compiled, before the timing.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from . import kernels, raycast
 from .expert import IntersectionExpert
 from .geometry import GOALS
 from .world import IntersectionConfig, IntersectionWorld
@@ -67,6 +71,10 @@ def bench_intersection(
         "vehicle_steps_per_s": n * steps / t,
         "vehicle_steps_per_s_best": n * steps / float(min(times)),
         "running_at_end": running,
+        "kernels": kernels.status(),
+        "ray_trigonometry": "C"
+        if kernels.load_library() and raycast.c_trig_is_numpys()
+        else "numpy",
         "python": platform.python_version(),
         "numpy": np.__version__,
     }

@@ -174,6 +174,8 @@ def build_sector_table(
     bound = _segment_box_distance(a, b, lo, hi) - MARGIN
     keep &= bound <= max_range
     sk, ix, iy, a, b, lo, hi, bound = (v[keep] for v in (sk, ix, iy, a, b, lo, hi, bound))
+    by_bound = np.argsort(bound, kind="stable")  # so each list comes out nearest first
+    sk, ix, iy, a, b, lo, hi, bound = (v[by_bound] for v in (sk, ix, iy, a, b, lo, hi, bound))
     touch = bound <= 0.0
     bound = np.maximum(bound, 0.0)
     first, last = _direction_cones(a, b, lo, hi)
@@ -182,14 +184,14 @@ def build_sector_table(
     k1 = np.floor((last + ANGLE_PAD) / width).astype(np.int64)
     count = np.where(touch, sectors, np.minimum(k1 - k0 + 1, sectors))
     k0 = np.where(touch, 0, k0)
-    # one entry per (pair, sector), sorted by list then bound
+    # one entry per (pair, sector), grouped by list (stable: nearest bound first within each)
     rep = np.repeat(np.arange(len(sk)), count)
     offset = np.arange(len(rep)) - np.repeat(np.cumsum(count) - count, count)
     sector = np.remainder(k0[rep] + offset, sectors)
     key = (iy[rep] * nx + ix[rep]) * sectors + sector
-    order = np.lexsort((bound[rep], key))
-    key, rep = key[order], rep[order]
-    start = np.searchsorted(key, np.arange(nx * ny * sectors + 1)).astype(np.int32)
+    rep = rep[np.argsort(key, kind="stable")]
+    sizes = np.bincount(key, minlength=nx * ny * sectors)
+    start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
     vec = np.ascontiguousarray(np.concatenate([a_all, b_all - a_all], axis=1))
     return SectorTable(
         segments=vec,

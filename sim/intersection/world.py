@@ -13,7 +13,7 @@ rate limit; the default None has none); ``throttle > 0`` accelerates at up to 3.
 Outcomes, checked after every step, in this precedence: **crash** (the car's footprint rectangle
 touches off-road space, a kerb or a solid line: road edges and the centre lines outside the box) >
 **success** (the centre of mass is in the goal's exit region) / **wrong** (in another goal's) >
-**timeout** (``time_limit_s`` elapsed, default 30 s; the clean expert needs at most ~17 s). A car
+**timeout** (``time_limit_s`` elapsed, default 30 s). A car
 that has finished is frozen: state, outcome and time no longer change and its actions are ignored.
 
 Observation (goal-free, fixed order, :data:`OBS_FIELDS`): centre-of-mass position ``x``, ``y``

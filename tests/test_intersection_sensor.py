@@ -231,3 +231,21 @@ def test_kernels_can_be_switched_off(monkeypatch: pytest.MonkeyPatch) -> None:
     finally:
         monkeypatch.delenv("DISCO_SIM_KERNELS")
         kernels._reset_for_tests()
+
+
+def test_observe_is_the_three_detectors(path: str) -> None:
+    """The world step's fused pass equals footprint test, exit test and sensor taken apart."""
+    x, y, c, s = _random_poses(5_000, seed=8)
+    x[:500] = np.repeat(GEO.exit_bounds[:, 0], 125)  # on the exit regions' edges
+    off, half_len, half_wid = 0.5 * (1.05 - 1.42), 2.25, 0.925
+    crash, reached, ranges = GEO.observe(x, y, c, s, off, half_len, half_wid)
+    assert np.array_equal(
+        crash,
+        rectangle_hits_numpy(
+            GEO.forbidden_boxes, GEO.forbidden_discs, x + off * c, y + off * s, c, s,
+            half_len, half_wid,
+        ),
+    )  # fmt: skip
+    assert np.array_equal(reached, exit_reached_numpy(GEO.exit_bounds, x, y))
+    _assert_same(ranges, ranges_reference(GEO, x, y, c, s))
+    assert crash.any() and not crash.all() and (reached >= 0).any()

@@ -528,8 +528,54 @@ class IntersectionGeometry:
         return raycast.ranges(table, x, y, cos_yaw, sin_yaw, tuple(angles_deg))
 
     def sector_table(self, max_range: float = RANGE_MAX_M) -> SectorTable:
-        """The solid-line segments' candidate lists for rays of up to ``max_range``."""
-        return _sector_table(self.line_segments.tobytes(), float(max_range))
+        """The solid-line segments' candidate lists for rays of up to ``max_range`` (built on
+        first use, shared by every geometry with the same segments)."""
+        tables: dict[float, SectorTable] = self.__dict__.setdefault("_sector_tables", {})
+        key = float(max_range)
+        if key not in tables:
+            tables[key] = _sector_table(self.line_segments.tobytes(), key)
+        return tables[key]
+
+    def observe(
+        self,
+        x: np.ndarray,
+        y: np.ndarray,
+        cos_yaw: np.ndarray,
+        sin_yaw: np.ndarray,
+        box_offset: float,
+        half_length: float,
+        half_width: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What a world step detects for ``(N,)`` centre-of-mass poses: whether each footprint
+        (centred ``box_offset`` ahead along the heading) touches off-road space or a solid
+        line, the exit region each point is in, and the range readings: exactly
+        :meth:`rectangle_hits` at ``(x + box_offset·cos, y + box_offset·sin)``,
+        :meth:`exit_reached` and :meth:`ranges`, in one C pass when the kernels can do all
+        three bit-identically (:func:`~sim.intersection.raycast.c_trig_is_numpys`)."""
+        lib = load_library()
+        if lib is None or not raycast.c_trig_is_numpys():
+            crash = self.rectangle_hits(
+                x + box_offset * cos_yaw, y + box_offset * sin_yaw, cos_yaw, sin_yaw,
+                half_length, half_width,
+            )  # fmt: skip
+            return crash, self.exit_reached(x, y), self.ranges(x, y, cos_yaw, sin_yaw)
+        x, y, c, s = (np.ascontiguousarray(v, np.float64) for v in (x, y, cos_yaw, sin_yaw))
+        n = len(x)
+        (boxes, boxes_at), (discs, discs_at) = self._c_arrays["boxes"], self._c_arrays["discs"]
+        exits, exits_at = self._c_arrays["exits"]
+        angles, angles_at = raycast.radians(RANGE_ANGLES_DEG)
+        t = self.sector_table()
+        crash = np.empty(n, dtype=np.bool_)
+        reached = np.empty(n, dtype=np.int64)
+        ranges = np.empty((n, len(angles)))
+        lib.disco_observe(
+            n, x.ctypes.data, y.ctypes.data, c.ctypes.data, s.ctypes.data, float(box_offset),
+            float(half_length), float(half_width), boxes_at, len(boxes), discs_at, len(discs),
+            exits_at, len(exits), angles_at, len(angles), *t.pointers, t.nx, t.ny, t.sectors,
+            t.x0, t.y0, t.cell, t.max_range, raycast.MARGIN, crash.ctypes.data,
+            reached.ctypes.data, ranges.ctypes.data,
+        )  # fmt: skip
+        return crash, reached, ranges
 
     @functools.cached_property
     def _c_arrays(self) -> dict[str, tuple[np.ndarray, int]]:

@@ -87,66 +87,100 @@ void disco_ray_directions(int64_t n, int64_t r, const double *cos_yaw, const dou
                           dy + i * r + j);
 }
 
+/* The readings of one car: its R rays from the heading atan2(sin_yaw, cos_yaw). */
+static void ranges_row(double x, double y, double cos_yaw, double sin_yaw, const double *angles,
+                       int64_t r, const double *seg, const int32_t *start, const int32_t *items,
+                       const double *bound, int64_t nx, int64_t ny, int64_t sectors,
+                       double gx0, double gy0, double h, double max_range, double margin,
+                       double *out) {
+    double yaw = atan2(sin_yaw, cos_yaw);
+    for (int64_t j = 0; j < r; ++j) {
+        double th = yaw + angles[j];
+        out[j] = cast_one(x, y, th, cos(th), sin(th), seg, start, items, bound, nx, ny, sectors,
+                          gx0, gy0, 1.0 / h, max_range, margin);
+    }
+}
+
 /* disco_ray_directions then disco_cast_rays, without the intermediate arrays. */
 void disco_ranges(int64_t n, int64_t r, const double *x, const double *y, const double *cos_yaw,
                   const double *sin_yaw, const double *angles, const double *seg,
                   const int32_t *start, const int32_t *items, const double *bound, int64_t nx,
                   int64_t ny, int64_t sectors, double gx0, double gy0, double h,
                   double max_range, double margin, double *out) {
-    for (int64_t i = 0; i < n; ++i) {
-        double yaw = atan2(sin_yaw[i], cos_yaw[i]);
-        for (int64_t j = 0; j < r; ++j) {
-            double th = yaw + angles[j];
-            out[i * r + j] = cast_one(x[i], y[i], th, cos(th), sin(th), seg, start, items,
-                                      bound, nx, ny, sectors, gx0, gy0, 1.0 / h, max_range,
-                                      margin);
-        }
-    }
+    for (int64_t i = 0; i < n; ++i)
+        ranges_row(x[i], y[i], cos_yaw[i], sin_yaw[i], angles, r, seg, start, items, bound, nx,
+                   ny, sectors, gx0, gy0, h, max_range, margin, out + i * r);
 }
 
-/* Which rectangles touch a box or a disc: IntersectionGeometry.rectangle_hits, the same
- * expressions in the same order (separating axes against each box, the rectangle's distance
- * to each disc centre). boxes: (m, 4) xmin, xmax, ymin, ymax; discs: (k, 3) cx, cy, r. */
+/* Whether a rectangle (centre, heading, half extents a, b) touches a box or a disc:
+ * IntersectionGeometry.rectangle_hits, the same expressions in the same order (separating
+ * axes against each box, the rectangle's distance to each disc centre). boxes: (m, 4) xmin,
+ * xmax, ymin, ymax; discs: (k, 3) cx, cy, r. */
+static int rectangle_hit(double cx, double cy, double cc, double ss, double a, double b,
+                         const double *boxes, int64_t m, const double *discs, int64_t k) {
+    double c = fabs(cc), s = fabs(ss);
+    double ex = a * c + b * s, ey = a * s + b * c;
+    for (int64_t j = 0; j < m; ++j) {
+        const double *q = boxes + 4 * j;
+        double hx = 0.5 * (q[1] - q[0]), hy = 0.5 * (q[3] - q[2]);
+        double dx = 0.5 * (q[0] + q[1]) - cx, dy = 0.5 * (q[2] + q[3]) - cy;
+        int sep = (fabs(dx) > ex + hx) || (fabs(dy) > ey + hy) ||
+                  (fabs(dx * cc + dy * ss) > a + hx * c + hy * s) ||
+                  (fabs(dy * cc - dx * ss) > b + hx * s + hy * c);
+        if (!sep) return 1;
+    }
+    for (int64_t j = 0; j < k; ++j) {
+        const double *d = discs + 3 * j;
+        double px = d[0] - cx, py = d[1] - cy;
+        double lon = px * cc + py * ss, lat = py * cc - px * ss;
+        double qx = fabs(lon) - a, qy = fabs(lat) - b;
+        /* numpy's maximum(q, 0) keeps a NaN */
+        qx = (qx > 0.0 || qx != qx) ? qx : 0.0;
+        qy = (qy > 0.0 || qy != qy) ? qy : 0.0;
+        if (qx * qx + qy * qy < d[2] * d[2]) return 1;
+    }
+    return 0;
+}
+
 void disco_rectangle_hits(int64_t n, const double *cx, const double *cy, const double *cos_yaw,
                           const double *sin_yaw, double a, double b, const double *boxes,
                           int64_t m, const double *discs, int64_t k, uint8_t *out) {
-    for (int64_t i = 0; i < n; ++i) {
-        double cc = cos_yaw[i], ss = sin_yaw[i], c = fabs(cc), s = fabs(ss);
-        double ex = a * c + b * s, ey = a * s + b * c;
-        int hit = 0;
-        for (int64_t j = 0; j < m && !hit; ++j) {
-            const double *q = boxes + 4 * j;
-            double hx = 0.5 * (q[1] - q[0]), hy = 0.5 * (q[3] - q[2]);
-            double dx = 0.5 * (q[0] + q[1]) - cx[i], dy = 0.5 * (q[2] + q[3]) - cy[i];
-            int sep = (fabs(dx) > ex + hx) || (fabs(dy) > ey + hy) ||
-                      (fabs(dx * cc + dy * ss) > a + hx * c + hy * s) ||
-                      (fabs(dy * cc - dx * ss) > b + hx * s + hy * c);
-            hit = !sep;
-        }
-        for (int64_t j = 0; j < k && !hit; ++j) {
-            const double *d = discs + 3 * j;
-            double px = d[0] - cx[i], py = d[1] - cy[i];
-            double lon = px * cc + py * ss, lat = py * cc - px * ss;
-            double qx = fabs(lon) - a, qy = fabs(lat) - b;
-            /* numpy's maximum(q, 0) keeps a NaN */
-            qx = (qx > 0.0 || qx != qx) ? qx : 0.0;
-            qy = (qy > 0.0 || qy != qy) ? qy : 0.0;
-            hit = qx * qx + qy * qy < d[2] * d[2];
-        }
-        out[i] = (uint8_t)hit;
-    }
+    for (int64_t i = 0; i < n; ++i)
+        out[i] = (uint8_t)rectangle_hit(cx[i], cy[i], cos_yaw[i], sin_yaw[i], a, b, boxes, m,
+                                        discs, k);
 }
 
-/* Index of the first region (m, 4: xmin, xmax, ymin, ymax; closed) holding each point, -1 for
+/* Index of the first region (m, 4: xmin, xmax, ymin, ymax; closed) holding a point, -1 for
  * none: IntersectionGeometry.exit_reached. */
+static int64_t exit_index(double x, double y, const double *bounds, int64_t m) {
+    for (int64_t j = 0; j < m; ++j) {
+        const double *b = bounds + 4 * j;
+        if (x >= b[0] && x <= b[1] && y >= b[2] && y <= b[3]) return j;
+    }
+    return -1;
+}
+
 void disco_exit_reached(int64_t n, const double *x, const double *y, const double *bounds,
                         int64_t m, int64_t *out) {
+    for (int64_t i = 0; i < n; ++i) out[i] = exit_index(x[i], y[i], bounds, m);
+}
+
+/* Everything a world step detects, per car, in one pass: whether the footprint (centred off
+ * ahead of (x, y): x + off*cos_yaw, as numpy rounds it) touches off-road space, the exit
+ * region reached, and the range readings. */
+void disco_observe(int64_t n, const double *x, const double *y, const double *cos_yaw,
+                   const double *sin_yaw, double off, double a, double b, const double *boxes,
+                   int64_t m, const double *discs, int64_t k, const double *exits, int64_t g,
+                   const double *angles, int64_t r, const double *seg, const int32_t *start,
+                   const int32_t *items, const double *bound, int64_t nx, int64_t ny,
+                   int64_t sectors, double gx0, double gy0, double h, double max_range,
+                   double margin, uint8_t *crash, int64_t *reached, double *ranges) {
     for (int64_t i = 0; i < n; ++i) {
-        int64_t found = -1;
-        for (int64_t j = 0; j < m && found < 0; ++j) {
-            const double *b = bounds + 4 * j;
-            if (x[i] >= b[0] && x[i] <= b[1] && y[i] >= b[2] && y[i] <= b[3]) found = j;
-        }
-        out[i] = found;
+        double c = cos_yaw[i], s = sin_yaw[i];
+        crash[i] = (uint8_t)rectangle_hit(x[i] + off * c, y[i] + off * s, c, s, a, b, boxes, m,
+                                          discs, k);
+        reached[i] = exit_index(x[i], y[i], exits, g);
+        ranges_row(x[i], y[i], c, s, angles, r, seg, start, items, bound, nx, ny, sectors, gx0,
+                   gy0, h, max_range, margin, ranges + i * r);
     }
 }

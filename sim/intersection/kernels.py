@@ -108,6 +108,9 @@ def _build_and_load() -> ctypes.CDLL:
     lib.disco_rectangle_hits.restype = None
     lib.disco_exit_reached.argtypes = [i64, p, p, p, i64, p]
     lib.disco_exit_reached.restype = None
+    lib.disco_observe.argtypes = [i64, p, p, p, p, f64, f64, f64, p, i64, p, i64, p, i64, p, i64]
+    lib.disco_observe.argtypes += [p, p, p, p, i64, i64, i64, f64, f64, f64, f64, f64, p, p, p]
+    lib.disco_observe.restype = None
     _STATE["path"] = str(path)
     return lib
 

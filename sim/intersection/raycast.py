@@ -25,6 +25,10 @@ touches. The cell is widened by :data:`PAD` and the cone by :data:`ANGLE_PAD`, f
 rounding of the cell lookup, of the sector lookup from the heading and of the build itself.
 Segments that touch the (widened) cell are listed in every sector with bound 0. Origins
 outside the grid (which reaches ``R`` plus a metre past the segments) see nothing within ``R``.
+The one case this argument does not cover is a ray within about 1e-8 rad of parallel to a
+segment and within about 1e-6 m of it: there the brute force's own ``t`` carries rounding
+errors above :data:`MARGIN` (``den`` is tiny), so the two could, in principle, differ — by
+rounding noise of a reading along a line the ray grazes.
 
 The lookups and evaluations run in C (:mod:`sim.intersection.kernels`: compiled on first use,
 rounding as numpy does); without a compiler, or with ``DISCO_SIM_KERNELS=0``,
@@ -234,7 +238,7 @@ def ranges(
     if lib is None or not c_trig_is_numpys():
         th, dx, dy = ray_directions(c, s, np.asarray(angles_deg, np.float64))
         return cast_rays(table, x, y, th, dx, dy)
-    angles, angles_at = _radians(tuple(float(a) for a in angles_deg))
+    angles, angles_at = radians(tuple(float(a) for a in angles_deg))
     out = np.empty((len(x), len(angles)))
     t = table
     lib.disco_ranges(
@@ -246,7 +250,7 @@ def ranges(
 
 
 @functools.lru_cache(maxsize=16)
-def _radians(angles_deg: tuple[float, ...]) -> tuple[np.ndarray, int]:
+def radians(angles_deg: tuple[float, ...]) -> tuple[np.ndarray, int]:
     """The ray angles in radians as numpy converts them, and the array's address."""
     a = np.ascontiguousarray(np.radians(np.asarray(angles_deg, np.float64)))
     return a, a.ctypes.data

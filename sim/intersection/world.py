@@ -321,8 +321,10 @@ class IntersectionWorld:
             self.steps += running
 
         c, s = np.cos(self.yaw), np.sin(self.yaw)
-        crash = self._hits(self.x, self.y, c, s)
-        reached = self.geometry.exit_reached(self.x, self.y)
+        off = self.config.vehicle.box_offset
+        crash, reached, ranges = self.geometry.observe(
+            self.x, self.y, c, s, off, self._half_len, self._half_wid
+        )
         arrived = reached >= 0
         # precedence: crash > success / wrong > timeout > running
         timeout = np.where(self.steps >= self.config.max_steps, _TIMEOUT, _RUNNING)
@@ -331,14 +333,16 @@ class IntersectionWorld:
         finished = running & (outcome != _RUNNING)
         np.copyto(self.outcome, outcome, where=finished)
         np.copyto(self.reached, reached, where=finished & arrived & ~crash)
-        return WorldStep(self._obs(c, s), self.outcome.copy(), finished)
+        return WorldStep(self._obs(c, s, ranges), self.outcome.copy(), finished)
 
     # ------------------------------------------------------------------ views
-    def _obs(self, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    def _obs(self, c: np.ndarray, s: np.ndarray, ranges: np.ndarray | None = None) -> np.ndarray:
         car = np.stack(
             [self.x, self.y, c, s, self.speed, self.steer / self.config.vehicle.max_steer], axis=1
         )
-        return np.concatenate([car, self.geometry.ranges(self.x, self.y, c, s)], axis=1)
+        if ranges is None:
+            ranges = self.geometry.ranges(self.x, self.y, c, s)
+        return np.concatenate([car, ranges], axis=1)
 
     def observation(self) -> np.ndarray:
         """Current ``(n, OBS_DIM)`` observations, fields in :data:`OBS_FIELDS` order."""

@@ -249,3 +249,29 @@ def test_observe_is_the_three_detectors(path: str) -> None:
     assert np.array_equal(reached, exit_reached_numpy(GEO.exit_bounds, x, y))
     _assert_same(ranges, ranges_reference(GEO, x, y, c, s))
     assert crash.any() and not crash.all() and (reached >= 0).any()
+
+
+@pytest.mark.parametrize("rate", [None, 90.0])
+def test_c_bicycle_step_matches_numpy(rate: float | None) -> None:
+    """The world's other C kernel: the bicycle step equals the numpy one bit for bit."""
+    from sim.intersection import world as world_mod
+
+    if not world_mod._c_bicycle_is_numpys():
+        pytest.skip("no C kernels, or the C library's trigonometry is not numpy's here")
+    cfg = world_mod.IntersectionConfig(vehicle=world_mod.VehicleConfig(steer_rate_deg_s=rate))
+    rng = np.random.default_rng(9)
+    n = 20_000
+    a = rng.uniform(-1, 1, (n, 2))
+    a[:100] = np.array([[0.0, 0.0], [1.0, -1.0], [-1.0, 1.0], [0.0, -0.0]]).repeat(25, axis=0)
+    running = rng.uniform(size=n) < 0.8
+    state = (
+        rng.uniform(-70, 70, n),
+        rng.uniform(-70, 70, n),
+        np.concatenate([[math.pi, -math.pi, 0.0], rng.uniform(-math.pi, math.pi, n - 3)]),
+        np.where(rng.uniform(size=n) < 0.2, 0.0, rng.uniform(0, 23, n)),
+        rng.uniform(-0.7, 0.7, n),
+    )
+    got = world_mod._bicycle_c(cfg, a, running, state)
+    want = world_mod._bicycle_numpy(cfg, a, running, state)
+    for g, w in zip(got, want, strict=True):
+        assert np.array_equal(g, w)

@@ -184,3 +184,59 @@ void disco_observe(int64_t n, const double *x, const double *y, const double *co
                    gy0, h, max_range, margin, ranges + i * r);
     }
 }
+
+/* numpy's clip for floats: max then min, a NaN kept. */
+static inline double np_clip(double v, double lo, double hi) {
+    if (v != v) return v;
+    v = v > lo ? v : lo;
+    return v < hi ? v : hi;
+}
+
+/* numpy's float remainder (npy_divmod): fmod, moved into the divisor's sign, +0 for zero. */
+static inline double np_remainder(double a, double b) {
+    double mod = fmod(a, b);
+    if (!b) return mod;
+    if (mod) {
+        if ((b < 0) != (mod < 0)) mod += b;
+    } else {
+        mod = copysign(0.0, b);
+    }
+    return mod;
+}
+
+/* One kinematic-bicycle step of every running car: IntersectionWorld's numpy expressions in
+ * the same order (see world.py's _bicycle_numpy); cars not running keep their state. The
+ * outputs are fresh arrays; rate < 0 means no steering rate limit (else the largest change of
+ * the wheel angle in one step). Also writes cos and sin of the new heading. */
+void disco_bicycle(int64_t n, const double *action, const uint8_t *running, const double *x,
+                   const double *y, const double *yaw, const double *speed, const double *steer,
+                   double max_steer, double rate, double max_accel, double max_brake,
+                   double drag, double dt, double max_speed, double k_beta, double dt_over_lr,
+                   double *x_out, double *y_out, double *yaw_out, double *speed_out,
+                   double *steer_out, double *cos_out, double *sin_out) {
+    const double pi = 3.141592653589793, two_pi = 6.283185307179586;
+    for (int64_t i = 0; i < n; ++i) {
+        double nx = x[i], ny = y[i], nyaw = yaw[i], nspeed = speed[i], nsteer = steer[i];
+        if (running[i]) {
+            double target = action[2 * i] * max_steer;
+            nsteer = rate < 0 ? target : steer[i] + np_clip(target - steer[i], -rate, rate);
+            double thr = action[2 * i + 1];
+            double acc = (thr >= 0 ? thr * max_accel : thr * max_brake) - drag;
+            nspeed = np_clip(speed[i] + acc * dt, 0.0, max_speed);
+            double mean_v = 0.5 * (speed[i] + nspeed);
+            double beta = atan(k_beta * tan(nsteer));
+            double heading = yaw[i] + beta;
+            nx = x[i] + mean_v * cos(heading) * dt;
+            ny = y[i] + mean_v * sin(heading) * dt;
+            nyaw = yaw[i] + mean_v * sin(beta) * dt_over_lr;
+            nyaw = np_remainder(nyaw + pi, two_pi) - pi;
+        }
+        x_out[i] = nx;
+        y_out[i] = ny;
+        yaw_out[i] = nyaw;
+        speed_out[i] = nspeed;
+        steer_out[i] = nsteer;
+        cos_out[i] = cos(nyaw);
+        sin_out[i] = sin(nyaw);
+    }
+}

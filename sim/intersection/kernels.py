@@ -1,6 +1,6 @@
 """The intersection's C kernels (:file:`kernels.c`): the range sensor's table lookup, the
-footprint-versus-off-road test and the exit-region test, each computing exactly what its numpy
-counterpart computes.
+footprint-versus-off-road test, the exit-region test and the bicycle step, each computing
+exactly what its numpy counterpart computes.
 
 Compiled at first use with the system's C compiler (``$CC``, else ``cc``) into the per-user
 kernel cache (``$DISCO_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/disco-study/kernels``, the
@@ -111,6 +111,8 @@ def _build_and_load() -> ctypes.CDLL:
     lib.disco_observe.argtypes = [i64, p, p, p, p, f64, f64, f64, p, i64, p, i64, p, i64, p, i64]
     lib.disco_observe.argtypes += [p, p, p, p, i64, i64, i64, f64, f64, f64, f64, f64, p, p, p]
     lib.disco_observe.restype = None
+    lib.disco_bicycle.argtypes = [i64, p, p, p, p, p, p, p, *[f64] * 9, p, p, p, p, p, p, p]
+    lib.disco_bicycle.restype = None
     _STATE["path"] = str(path)
     return lib
 

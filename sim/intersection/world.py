@@ -52,6 +52,7 @@ from .geometry import (
     RoadConfig,
     goal_indices,
 )
+from .kernels import load_library
 
 
 def _range_field(angle: float) -> str:
@@ -195,7 +196,6 @@ class IntersectionWorld:
         v = self.config.vehicle
         self._half_len = 0.5 * v.length
         self._half_wid = 0.5 * v.width
-        self._k_beta = v.l_r / v.wheelbase
         self._check_start()
         self.x = np.zeros(self.n)
         self.y = np.zeros(self.n)
@@ -291,36 +291,12 @@ class IntersectionWorld:
         a = sanitize_action(actions, ACTION_DIM, batch=True)
         if a.shape[0] != self.n:
             raise ActionShapeError(f"action has shape {a.shape}, expected ({self.n}, 2)")
-        v = self.config.vehicle
-        dt = self.config.dt
         running = self.outcome == Outcome.RUNNING
-        all_running = bool(running.all())
-
-        target = a[:, 0] * v.max_steer
-        if v.steer_rate_deg_s is None:
-            steer = target
-        else:
-            lim = math.radians(v.steer_rate_deg_s) * dt
-            steer = self.steer + np.clip(target - self.steer, -lim, lim)
-        thr = a[:, 1]
-        acc = np.where(thr >= 0, thr * v.max_accel, thr * v.max_brake) - v.drag
-        speed = np.clip(self.speed + acc * dt, 0.0, v.max_speed)
-        mean_v = 0.5 * (self.speed + speed)
-        beta = np.arctan(self._k_beta * np.tan(steer))
-        heading = self.yaw + beta
-        x = self.x + mean_v * np.cos(heading) * dt
-        y = self.y + mean_v * np.sin(heading) * dt
-        yaw = self.yaw + mean_v * np.sin(beta) * (dt / v.l_r)
-        yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
-        if all_running:
-            self.x, self.y, self.yaw, self.speed, self.steer = x, y, yaw, speed, steer
-            self.steps += 1
-        else:
-            for name, new in (("x", x), ("y", y), ("yaw", yaw), ("speed", speed), ("steer", steer)):
-                np.copyto(getattr(self, name), new, where=running)
-            self.steps += running
-
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        bicycle = _bicycle_c if _c_bicycle_is_numpys() else _bicycle_numpy
+        state = (self.x, self.y, self.yaw, self.speed, self.steer)
+        new = bicycle(self.config, a, running, state)
+        self.x, self.y, self.yaw, self.speed, self.steer, c, s = new
+        self.steps += running
         off = self.config.vehicle.box_offset
         crash, reached, ranges = self.geometry.observe(
             self.x, self.y, c, s, off, self._half_len, self._half_wid
@@ -382,6 +358,95 @@ class IntersectionWorld:
     def scene(self) -> SceneDescription:
         """The static road and one car, for a renderer (see :func:`build_scene`)."""
         return build_scene(self.geometry, self.config.vehicle)
+
+
+# ---------------------------------------------------------------------- dynamics
+Arrays = tuple[np.ndarray, ...]
+
+
+def _bicycle_numpy(
+    config: IntersectionConfig, a: np.ndarray, running: np.ndarray, state: Arrays
+) -> Arrays:
+    """One bicycle step of the running cars (the others keep their state): new ``x``, ``y``,
+    ``yaw``, ``speed``, ``steer`` and the cosine and sine of the new heading."""
+    x0, y0, yaw0, speed0, steer0 = state
+    v = config.vehicle
+    dt = config.dt
+    target = a[:, 0] * v.max_steer
+    if v.steer_rate_deg_s is None:
+        steer = target
+    else:
+        lim = math.radians(v.steer_rate_deg_s) * dt
+        steer = steer0 + np.clip(target - steer0, -lim, lim)
+    thr = a[:, 1]
+    acc = np.where(thr >= 0, thr * v.max_accel, thr * v.max_brake) - v.drag
+    speed = np.clip(speed0 + acc * dt, 0.0, v.max_speed)
+    mean_v = 0.5 * (speed0 + speed)
+    beta = np.arctan(v.l_r / v.wheelbase * np.tan(steer))
+    heading = yaw0 + beta
+    x = x0 + mean_v * np.cos(heading) * dt
+    y = y0 + mean_v * np.sin(heading) * dt
+    yaw = yaw0 + mean_v * np.sin(beta) * (dt / v.l_r)
+    yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
+    if not running.all():
+        old = (x0, y0, yaw0, speed0, steer0)
+        x, y, yaw, speed, steer = (
+            np.where(running, n, o) for n, o in zip((x, y, yaw, speed, steer), old, strict=True)
+        )
+    return x, y, yaw, speed, steer, np.cos(yaw), np.sin(yaw)
+
+
+def _bicycle_c(
+    config: IntersectionConfig, a: np.ndarray, running: np.ndarray, state: Arrays
+) -> Arrays:
+    """:func:`_bicycle_numpy` in one C call (:mod:`sim.intersection.kernels`; same results)."""
+    lib = load_library()
+    assert lib is not None
+    v = config.vehicle
+    dt = config.dt
+    n = len(running)
+    a = np.ascontiguousarray(a, np.float64)
+    run = np.ascontiguousarray(running, np.bool_)
+    state = tuple(np.ascontiguousarray(q, np.float64) for q in state)
+    out = tuple(np.empty(n) for _ in range(7))
+    rate = -1.0 if v.steer_rate_deg_s is None else math.radians(v.steer_rate_deg_s) * dt
+    lib.disco_bicycle(
+        n, a.ctypes.data, run.ctypes.data, *(q.ctypes.data for q in state),
+        v.max_steer, rate, v.max_accel, v.max_brake, v.drag, dt, v.max_speed,
+        v.l_r / v.wheelbase, dt / v.l_r, *(q.ctypes.data for q in out),
+    )  # fmt: skip
+    return out
+
+
+_CHECKED: dict[str, bool] = {}
+
+
+def _c_bicycle_is_numpys() -> bool:
+    """Whether the C bicycle step gives :func:`_bicycle_numpy`'s results bit for bit on a
+    sample of states and actions, with and without a steering rate limit (its ``tan``,
+    ``atan``, ``cos`` and ``sin`` are the C library's; numpy may use its own). Checked once."""
+    if "ok" not in _CHECKED:
+        ok = load_library() is not None
+        rng = np.random.default_rng(0)
+        n = 4096
+        for rate in (None, 120.0):
+            if not ok:
+                break
+            cfg = IntersectionConfig(vehicle=VehicleConfig(steer_rate_deg_s=rate))
+            a = rng.uniform(-1.2, 1.2, (n, 2)).clip(-1, 1)
+            running = rng.uniform(size=n) < 0.9
+            state = (
+                rng.uniform(-60, 60, n),
+                rng.uniform(-60, 60, n),
+                rng.uniform(-math.pi, math.pi, n),
+                np.where(rng.uniform(size=n) < 0.1, 0.0, rng.uniform(0, 23, n)),
+                rng.uniform(-0.7, 0.7, n),
+            )
+            want = _bicycle_numpy(cfg, a, running, state)
+            got = _bicycle_c(cfg, a, running, state)
+            ok = all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
+        _CHECKED["ok"] = ok
+    return _CHECKED["ok"]
 
 
 # ---------------------------------------------------------------------- scene

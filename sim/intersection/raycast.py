@@ -31,8 +31,11 @@ errors above :data:`MARGIN` (``den`` is tiny), so the two could, in principle, d
 rounding noise of a reading along a line the ray grazes.
 
 The lookups and evaluations run in C (:mod:`sim.intersection.kernels`: compiled on first use,
-rounding as numpy does); without a compiler, or with ``DISCO_SIM_KERNELS=0``,
-:func:`cast_rays` uses the numpy brute force: the same numbers, slower.
+rounding as numpy does). :func:`ranges` computes the rays' directions in C as well where the C
+library's ``atan2`` / ``cos`` / ``sin`` are bit-identical to numpy's (:func:`c_trig_is_numpys`,
+checked once; numpy may use its own vectorized versions), else in numpy. Without a compiler, or
+with ``DISCO_SIM_KERNELS=0``, :func:`cast_rays` uses the numpy brute force: the same numbers,
+slower. The table is built on first use (once per process and set of segments).
 """
 
 from __future__ import annotations

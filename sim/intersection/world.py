@@ -1,4 +1,4 @@
-"""N cars on the intersection, stepped together in numpy: kinematic bicycle + outcome detectors.
+"""N cars on the intersection, stepped together: kinematic bicycle + outcome detectors.
 
 Vehicle model (kinematic bicycle about the centre of mass, as in MetaDrive's dimensions):
 ``l_f`` = 1.05 m, ``l_r`` = 1.42 m, slip angle ``β = atan(l_r / (l_f + l_r) · tan δ)``,
@@ -9,6 +9,10 @@ turns left) and, as in MetaDrive, the wheels take it at once (``steer_rate_deg_s
 rate limit; the default None has none); ``throttle > 0`` accelerates at up to 3.5 m/s²,
 ``throttle < 0`` brakes at up to 7 m/s², with a 0.3 m/s² rolling/air drag; speed stays in
 [0, 80 km/h] (no reversing).
+
+The step runs in numpy, or in C kernels (:mod:`sim.intersection.kernels`: the bicycle step,
+and footprint, exit and range sensor in one pass) that compute the same floats and are used
+only where checked bit-identical on this machine; both give the same trajectories.
 
 Outcomes, checked after every step, in this precedence: **crash** (the car's footprint rectangle
 touches off-road space, a kerb or a solid line: road edges and the centre lines outside the box) >
@@ -65,11 +69,11 @@ RANGE_FIELDS: tuple[str, ...] = tuple(_range_field(a) for a in RANGE_ANGLES_DEG)
 OBS_FIELDS: tuple[str, ...] = CAR_FIELDS + RANGE_FIELDS
 ACTION_FIELDS: tuple[str, ...] = ("steer", "throttle")
 OBS_DIM = len(OBS_FIELDS)
+ACTION_DIM = len(ACTION_FIELDS)
 _RUNNING, _TIMEOUT, _SUCCESS, _WRONG, _CRASH = (
     np.int8(o)
     for o in (Outcome.RUNNING, Outcome.TIMEOUT, Outcome.SUCCESS, Outcome.WRONG, Outcome.CRASH)
 )
-ACTION_DIM = len(ACTION_FIELDS)
 
 
 @dataclass(frozen=True)

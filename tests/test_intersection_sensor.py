@@ -275,3 +275,22 @@ def test_c_bicycle_step_matches_numpy(rate: float | None) -> None:
     want = world_mod._bicycle_numpy(cfg, a, running, state)
     for g, w in zip(got, want, strict=True):
         assert np.array_equal(g, w)
+
+
+def test_copies_and_pickles_do_not_carry_addresses() -> None:
+    """The C kernels' cached array addresses stay in their process and object: a deep copy or
+    an unpickled world (another process's, say) finds its own and reads the same."""
+    import copy
+    import pickle
+
+    from sim.intersection import IntersectionWorld
+
+    w = IntersectionWorld(50)
+    w.reset("left", seed=0)
+    w.step(np.zeros((50, 2)))  # fills the caches
+    others = (copy.deepcopy(w), pickle.loads(pickle.dumps(w)))
+    a = np.random.default_rng(0).uniform(-1, 1, (50, 2))
+    want = w.step(a).obs
+    for other in others:
+        assert "_c_arrays" not in other.geometry.__dict__
+        assert np.array_equal(other.step(a).obs, want)

@@ -577,6 +577,10 @@ class IntersectionGeometry:
         )  # fmt: skip
         return crash, reached, ranges
 
+    def __getstate__(self) -> dict[str, object]:
+        # the kernels' caches hold addresses, valid in this process only: copies rebuild them
+        return {k: v for k, v in self.__dict__.items() if k not in _PROCESS_CACHES}
+
     @functools.cached_property
     def _c_arrays(self) -> dict[str, tuple[np.ndarray, int]]:
         """Contiguous float64 copies of the static arrays the C kernels read, with their
@@ -612,6 +616,9 @@ def exit_reached_numpy(eb: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarr
     xx, yy = x[:, None], y[:, None]
     inside = (xx >= eb[:, 0]) & (xx <= eb[:, 1]) & (yy >= eb[:, 2]) & (yy <= eb[:, 3])
     return np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+
+
+_PROCESS_CACHES = ("_c_arrays", "_sector_tables")
 
 
 @functools.lru_cache(maxsize=8)

@@ -86,6 +86,10 @@ class SectorTable:
         """Addresses of ``segments``, ``start``, ``items``, ``bound`` (for the C calls)."""
         return tuple(a.ctypes.data for a in (self.segments, self.start, self.items, self.bound))
 
+    def __getstate__(self) -> dict[str, object]:
+        # addresses are valid in this process only: a copy or an unpickled table finds its own
+        return {k: v for k, v in self.__dict__.items() if k != "pointers"}
+
 
 def _clip(a: np.ndarray, e: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, ...]:
     """Clip segments ``a + u e`` (``0 <= u <= 1``; rows ``(P, 2)``) to boxes ``[lo, hi]``:

@@ -4,9 +4,10 @@ exactly what its numpy counterpart computes.
 
 Compiled at first use with the system's C compiler (``$CC``, else ``cc``) into the per-user
 kernel cache (``$DISCO_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/disco-study/kernels``, the
-copilot's), keyed by the source, the flags and the compiler's version. The flags forbid
-fast-math and fused multiply-adds (``-ffp-contract=off``): every product, sum and quotient is
-rounded once, as numpy rounds it, so the kernels' results are bit-identical to numpy's. Without
+copilot's), keyed by the source, the flags, the compiler's version and the machine
+architecture. The flags forbid fast-math and fused multiply-adds (``-ffp-contract=off``): every
+product, sum and quotient is rounded once, as numpy rounds it, so the kernels' arithmetic is
+bit-identical to numpy's (their libm calls are checked against numpy's before use). Without
 a compiler, or with ``DISCO_SIM_KERNELS=0``, :func:`load_library` returns None, :func:`status`
 says why, and the callers use their numpy code: the same results, slower.
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import platform
 import shlex
 import shutil
 import subprocess
@@ -80,7 +82,7 @@ def _private_dir() -> Path:
 def _build_and_load() -> ctypes.CDLL:
     cc = _compiler()
     version = subprocess.run([*cc, "--version"], capture_output=True, text=True, timeout=30)
-    parts = [SOURCE.read_text(), " ".join(FLAGS), version.stdout]
+    parts = [SOURCE.read_text(), " ".join(FLAGS), version.stdout, platform.machine()]
     key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
     path = _cache_dir() / f"disco_sim_{key}.so"
     if not path.is_file():

@@ -205,16 +205,17 @@ static inline double np_remainder(double a, double b) {
 }
 
 /* One kinematic-bicycle step of every running car: IntersectionWorld's numpy expressions in
- * the same order (see world.py's _bicycle_numpy); cars not running keep their state. The
- * outputs are fresh arrays; rate < 0 means no steering rate limit (else the largest change of
- * the wheel angle in one step). Also writes cos and sin of the new heading. */
+ * the same order (see world.py's _bicycle_numpy); cars not running keep their state. out:
+ * (7, n) rows x, y, yaw, speed, steer and the cosine and sine of the new heading; rate < 0
+ * means no steering rate limit (else the largest change of the wheel angle in one step). */
 void disco_bicycle(int64_t n, const double *action, const uint8_t *running, const double *x,
                    const double *y, const double *yaw, const double *speed, const double *steer,
                    double max_steer, double rate, double max_accel, double max_brake,
                    double drag, double dt, double max_speed, double k_beta, double dt_over_lr,
-                   double *x_out, double *y_out, double *yaw_out, double *speed_out,
-                   double *steer_out, double *cos_out, double *sin_out) {
+                   double *out) {
     const double pi = 3.141592653589793, two_pi = 6.283185307179586;
+    double *x_out = out, *y_out = out + n, *yaw_out = out + 2 * n, *speed_out = out + 3 * n;
+    double *steer_out = out + 4 * n, *cos_out = out + 5 * n, *sin_out = out + 6 * n;
     for (int64_t i = 0; i < n; ++i) {
         double nx = x[i], ny = y[i], nyaw = yaw[i], nspeed = speed[i], nsteer = steer[i];
         if (running[i]) {

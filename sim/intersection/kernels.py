@@ -113,7 +113,7 @@ def _build_and_load() -> ctypes.CDLL:
     lib.disco_observe.argtypes = [i64, p, p, p, p, f64, f64, f64, p, i64, p, i64, p, i64, p, i64]
     lib.disco_observe.argtypes += [p, p, p, p, i64, i64, i64, f64, f64, f64, f64, f64, p, p, p]
     lib.disco_observe.restype = None
-    lib.disco_bicycle.argtypes = [i64, p, p, p, p, p, p, p, *[f64] * 9, p, p, p, p, p, p, p]
+    lib.disco_bicycle.argtypes = [i64, p, p, p, p, p, p, p, *[f64] * 9, p]
     lib.disco_bicycle.restype = None
     _STATE["path"] = str(path)
     return lib

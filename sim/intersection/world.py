@@ -412,14 +412,14 @@ def _bicycle_c(
     a = np.ascontiguousarray(a, np.float64)
     run = np.ascontiguousarray(running, np.bool_)
     state = tuple(np.ascontiguousarray(q, np.float64) for q in state)
-    out = tuple(np.empty(n) for _ in range(7))
+    out = np.empty((7, n))  # one block: one address to look up instead of seven
     rate = -1.0 if v.steer_rate_deg_s is None else math.radians(v.steer_rate_deg_s) * dt
     lib.disco_bicycle(
         n, a.ctypes.data, run.ctypes.data, *(q.ctypes.data for q in state),
         v.max_steer, rate, v.max_accel, v.max_brake, v.drag, dt, v.max_speed,
-        v.l_r / v.wheelbase, dt / v.l_r, *(q.ctypes.data for q in out),
+        v.l_r / v.wheelbase, dt / v.l_r, out.ctypes.data,
     )  # fmt: skip
-    return out
+    return tuple(out)
 
 
 _CHECKED: dict[str, bool] = {}

@@ -7,6 +7,14 @@
 #include <math.h>
 #include <stdint.h>
 
+/* One candidate of a (cell, sector) list: a lower bound (m) on the segment's distance from the
+ * cell, rounded down to float, and the segment's index; side by side, so a ray's list is
+ * read in one pass. Matches raycast.ENTRY. */
+typedef struct {
+    float bound;
+    int32_t item;
+} entry_t;
+
 /* One ray against one segment, as the numpy reference computes it: ax, ay = segment start
  * minus origin; den = dx*ey - dy*ex; t = (ax*ey - ay*ex)/den; u = (ax*dy - ay*dx)/den; a hit
  * needs |den| > 1e-12, t >= 0 and 0 <= u <= 1. Returns t if it is a hit nearer than best, else
@@ -27,7 +35,7 @@ static inline double nearer_hit(const double *s, double x, double y, double dx, 
  * the nearest hit found (bounds are lower bounds on any hit's distance, less margin). Starting
  * from best = max_range returns min(nearest hit, max_range), as the reference's final cap. */
 static double cast_one(double x, double y, double th, double dx, double dy, const double *seg,
-                       const int32_t *start, const int32_t *items, const double *bound,
+                       const int32_t *start, const entry_t *entries,
                        int64_t nx, int64_t ny, int64_t sectors, double gx0, double gy0,
                        double inv_h, double max_range, double margin) {
     /* the cell and the sector: their rounding is covered by the table's widening */
@@ -44,25 +52,25 @@ static double cast_one(double x, double y, double th, double dx, double dy, cons
     int64_t list = (((int64_t)fy * nx) + (int64_t)fx) * sectors + k;
     double best = max_range;
     for (int32_t j = start[list]; j < start[list + 1]; ++j) {
-        if (bound[j] > best + margin) break;
-        best = nearer_hit(seg + 4 * (int64_t)items[j], x, y, dx, dy, best);
+        if ((double)entries[j].bound > best + margin) break;
+        best = nearer_hit(seg + 4 * (int64_t)entries[j].item, x, y, dx, dy, best);
     }
     return best;
 }
 
 /* out[i*r + j]: distance from (x[i], y[i]) along the ray of angle th[i*r + j], direction
  * (dx, dy)[i*r + j], to the nearest segment, capped at max_range. seg: (S, 4) start x, start
- * y, end - start (x, y); list ((iy*nx + ix)*sectors + k) is items[start[l] .. start[l+1]),
- * with lower bounds bound[..] on the segments' distances from cell (ix, iy). */
+ * y, end - start (x, y); list l = (iy*nx + ix)*sectors + k is entries[start[l] ..
+ * start[l+1]), nearest bound first. */
 void disco_cast_rays(int64_t n, int64_t r, const double *x, const double *y, const double *th,
                      const double *dx, const double *dy, const double *seg,
-                     const int32_t *start, const int32_t *items, const double *bound,
+                     const int32_t *start, const entry_t *entries,
                      int64_t nx, int64_t ny, int64_t sectors, double gx0, double gy0, double h,
                      double max_range, double margin, double *out) {
     for (int64_t i = 0; i < n; ++i)
         for (int64_t j = 0; j < r; ++j) {
             int64_t k = i * r + j;
-            out[k] = cast_one(x[i], y[i], th[k], dx[k], dy[k], seg, start, items, bound, nx,
+            out[k] = cast_one(x[i], y[i], th[k], dx[k], dy[k], seg, start, entries, nx,
                               ny, sectors, gx0, gy0, 1.0 / h, max_range, margin);
         }
 }
@@ -89,14 +97,14 @@ void disco_ray_directions(int64_t n, int64_t r, const double *cos_yaw, const dou
 
 /* The readings of one car: its R rays from the heading atan2(sin_yaw, cos_yaw). */
 static void ranges_row(double x, double y, double cos_yaw, double sin_yaw, const double *angles,
-                       int64_t r, const double *seg, const int32_t *start, const int32_t *items,
-                       const double *bound, int64_t nx, int64_t ny, int64_t sectors,
+                       int64_t r, const double *seg, const int32_t *start,
+                       const entry_t *entries, int64_t nx, int64_t ny, int64_t sectors,
                        double gx0, double gy0, double h, double max_range, double margin,
                        double *out) {
     double yaw = atan2(sin_yaw, cos_yaw);
     for (int64_t j = 0; j < r; ++j) {
         double th = yaw + angles[j];
-        out[j] = cast_one(x, y, th, cos(th), sin(th), seg, start, items, bound, nx, ny, sectors,
+        out[j] = cast_one(x, y, th, cos(th), sin(th), seg, start, entries, nx, ny, sectors,
                           gx0, gy0, 1.0 / h, max_range, margin);
     }
 }
@@ -104,11 +112,11 @@ static void ranges_row(double x, double y, double cos_yaw, double sin_yaw, const
 /* disco_ray_directions then disco_cast_rays, without the intermediate arrays. */
 void disco_ranges(int64_t n, int64_t r, const double *x, const double *y, const double *cos_yaw,
                   const double *sin_yaw, const double *angles, const double *seg,
-                  const int32_t *start, const int32_t *items, const double *bound, int64_t nx,
+                  const int32_t *start, const entry_t *entries, int64_t nx,
                   int64_t ny, int64_t sectors, double gx0, double gy0, double h,
                   double max_range, double margin, double *out) {
     for (int64_t i = 0; i < n; ++i)
-        ranges_row(x[i], y[i], cos_yaw[i], sin_yaw[i], angles, r, seg, start, items, bound, nx,
+        ranges_row(x[i], y[i], cos_yaw[i], sin_yaw[i], angles, r, seg, start, entries, nx,
                    ny, sectors, gx0, gy0, h, max_range, margin, out + i * r);
 }
 
@@ -172,7 +180,7 @@ void disco_observe(int64_t n, const double *x, const double *y, const double *co
                    const double *sin_yaw, double off, double a, double b, const double *boxes,
                    int64_t m, const double *discs, int64_t k, const double *exits, int64_t g,
                    const double *angles, int64_t r, const double *seg, const int32_t *start,
-                   const int32_t *items, const double *bound, int64_t nx, int64_t ny,
+                   const entry_t *entries, int64_t nx, int64_t ny,
                    int64_t sectors, double gx0, double gy0, double h, double max_range,
                    double margin, uint8_t *crash, int64_t *reached, double *ranges) {
     for (int64_t i = 0; i < n; ++i) {
@@ -180,7 +188,7 @@ void disco_observe(int64_t n, const double *x, const double *y, const double *co
         crash[i] = (uint8_t)rectangle_hit(x[i] + off * c, y[i] + off * s, c, s, a, b, boxes, m,
                                           discs, k);
         reached[i] = exit_index(x[i], y[i], exits, g);
-        ranges_row(x[i], y[i], c, s, angles, r, seg, start, items, bound, nx, ny, sectors, gx0,
+        ranges_row(x[i], y[i], c, s, angles, r, seg, start, entries, nx, ny, sectors, gx0,
                    gy0, h, max_range, margin, ranges + i * r);
     }
 }

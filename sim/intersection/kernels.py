@@ -98,12 +98,12 @@ def _build_and_load() -> ctypes.CDLL:
         _compile(cc, path)
         lib = ctypes.CDLL(str(path))
     i64, f64, p = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
-    lib.disco_cast_rays.argtypes = [i64, i64, p, p, p, p, p, p, p, p, p, i64, i64, i64]
+    lib.disco_cast_rays.argtypes = [i64, i64, p, p, p, p, p, p, p, p, i64, i64, i64]
     lib.disco_cast_rays.argtypes += [f64, f64, f64, f64, f64, p]
     lib.disco_cast_rays.restype = None
     lib.disco_ray_directions.argtypes = [i64, i64, p, p, p, p, p, p]
     lib.disco_ray_directions.restype = None
-    lib.disco_ranges.argtypes = [i64, i64, p, p, p, p, p, p, p, p, p, i64, i64, i64]
+    lib.disco_ranges.argtypes = [i64, i64, p, p, p, p, p, p, p, p, i64, i64, i64]
     lib.disco_ranges.argtypes += [f64, f64, f64, f64, f64, p]
     lib.disco_ranges.restype = None
     lib.disco_rectangle_hits.argtypes = [i64, p, p, p, p, f64, f64, p, i64, p, i64, p]
@@ -111,7 +111,7 @@ def _build_and_load() -> ctypes.CDLL:
     lib.disco_exit_reached.argtypes = [i64, p, p, p, i64, p]
     lib.disco_exit_reached.restype = None
     lib.disco_observe.argtypes = [i64, p, p, p, p, f64, f64, f64, p, i64, p, i64, p, i64, p, i64]
-    lib.disco_observe.argtypes += [p, p, p, p, i64, i64, i64, f64, f64, f64, f64, f64, p, p, p]
+    lib.disco_observe.argtypes += [p, p, p, i64, i64, i64, f64, f64, f64, f64, f64, p, p, p]
     lib.disco_observe.restype = None
     lib.disco_bicycle.argtypes = [i64, p, p, p, p, p, p, p, *[f64] * 9, p]
     lib.disco_bicycle.restype = None

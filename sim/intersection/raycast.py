@@ -56,6 +56,8 @@ ANGLE_PAD = 1e-6
 MARGIN = 1e-6
 #: Reach (m) of a grid beyond the segments' bounding box, on top of the maximum range.
 REACH_SLACK = 1.0
+#: One list entry, as kernels.c's entry_t: a ray reads its list's bounds and segments together.
+ENTRY = np.dtype([("bound", "<f4"), ("item", "<i4")])
 
 
 @dataclass(frozen=True)
@@ -65,14 +67,14 @@ class SectorTable:
     ``segments``: ``(S, 4)`` start x, start y and the vector to the end (x, y), contiguous.
     Cell ``(ix, iy)`` spans ``[x0 + ix·cell, x0 + (ix + 1)·cell)`` (likewise in ``y``); sector
     ``k`` holds the directions whose angle mod 2π is in ``[k, k + 1)·2π / sectors``. List
-    ``((iy·nx + ix)·sectors + k)`` is ``items[start[i]:start[i + 1]]``, nearest ``bound``
-    first (a lower bound, m, on the distance from the cell to the listed segment).
+    ``i = (iy·nx + ix)·sectors + k`` is ``entries[start[i]:start[i + 1]]``: segment indices
+    (``item``) nearest ``bound`` first (a lower bound, m, on the distance from the cell to the
+    segment).
     """
 
     segments: np.ndarray
     start: np.ndarray  # (nx * ny * sectors + 1,) int32
-    items: np.ndarray  # (K,) int32 segment indices
-    bound: np.ndarray  # (K,) float64
+    entries: np.ndarray  # (K,) ENTRY: the lists, one after the other
     x0: float
     y0: float
     cell: float
@@ -81,10 +83,20 @@ class SectorTable:
     sectors: int
     max_range: float  # rays are cast no farther than this with this table
 
+    @property
+    def items(self) -> np.ndarray:
+        """``(K,)`` segment index of each entry."""
+        return self.entries["item"]
+
+    @property
+    def bound(self) -> np.ndarray:
+        """``(K,)`` lower bound (m, float32 rounded down) on each entry's distance."""
+        return self.entries["bound"]
+
     @functools.cached_property
-    def pointers(self) -> tuple[int, int, int, int]:
-        """Addresses of ``segments``, ``start``, ``items``, ``bound`` (for the C calls)."""
-        return tuple(a.ctypes.data for a in (self.segments, self.start, self.items, self.bound))
+    def pointers(self) -> tuple[int, int, int]:
+        """Addresses of ``segments``, ``start``, ``entries`` (for the C calls)."""
+        return tuple(a.ctypes.data for a in (self.segments, self.start, self.entries))
 
     def __getstate__(self) -> dict[str, object]:
         # addresses are valid in this process only: a copy or an unpickled table finds its own
@@ -204,11 +216,14 @@ def build_sector_table(
     sizes = np.bincount(key, minlength=nx * ny * sectors)
     start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
     vec = np.ascontiguousarray(np.concatenate([a_all, b_all - a_all], axis=1))
+    entries = np.empty(len(rep), dtype=ENTRY)
+    entries["item"] = sk[rep]
+    b32 = bound[rep].astype(np.float32)  # rounded down, so still a lower bound
+    entries["bound"] = np.where(b32 > bound[rep], np.nextafter(b32, np.float32(-np.inf)), b32)
     return SectorTable(
         segments=vec,
         start=start,
-        items=np.ascontiguousarray(sk[rep], dtype=np.int32),
-        bound=np.ascontiguousarray(bound[rep]),
+        entries=entries,
         x0=float(glo[0]),
         y0=float(glo[1]),
         cell=float(cell),

@@ -51,14 +51,15 @@ def bench_intersection(
         plan = np.stack(recorded)
     else:
         plan = np.random.default_rng(seed).uniform(-1.0, 1.0, (steps, n, 2))
-    times = []
+    times, cpu = [], []
     running = 0
     for _ in range(repeats):
         world.reset(goals, seed)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         for k in range(steps):
             world.step(plan[k])
         times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
         running = int((~world.done).sum())
     t = float(np.median(times))
     return {
@@ -70,6 +71,9 @@ def bench_intersection(
         "seconds_min": float(min(times)),
         "vehicle_steps_per_s": n * steps / t,
         "vehicle_steps_per_s_best": n * steps / float(min(times)),
+        # per second of this thread's CPU time: what a core of its own would give, on a
+        # machine where other processes take turns on it
+        "vehicle_steps_per_cpu_s": n * steps / float(np.median(cpu)),
         "running_at_end": running,
         "kernels": kernels.status(),
         "ray_trigonometry": "C"

@@ -4,7 +4,10 @@ The actions are precomputed, so only the world step is timed: ``actions="expert"
 the batch with the expert and records its actions, then replays them from the same reset (the
 replay follows the same trajectories, since the world is deterministic); ``actions="random"``
 uses uniform random actions (most cars crash and freeze early — frozen cars cost the same).
-numpy's element-wise kernels run on one thread, so this is a one-core figure.
+numpy's element-wise kernels and the C kernels (:mod:`sim.intersection.kernels`: range sensor,
+footprint and exit tests) run on one thread, so this is a one-core figure; ``kernels`` in the
+result says whether the C kernels ran (without a C compiler the numpy fallback is far slower).
+The range sensor's candidate table is built, and the kernels compiled, before the timing.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from . import kernels, raycast
 from .expert import IntersectionExpert
 from .geometry import GOALS
 from .world import IntersectionConfig, IntersectionWorld
@@ -47,14 +51,15 @@ def bench_intersection(
         plan = np.stack(recorded)
     else:
         plan = np.random.default_rng(seed).uniform(-1.0, 1.0, (steps, n, 2))
-    times = []
+    times, cpu = [], []
     running = 0
     for _ in range(repeats):
         world.reset(goals, seed)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         for k in range(steps):
             world.step(plan[k])
         times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
         running = int((~world.done).sum())
     t = float(np.median(times))
     return {
@@ -66,7 +71,14 @@ def bench_intersection(
         "seconds_min": float(min(times)),
         "vehicle_steps_per_s": n * steps / t,
         "vehicle_steps_per_s_best": n * steps / float(min(times)),
+        # per second of this thread's CPU time: what a core of its own would give, on a
+        # machine where other processes take turns on it
+        "vehicle_steps_per_cpu_s": n * steps / float(np.median(cpu)),
         "running_at_end": running,
+        "kernels": kernels.status(),
+        "ray_trigonometry": "C"
+        if kernels.load_library() and raycast.c_trig_is_numpys()
+        else "numpy",
         "python": platform.python_version(),
         "numpy": np.__version__,
     }

@@ -30,11 +30,16 @@ are added as zero-width boxes. A car crashes when its footprint rectangle touche
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from . import raycast
+from .kernels import load_library
+from .raycast import SectorTable, build_sector_table
 
 GOALS: tuple[str, ...] = ("u-turn", "left", "right", "straight")
 ROADS: tuple[str, ...] = ("south", "east", "north", "west")
@@ -479,33 +484,25 @@ class IntersectionGeometry:
 
         Exact: separating-axis tests against every forbidden box (the solid centre lines are
         zero-width boxes, so touching one counts) and rectangle-to-point distance for the kerb
-        discs. Vectorized over the ``(N,)`` inputs.
+        discs. Vectorized over the ``(N,)`` inputs; runs in C when the kernels are available
+        (:mod:`sim.intersection.kernels`, the same expressions, bit-identical results), else in
+        numpy (:func:`rectangle_hits_numpy`).
         """
-        a, b = half_length, half_width
-        c, s = np.abs(cos_yaw)[:, None], np.abs(sin_yaw)[:, None]
-        ex = a * c + b * s  # rectangle half extent along world x
-        ey = a * s + b * c
-        bx = self.forbidden_boxes
-        hx = 0.5 * (bx[:, 1] - bx[:, 0])
-        hy = 0.5 * (bx[:, 3] - bx[:, 2])
-        dx = 0.5 * (bx[:, 0] + bx[:, 1]) - cx[:, None]
-        dy = 0.5 * (bx[:, 2] + bx[:, 3]) - cy[:, None]
-        cc, ss = cos_yaw[:, None], sin_yaw[:, None]
-        sep = (np.abs(dx) > ex + hx) | (np.abs(dy) > ey + hy)
-        sep |= np.abs(dx * cc + dy * ss) > a + hx * c + hy * s  # car's long axis
-        sep |= np.abs(dy * cc - dx * ss) > b + hx * s + hy * c  # car's lateral axis
-        hit_box = ~sep.all(axis=1)
-
-        d = self.forbidden_discs
-        px = d[:, 0] - cx[:, None]
-        py = d[:, 1] - cy[:, None]
-        lon = px * cc + py * ss
-        lat = py * cc - px * ss
-        qx = np.abs(lon) - a
-        qy = np.abs(lat) - b
-        dist2 = np.maximum(qx, 0.0) ** 2 + np.maximum(qy, 0.0) ** 2
-        hit_disc = (dist2 < d[:, 2] ** 2).any(axis=1)
-        return hit_box | hit_disc
+        lib = load_library()
+        if lib is None:
+            return rectangle_hits_numpy(
+                self.forbidden_boxes, self.forbidden_discs, cx, cy, cos_yaw, sin_yaw,
+                half_length, half_width,
+            )  # fmt: skip
+        cx, cy, c, s = (np.ascontiguousarray(v, np.float64) for v in (cx, cy, cos_yaw, sin_yaw))
+        (boxes, boxes_at), (discs, discs_at) = self._c_arrays["boxes"], self._c_arrays["discs"]
+        out = np.empty(len(cx), dtype=np.bool_)
+        lib.disco_rectangle_hits(
+            len(out), cx.ctypes.data, cy.ctypes.data, c.ctypes.data, s.ctypes.data,
+            float(half_length), float(half_width), boxes_at, len(boxes), discs_at, len(discs),
+            out.ctypes.data,
+        )  # fmt: skip
+        return out
 
     def ranges(
         self,
@@ -521,33 +518,152 @@ class IntersectionGeometry:
 
         A MetaDrive-style side detector: with positions normalized over the whole map, a 0.3 m
         drift in the lane is invisible to a policy; these readings resolve it. ``(N, R)``.
+        The heading is ``atan2(sin_yaw, cos_yaw)``; the rays are cast against
+        :attr:`line_segments` (the kerb arcs as their polyline chords) by
+        :func:`~sim.intersection.raycast.ranges`, which looks up candidate segments in a
+        table built once per geometry and ``max_range`` and returns exactly what testing every
+        ray against every segment returns.
         """
-        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-        yaw = np.arctan2(sin_yaw, cos_yaw)
-        th = yaw[:, None] + np.radians(np.asarray(angles_deg, np.float64))[None]
-        dx, dy = np.cos(th)[:, :, None], np.sin(th)[:, :, None]  # (N, R, 1)
-        seg = self.line_segments
-        ex, ey = seg[:, 1, 0] - seg[:, 0, 0], seg[:, 1, 1] - seg[:, 0, 1]  # (S,)
-        out = np.empty(th.shape)
-        for lo in range(0, len(x), 256):  # bounded temporaries: (256, R, S)
-            hi = lo + 256
-            ax = (seg[:, 0, 0] - x[lo:hi, None])[:, None, :]  # (n, 1, S)
-            ay = (seg[:, 0, 1] - y[lo:hi, None])[:, None, :]
-            ddx, ddy = dx[lo:hi], dy[lo:hi]
-            den = ddx * ey - ddy * ex
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = (ax * ey - ay * ex) / den  # distance along the ray
-                u = (ax * ddy - ay * ddx) / den  # position along the segment
-            ok = (np.abs(den) > 1e-12) & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
-            out[lo:hi] = np.where(ok, t, np.inf).min(axis=2)
-        return np.minimum(out, max_range)
+        table = self.sector_table(max_range)
+        return raycast.ranges(table, x, y, cos_yaw, sin_yaw, tuple(angles_deg))
+
+    def sector_table(self, max_range: float = RANGE_MAX_M) -> SectorTable:
+        """The solid-line segments' candidate lists for rays of up to ``max_range`` (built on
+        first use, shared by every geometry with the same segments)."""
+        tables: dict[float, SectorTable] = self.__dict__.setdefault("_sector_tables", {})
+        key = float(max_range)
+        if key not in tables:
+            tables[key] = _sector_table(self.line_segments.tobytes(), key)
+        return tables[key]
+
+    def observe(
+        self,
+        x: np.ndarray,
+        y: np.ndarray,
+        cos_yaw: np.ndarray,
+        sin_yaw: np.ndarray,
+        box_offset: float,
+        half_length: float,
+        half_width: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What a world step detects for ``(N,)`` centre-of-mass poses: whether each footprint
+        (centred ``box_offset`` ahead along the heading) touches off-road space or a solid
+        line, the exit region each point is in, and the range readings: exactly
+        :meth:`rectangle_hits` at ``(x + box_offset·cos, y + box_offset·sin)``,
+        :meth:`exit_reached` and :meth:`ranges`, in one C pass when the kernels can do all
+        three bit-identically (:func:`~sim.intersection.raycast.c_trig_is_numpys`)."""
+        lib = load_library()
+        if lib is None or not raycast.c_trig_is_numpys():
+            crash = self.rectangle_hits(
+                x + box_offset * cos_yaw, y + box_offset * sin_yaw, cos_yaw, sin_yaw,
+                half_length, half_width,
+            )  # fmt: skip
+            return crash, self.exit_reached(x, y), self.ranges(x, y, cos_yaw, sin_yaw)
+        x, y, c, s = (np.ascontiguousarray(v, np.float64) for v in (x, y, cos_yaw, sin_yaw))
+        n = len(x)
+        (boxes, boxes_at), (discs, discs_at) = self._c_arrays["boxes"], self._c_arrays["discs"]
+        exits, exits_at = self._c_arrays["exits"]
+        angles, angles_at = raycast.radians(RANGE_ANGLES_DEG)
+        t = self.sector_table()
+        crash = np.empty(n, dtype=np.bool_)
+        reached = np.empty(n, dtype=np.int64)
+        ranges = np.empty((n, len(angles)))
+        lib.disco_observe(
+            n, x.ctypes.data, y.ctypes.data, c.ctypes.data, s.ctypes.data, float(box_offset),
+            float(half_length), float(half_width), boxes_at, len(boxes), discs_at, len(discs),
+            exits_at, len(exits), angles_at, len(angles), *t.pointers, t.nx, t.ny, t.sectors,
+            t.x0, t.y0, t.cell, t.max_range, raycast.MARGIN, crash.ctypes.data,
+            reached.ctypes.data, ranges.ctypes.data,
+        )  # fmt: skip
+        return crash, reached, ranges
+
+    def __getstate__(self) -> dict[str, object]:
+        # the kernels' caches hold addresses, valid in this process only: copies rebuild them
+        return {k: v for k, v in self.__dict__.items() if k not in _PROCESS_CACHES}
+
+    @functools.cached_property
+    def _c_arrays(self) -> dict[str, tuple[np.ndarray, int]]:
+        """Contiguous float64 copies of the static arrays the C kernels read, with their
+        addresses (looking an address up costs more than some of the kernels)."""
+        out = {}
+        for name, a in (
+            ("boxes", self.forbidden_boxes),
+            ("discs", self.forbidden_discs),
+            ("exits", self.exit_bounds),
+        ):
+            c = np.ascontiguousarray(a, np.float64)
+            out[name] = (c, c.ctypes.data)
+        return out
 
     def exit_reached(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Index into :data:`GOALS` of the exit region each point is in, -1 for none."""
-        eb = self.exit_bounds
-        xx, yy = x[:, None], y[:, None]
-        inside = (xx >= eb[:, 0]) & (xx <= eb[:, 1]) & (yy >= eb[:, 2]) & (yy <= eb[:, 3])
-        return np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+        """Index into :data:`GOALS` of the exit region each point is in (the first, in
+        :data:`GOALS` order, if regions overlap), -1 for none; in C when the kernels are
+        available, else :func:`exit_reached_numpy`."""
+        lib = load_library()
+        if lib is None:
+            return exit_reached_numpy(self.exit_bounds, x, y)
+        x, y = np.ascontiguousarray(x, np.float64), np.ascontiguousarray(y, np.float64)
+        exits, exits_at = self._c_arrays["exits"]
+        out = np.empty(len(x), dtype=np.int64)
+        lib.disco_exit_reached(
+            len(x), x.ctypes.data, y.ctypes.data, exits_at, len(exits), out.ctypes.data
+        )
+        return out
+
+
+def exit_reached_numpy(eb: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:meth:`IntersectionGeometry.exit_reached` in numpy, for ``(G, 4)`` regions ``eb``."""
+    xx, yy = x[:, None], y[:, None]
+    inside = (xx >= eb[:, 0]) & (xx <= eb[:, 1]) & (yy >= eb[:, 2]) & (yy <= eb[:, 3])
+    return np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+
+
+_PROCESS_CACHES = ("_c_arrays", "_sector_tables")
+
+
+@functools.lru_cache(maxsize=8)
+def _sector_table(segments: bytes, max_range: float) -> SectorTable:
+    """One table per set of segments and range, shared by every world of that geometry."""
+    return build_sector_table(np.frombuffer(segments).reshape(-1, 2, 2), max_range)
+
+
+def rectangle_hits_numpy(
+    boxes: np.ndarray,
+    discs: np.ndarray,
+    cx: np.ndarray,
+    cy: np.ndarray,
+    cos_yaw: np.ndarray,
+    sin_yaw: np.ndarray,
+    half_length: float,
+    half_width: float,
+) -> np.ndarray:
+    """:meth:`IntersectionGeometry.rectangle_hits` in numpy, against ``(M, 4)`` boxes (xmin,
+    xmax, ymin, ymax) and ``(K, 3)`` discs (cx, cy, r)."""
+    a, b = half_length, half_width
+    c, s = np.abs(cos_yaw)[:, None], np.abs(sin_yaw)[:, None]
+    ex = a * c + b * s  # rectangle half extent along world x
+    ey = a * s + b * c
+    bx = boxes
+    hx = 0.5 * (bx[:, 1] - bx[:, 0])
+    hy = 0.5 * (bx[:, 3] - bx[:, 2])
+    dx = 0.5 * (bx[:, 0] + bx[:, 1]) - cx[:, None]
+    dy = 0.5 * (bx[:, 2] + bx[:, 3]) - cy[:, None]
+    cc, ss = cos_yaw[:, None], sin_yaw[:, None]
+    sep = (np.abs(dx) > ex + hx) | (np.abs(dy) > ey + hy)
+    sep |= np.abs(dx * cc + dy * ss) > a + hx * c + hy * s  # car's long axis
+    sep |= np.abs(dy * cc - dx * ss) > b + hx * s + hy * c  # car's lateral axis
+    hit_box = ~sep.all(axis=1)
+
+    d = discs
+    px = d[:, 0] - cx[:, None]
+    py = d[:, 1] - cy[:, None]
+    lon = px * cc + py * ss
+    lat = py * cc - px * ss
+    qx = np.abs(lon) - a
+    qy = np.abs(lat) - b
+    dist2 = np.maximum(qx, 0.0) ** 2 + np.maximum(qy, 0.0) ** 2
+    hit_disc = (dist2 < d[:, 2] ** 2).any(axis=1)
+    return hit_box | hit_disc
 
 
 def _signed_area(poly: np.ndarray) -> float:

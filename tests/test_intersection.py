@@ -75,7 +75,7 @@ def test_geometry_dimensions_follow_the_design() -> None:
     u = GEO.routes["u-turn"].min_turn_radius
     assert u >= 3.5 and u > VEH.min_turn_radius
     assert math.isinf(GEO.routes["straight"].min_turn_radius)
-    # rear-axle minimum radius quoted in DESIGN §4
+    # rear-axle minimum radius of the bicycle model (docs/tasks.md: about 2.9 m)
     assert VEH.wheelbase / math.tan(VEH.max_steer) == pytest.approx(2.94, abs=0.01)
 
 

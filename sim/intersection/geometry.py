@@ -103,12 +103,12 @@ def goal_indices(goals: str | Sequence[str] | np.ndarray, n: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class RoadConfig:
-    """Dimensions of the intersection (defaults: DESIGN §4, after MetaDrive)."""
+    """Dimensions of the intersection (defaults after MetaDrive; docs/tasks.md)."""
 
     lane_width: float = 3.5
     approach_length: float = 50.0  # south road, where the car starts
     exit_length: float = 35.0  # east / north / west roads; also where the U-turn's exit ends
-    right_turn_radius: float = 12.0  # lane centre of the right turn (DESIGN: 10-17 m)
+    right_turn_radius: float = 12.0  # lane centre of the right turn (MetaDrive: 10-17 m)
     u_turn_depth: float = 8.0  # how far into the box the U-turn's half circle is centred
     exit_tolerance: float = 5.0  # success region: within this of the exit's end (MetaDrive: 5)
     route_spacing: float = 0.5  # metres between route polyline points

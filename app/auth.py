@@ -20,14 +20,17 @@ import secrets
 import threading
 import time
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError, VerifyMismatchError
 
-PASSWORD_ENV = "DISCO_ADMIN_PASSWORD"
-ADMIN_FILE_ENV = "DISCO_ADMIN_FILE"
+from core.settings import env_name, get_settings
+
+PASSWORD_ENV = env_name("admin_password")
+ADMIN_FILE_ENV = env_name("admin_file")
 ADMIN_FILE_NAME = "disco-admin.json"
 MIN_PASSWORD_LEN = 8
 
@@ -39,9 +42,9 @@ class AuthError(ValueError):
 def admin_file_for(database_url: str) -> Path:
     """Where the admin password hash lives: ``$DISCO_ADMIN_FILE``, else beside a SQLite
     database file, else in the working directory."""
-    env = os.environ.get(ADMIN_FILE_ENV)
-    if env:
-        return Path(env)
+    configured = get_settings().admin_file
+    if configured is not None:
+        return configured
     prefix = "sqlite:///"
     if database_url.startswith(prefix):
         db_path = database_url[len(prefix) :].split("?", 1)[0]
@@ -96,15 +99,16 @@ def verify_password(stored_hash: str, password: str) -> bool:
 
 
 def setup_password(
-    admin_file: Path, password: str | None = None, env: dict[str, str] | None = None
+    admin_file: Path, password: str | None = None, env: Mapping[str, str] | None = None
 ) -> PasswordSetup:
     """Resolve the admin password: ``password`` (tests), ``$DISCO_ADMIN_PASSWORD``, the stored
-    hash, or a new generated one whose hash is written to ``admin_file``."""
-    environ = os.environ if env is None else env
+    hash, or a new generated one whose hash is written to ``admin_file``. ``env``: the
+    environment to read instead of the process's (:func:`core.settings.get_settings`)."""
     if password is not None:
         _check_length(password, "the given admin password")
         return PasswordSetup(hash_password(password), "given")
-    from_env = environ.get(PASSWORD_ENV)
+    secret = get_settings(env).admin_password
+    from_env = secret.get_secret_value() if secret is not None else None
     if from_env:
         _check_length(from_env, f"${PASSWORD_ENV}")
         return PasswordSetup(hash_password(from_env), "environment")

@@ -41,8 +41,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-CHROMIUM_ENV = "DISCO_TEST_CHROMIUM"  # the variable the browser tests read
-DEFAULT_CHROMIUM = "/usr/bin/chromium"
+from core.settings import env_name, get_settings
+
+CHROMIUM_ENV = env_name("test_chromium")  # the variable the browser tests read
 CHROMIUM_ARGS = (
     "--headless",
     "--no-sandbox",
@@ -77,7 +78,7 @@ class BenchError(ValueError):
 # ----------------------------------------------------------------------------- the browser
 def chromium_path() -> str:
     """The Chromium the browser tests use: ``$DISCO_TEST_CHROMIUM`` or ``/usr/bin/chromium``."""
-    return os.environ.get(CHROMIUM_ENV, DEFAULT_CHROMIUM)
+    return get_settings().test_chromium
 
 
 def browser_problems() -> list[str]:
@@ -307,8 +308,8 @@ class ServeProcess:
         self.log_path = workdir / "serve.log"
         env = {
             **os.environ,
-            "DISCO_DATABASE_URL": f"sqlite:///{workdir / 'bench.db'}",
-            "DISCO_ADMIN_PASSWORD": self.password,
+            env_name("database_url"): f"sqlite:///{workdir / 'bench.db'}",
+            env_name("admin_password"): self.password,
         }
         cmd = [
             sys.executable,

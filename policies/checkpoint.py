@@ -17,13 +17,13 @@ raises :class:`CheckpointError` naming the file.
 from __future__ import annotations
 
 import datetime as _dt
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from core.settings import env_name, get_settings
 from policies.diffusion.configuration import DiffusionConfig
 from policies.diffusion.modeling import DiffusionModel, DiffusionPolicy
 from policies.normalize import Normalizer
@@ -160,7 +160,7 @@ def load_checkpoint(
     return ckpt
 
 
-CHECKPOINT_DIR_ENV = "DISCO_CHECKPOINT_DIR"
+CHECKPOINT_DIR_ENV = env_name("checkpoint_dir")
 SHIPPED_DIR = Path(__file__).resolve().parent / "checkpoints"
 
 
@@ -175,5 +175,5 @@ def default_checkpoint_path(task: str, policy: str) -> Path:
     ``$DISCO_CHECKPOINT_DIR/<task>-<policy>.pt`` when that variable is set, else the checkpoint
     shipped in the package (``policies/checkpoints/``), made by the commands in the README.
     """
-    base = os.environ.get(CHECKPOINT_DIR_ENV)
-    return (Path(base) if base else SHIPPED_DIR) / f"{task}-{policy}.pt"
+    base = get_settings().checkpoint_dir
+    return (base or SHIPPED_DIR) / f"{task}-{policy}.pt"

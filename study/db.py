@@ -10,7 +10,6 @@ corrupt, not a database, or at a revision this code does not know (written by ne
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -24,10 +23,11 @@ from sqlalchemy import Engine, create_engine, event, inspect
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.orm import Session, sessionmaker
 
+from core.settings import DEFAULT_DATABASE_URL, env_name, get_settings
 from study.errors import DatabaseError
 
-ENV_VAR = "DISCO_DATABASE_URL"
-DEFAULT_URL = "sqlite:///./disco.db"
+ENV_VAR = env_name("database_url")
+DEFAULT_URL = DEFAULT_DATABASE_URL
 
 
 def migrations_dir() -> Path:
@@ -39,7 +39,7 @@ def migrations_dir() -> Path:
 
 def database_url(url: str | None = None) -> str:
     """The database URL to use: ``url``, else ``$DISCO_DATABASE_URL``, else ``./disco.db``."""
-    return url or os.environ.get(ENV_VAR) or DEFAULT_URL
+    return url or get_settings().database_url
 
 
 def make_engine(url: str | None = None) -> Engine:

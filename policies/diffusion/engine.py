@@ -1,13 +1,11 @@
 """Batched inference engine for the U-Net body: channels-last convolutions + fused C kernels.
 
 Why: in batched evaluation (hundreds of episodes planned together) the frozen TorchScript body
-spends about half its time outside the convolutions — GroupNorm, Mish, FiLM and residual adds,
+spends much of its time outside the convolutions — GroupNorm, Mish, FiLM and residual adds,
 each its own ATen pass over the activations — and oneDNN runs the (B, C, L) convolutions below
 its matmul rate. This engine keeps every activation channels-last, ``(B, C, 1, L)`` in
-``torch.channels_last`` (memory order (B, L, C)), where oneDNN's convolutions run at about the
-machine's matmul rate (measured on our 2-core Xeon, batch 500, one thread: 64 → 64 channels,
-L = 8: 1.05 ms against 1.27 ms for the (B, C, L) convolution, 156 against 151 GFLOP/s for a
-1024² matmul), and does GroupNorm → Mish → FiLM / + residual in one C call per block
+``torch.channels_last`` (memory order (B, L, C)), where oneDNN's convolutions run near the
+machine's matmul rate, and does GroupNorm → Mish → FiLM / + residual in one C call per block
 (:file:`kernels.c`).
 
 The C source is compiled at first use with the system's C compiler (``$CC``, else ``cc``),
@@ -19,7 +17,7 @@ hands one a library built for another. Nothing is downloaded. Without a compiler
 :func:`kernel_status`, and the sampler keeps the TorchScript path: same samples, slower.
 On a CPU with AVX-512 the output pass (normalise, Mish, FiLM, residual) is written with
 intrinsics for rows of a multiple of 16 channels — Mish is the kernel's main cost and the
-compiler's own vectorisation of it took about 40 % more time; ``DISCO_FUSED_KERNELS=portable``
+compiler's own vectorisation of it is slower; ``DISCO_FUSED_KERNELS=portable``
 builds the plain C path the compiler vectorises instead (tested equal, too).
 
 The engine is exact to float32 rounding: it computes the same functions as
@@ -46,6 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from core.settings import SettingsError, env_name, get_settings
 from policies.diffusion.modeling import (
     ConditionalResidualBlock1D,
     Conv1dBlock,
@@ -77,16 +76,13 @@ def _flags() -> list[str]:
 
 
 def _mode() -> str:
-    """``DISCO_FUSED_KERNELS``: ``1`` (default, the best path this CPU has), ``portable`` (the
-    plain C path the compiler vectorises), ``0`` (no kernels: TorchScript)."""
-    v = os.environ.get("DISCO_FUSED_KERNELS", "1").strip().lower()
-    if v in ("0", "false", "no", "off"):
-        return "off"
-    if v in ("1", "true", "yes", "on", ""):
-        return "native"
-    if v == "portable":
-        return "portable"
-    raise EngineError(f"DISCO_FUSED_KERNELS={v!r}: expected 1 (default), portable or 0")
+    """``DISCO_FUSED_KERNELS`` (:mod:`core.settings`): ``native`` (``1``, the default: the best
+    path this CPU has), ``portable`` (the plain C path the compiler vectorises), ``off`` (``0``:
+    no kernels, TorchScript). A bad value is an :class:`EngineError` naming it."""
+    try:
+        return get_settings().fused_kernels
+    except SettingsError as exc:
+        raise EngineError(str(exc)) from None
 
 
 def _cpu_flags() -> str:
@@ -101,8 +97,9 @@ def _cpu_flags() -> str:
 
 def cache_dir() -> Path:
     """Where compiled kernels are kept (``$DISCO_KERNEL_CACHE`` overrides)."""
-    if os.environ.get("DISCO_KERNEL_CACHE"):
-        return Path(os.environ["DISCO_KERNEL_CACHE"])
+    configured = get_settings().kernel_cache
+    if configured is not None:
+        return configured
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "disco-study" / "kernels"
 
@@ -150,7 +147,7 @@ def load_kernels() -> ctypes.CDLL | None:
         lib, status = None, "unavailable"
         try:
             if _mode() == "off":
-                raise EngineError("disabled by DISCO_FUSED_KERNELS")
+                raise EngineError(f"disabled by {env_name('fused_kernels')}")
             if os.environ.get("CC"):
                 cc = shlex.split(os.environ["CC"])  # may carry arguments ("ccache gcc")
                 exe = shutil.which(cc[0]) if cc else None

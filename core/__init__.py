@@ -1,0 +1,6 @@
+"""The bottom layer: what every other package (sim, policies, study, app) may import.
+
+:mod:`core.kinds` holds the names of the kinds every layer talks about (copilots, seedings,
+clocks), each defined once; :mod:`core.settings` reads every
+``DISCO_*`` environment variable. Neither imports anything heavy.
+"""

@@ -1,0 +1,27 @@
+"""The named kinds shared by every layer, each defined once (a ``Literal`` and its tuple).
+
+These are the kinds more than one layer names: the task registry (:mod:`sim.tasks`) stores a
+seeding in each task's copilot preset, :mod:`policies.copilots` runs them and the study validates
+them. Kinds only one package uses stay there (surrogate pilots: :mod:`study.pilots`;
+corruptions: :mod:`study.corruption`; policy kinds and prediction types: :mod:`policies`).
+
+The tuples are the ``Literal``'s arguments, so the two cannot drift apart; validate with the
+tuple, annotate with the ``Literal``. This module imports nothing heavy: the study app's server
+uses it without loading torch.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+#: The copilot of a condition: none, the State-Based Copilot, DiSCo.
+CopilotKind = Literal["none", "state-based", "disco"]
+COPILOT_KINDS: tuple[str, ...] = get_args(CopilotKind)
+
+#: How DiSCo seeds a plan: user-centric anchoring, or the user's past and the previous plan.
+Seeding = Literal["user", "hybrid"]
+SEEDINGS: tuple[str, ...] = get_args(Seeding)
+
+#: When a plan becomes available: after a fixed delay in frames, or when the worker finishes.
+Clock = Literal["virtual", "wall"]
+CLOCKS: tuple[str, ...] = get_args(Clock)

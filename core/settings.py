@@ -1,0 +1,133 @@
+"""Every ``DISCO_*`` environment variable, read in one place.
+
+:func:`get_settings` reads the environment afresh at each call (cheap), so a test that changes
+the environment, or a child process started with another one, sees its own values. Nothing else
+reads a ``DISCO_*`` variable; code that *sets* one for a child process names it with
+:func:`env_name`. An empty variable counts as unset. A value that cannot be used raises
+:class:`SettingsError` naming the variable, the value and what was expected.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, SecretStr, ValidationError, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ENV_PREFIX = "DISCO_"
+DEFAULT_DATABASE_URL = "sqlite:///./disco.db"
+DEFAULT_CHROMIUM = "/usr/bin/chromium"
+
+FusedKernels = Literal["native", "portable", "off"]
+_FUSED_WORDS: dict[str, FusedKernels] = {
+    "1": "native",
+    "native": "native",
+    "true": "native",
+    "yes": "native",
+    "on": "native",
+    "portable": "portable",
+    "0": "off",
+    "false": "off",
+    "no": "off",
+    "off": "off",
+}
+
+
+class SettingsError(ValueError):
+    """A ``DISCO_*`` variable with a value that cannot be used."""
+
+
+class Settings(BaseSettings):
+    """The ``DISCO_*`` environment, one field per variable (``DISCO_`` + the field name)."""
+
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX, env_ignore_empty=True, extra="ignore", frozen=True
+    )
+
+    database_url: str = Field(
+        default=DEFAULT_DATABASE_URL,
+        description="SQLAlchemy URL of the study database (a command's --db wins).",
+    )
+    admin_password: SecretStr | None = Field(
+        default=None,
+        description="The admin password of the study app (else the stored hash, else a new one).",
+    )
+    admin_file: Path | None = Field(
+        default=None,
+        description=(
+            "Where the admin password hash is kept (default: beside a SQLite database file, "
+            "else in the working directory)."
+        ),
+    )
+    checkpoint_dir: Path | None = Field(
+        default=None,
+        description=(
+            "Folder of <task>-<diffusion|state-based>.pt checkpoints used instead of the "
+            "shipped ones."
+        ),
+    )
+    fused_kernels: FusedKernels = Field(
+        default="native",
+        description=(
+            "The fused C kernels of the diffusion engine: 1 (the best path this CPU has), "
+            "portable (the plain C path), 0 (none: the TorchScript path)."
+        ),
+    )
+    kernel_cache: Path | None = Field(
+        default=None,
+        description=(
+            "Where compiled kernels are kept (default: $XDG_CACHE_HOME/disco-study/kernels)."
+        ),
+    )
+    test_chromium: str = Field(
+        default=DEFAULT_CHROMIUM,
+        description="The Chromium the browser tests and `disco bench web` drive.",
+    )
+
+    @field_validator("fused_kernels", mode="before")
+    @classmethod
+    def _fused_word(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            word = _FUSED_WORDS.get(value.strip().lower())
+            if word is None:
+                raise ValueError("expected 1 (default), portable or 0")
+            return word
+        return value
+
+
+def env_name(field: str) -> str:
+    """The environment variable of settings field ``field`` (``DISCO_DATABASE_URL`` ...)."""
+    if field not in Settings.model_fields:
+        raise KeyError(f"no setting {field!r}; have {sorted(Settings.model_fields)}")
+    return ENV_PREFIX + field.upper()
+
+
+def _error(exc: ValidationError) -> SettingsError:
+    parts = []
+    for err in exc.errors():
+        name = env_name(str(err["loc"][0])) if err["loc"] else ENV_PREFIX + "*"
+        msg = str(err["msg"]).removeprefix("Value error, ")
+        parts.append(f"{name}={err.get('input')!r}: {msg}")
+    return SettingsError("; ".join(parts))
+
+
+def get_settings(environ: Mapping[str, str] | None = None) -> Settings:
+    """The settings of ``environ`` (default: the process environment), read now.
+
+    Raises :class:`SettingsError` naming each variable whose value cannot be used.
+    """
+    try:
+        if environ is None:
+            return Settings()
+        values = {}
+        for key, value in environ.items():
+            if not key.upper().startswith(ENV_PREFIX) or value == "":
+                continue
+            name = key[len(ENV_PREFIX) :].lower()
+            if name in Settings.model_fields:
+                values[name] = value
+        return Settings.model_validate(values)  # the given mapping only, not os.environ
+    except ValidationError as exc:
+        raise _error(exc) from None

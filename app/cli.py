@@ -63,13 +63,17 @@ def _check_task(task: str) -> str:
 def demos(
     task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],
     episodes: Annotated[
-        int | None, typer.Option(help="default: 400 / 200 / 120 for the three tasks")
+        int | None, typer.Option(help="default: the task's demo_episodes (sim/tasks.py)")
     ] = None,
     seed: Annotated[int, typer.Option(help="seed of the first episode")] = 0,
     out: Annotated[Path | None, typer.Option(help="output .npz (default demos/TASK.npz)")] = None,
     noise: Annotated[
-        float, typer.Option(help="std of Gaussian noise on the executed action (label unchanged)")
-    ] = 0.0,
+        float | None,
+        typer.Option(
+            help="std of Gaussian noise on the executed action (label unchanged; default: the "
+            "task's demo_noise)"
+        ),
+    ] = None,
 ) -> None:
     """Record scripted-expert demonstrations (goals balanced) into one .npz file."""
     _check_task(task)
@@ -108,9 +112,15 @@ def evaluate(
     repeats: Annotated[int, typer.Option(help="independent repeats")] = 1,
     seed: Annotated[int, typer.Option()] = 0,
     gamma: Annotated[float | None, typer.Option(help="diffusion ratio γ (default: preset)")] = None,
-    rho: Annotated[float | None, typer.Option(help="inpainting ratio ρ (DiSCo)")] = None,
-    beta: Annotated[float | None, typer.Option(help="blending ratio β (1 = user only)")] = None,
-    seeding: Annotated[str | None, typer.Option(help="user | hybrid (DiSCo)")] = None,
+    rho: Annotated[
+        float | None, typer.Option(help="inpainting ratio ρ (DiSCo; default: preset)")
+    ] = None,
+    beta: Annotated[
+        float | None, typer.Option(help="blending ratio β (1 = user only; default: preset)")
+    ] = None,
+    seeding: Annotated[
+        str | None, typer.Option(help="user | hybrid (DiSCo; default: preset)")
+    ] = None,
     delay: Annotated[
         int | None, typer.Option(help="virtual-clock inference delay D in frames (DiSCo)")
     ] = None,

@@ -35,7 +35,12 @@ from sqlalchemy import func, select
 
 from app.auth import AdminSession, NeedLogin
 from app.goals import goal_prompt
-from app.study_forms import NEW_STUDY_DEFAULTS, config_from_form, edit_form_values
+from app.study_forms import (
+    NEW_STUDY_DEFAULTS,
+    config_from_form,
+    edit_form_values,
+    form_context,
+)
 from app.web import Form, check_same_origin, read_form, redirect, render
 from study.db import transaction
 from study.errors import StateError, StudyConfigError
@@ -506,15 +511,13 @@ def admin_router() -> APIRouter:
         status_code: int | None = None,
         **edit: Any,
     ) -> Response:
-        from sim.tasks import TASK_NAMES
-
         return render(
             request,
             "admin_study_new.html",
             status_code=status_code or (400 if error else 200),
             admin=admin,
             values=values,
-            tasks=TASK_NAMES,
+            **form_context(),
             error=error,
             **edit,
         )

@@ -5,6 +5,10 @@ the same form from a stored config; when the form cannot show everything the con
 (conditions other than the three standard ones, corruption overrides, custom questionnaires,
 demographics, consent, goals, ...) it also fills the TOML box with the whole config
 (:func:`config_toml`), so saving the page never drops a setting silently.
+
+The copilot parameter fields may be left blank: the condition then gets the task's preset
+(:mod:`sim.tasks`, filled in when the study is resolved). :func:`form_context` gives the page
+every task's preset, shown as the fields' placeholders for the chosen task.
 """
 
 from __future__ import annotations
@@ -15,7 +19,10 @@ import tomllib
 from typing import Any
 
 from app.web import Form
-from study.config import StudyConfig, task_facts
+from core.kinds import SEEDINGS
+from sim.tasks import TASK_NAMES
+from study.config import ORDER_SCHEMES, StudyConfig, task_facts, task_preset
+from study.corruption import CORRUPTION_KINDS
 from study.errors import StudyConfigError
 
 
@@ -55,28 +62,63 @@ def config_from_form(form: Form) -> StudyConfig:
     if form.get("c_none"):
         conditions.append({"label": "No Copilot", "copilot": "none"})
     if form.get("c_sb"):
-        conditions.append(
-            {
-                "label": "State-Based Copilot",
-                "copilot": "state-based",
-                "gamma": _number(form, "sb_gamma"),
-            }
-        )
+        sb = {"label": "State-Based Copilot", "copilot": "state-based"}
+        conditions.append(sb | _given(form, {"gamma": "sb_gamma"}))
     if form.get("c_disco"):
-        conditions.append(
-            {
-                "label": "DiSCo",
-                "copilot": "disco",
-                "gamma": _number(form, "disco_gamma"),
-                "rho": _number(form, "disco_rho"),
-                "beta": _number(form, "disco_beta"),
-                "seeding": form.get("disco_seeding", "user"),
-            }
-        )
+        disco = {"label": "DiSCo", "copilot": "disco"}
+        names = {"gamma": "disco_gamma", "rho": "disco_rho", "beta": "disco_beta"}
+        disco |= _given(form, names)
+        if form.get("disco_seeding", "").strip():
+            disco["seeding"] = form["disco_seeding"].strip()
+        conditions.append(disco)
     if not conditions:
         raise StudyConfigError("choose at least one condition")
     data["conditions"] = conditions
     return StudyConfig.parse(data, source="study form")
+
+
+def _given(form: Form, names: dict[str, str]) -> dict[str, float]:
+    """The copilot parameters ``{param: field}`` whose fields are not blank (blank: preset)."""
+    out = {}
+    for param, name in names.items():
+        value = _number(form, name, float, optional=True)
+        if value is not None:
+            out[param] = value
+    return out
+
+
+# the copilot parameter fields and the parameter each shows: (field, copilot, parameter)
+_PARAM_FIELDS: tuple[tuple[str, str, str], ...] = (
+    ("sb_gamma", "state-based", "gamma"),
+    ("disco_gamma", "disco", "gamma"),
+    ("disco_rho", "disco", "rho"),
+    ("disco_beta", "disco", "beta"),
+    ("disco_seeding", "disco", "seeding"),
+)
+
+
+def preset_fields(task: str) -> dict[str, str]:
+    """The copilot parameter fields as ``task``'s preset fills them (the form's placeholders)."""
+    out = {}
+    for name, copilot, param in _PARAM_FIELDS:
+        value = task_preset(task, copilot)[param]
+        out[name] = value if isinstance(value, str) else _num(value)
+    return out
+
+
+def form_context() -> dict[str, Any]:
+    """What the study form's template needs besides the values: the choices of each select and
+    every task's preset (rendered into the page; ``static/study_form.js`` shows the chosen
+    task's as the placeholders)."""
+    presets = {task: preset_fields(task) for task in TASK_NAMES}
+    return {
+        "tasks": TASK_NAMES,
+        "presets": presets,
+        "presets_json": json.dumps(presets, sort_keys=True),
+        "seedings": SEEDINGS,
+        "corruptions": CORRUPTION_KINDS,
+        "order_schemes": ORDER_SCHEMES,
+    }
 
 
 NEW_STUDY_DEFAULTS = {
@@ -90,11 +132,12 @@ NEW_STUDY_DEFAULTS = {
     "c_none": "1",
     "c_sb": "1",
     "c_disco": "1",
-    "sb_gamma": "0.3",
-    "disco_gamma": "0.3",
-    "disco_rho": "1.0",
-    "disco_beta": "0.3",
-    "disco_seeding": "user",
+    # blank: the task's preset
+    "sb_gamma": "",
+    "disco_gamma": "",
+    "disco_rho": "",
+    "disco_beta": "",
+    "disco_seeding": "",
     "toml": "",
 }
 
@@ -118,19 +161,18 @@ def form_values(cfg: StudyConfig) -> dict[str, str]:
         corruption=cfg.corruption.kind,
         order_scheme=cfg.order_scheme,
     )
+    preset = preset_fields(cfg.task)
     for c in cfg.conditions:
         if c.copilot == "none":
             values["c_none"] = "1"
-        elif c.copilot == "state-based":
-            values.update(c_sb="1", sb_gamma=_num(c.gamma if c.gamma is not None else 0.3))
-        elif c.copilot == "disco":
-            values.update(
-                c_disco="1",
-                disco_gamma=_num(c.gamma if c.gamma is not None else 0.3),
-                disco_rho=_num(c.rho if c.rho is not None else 1.0),
-                disco_beta=_num(c.beta if c.beta is not None else 0.3),
-                disco_seeding=c.seeding or "user",
-            )
+            continue
+        values["c_sb" if c.copilot == "state-based" else "c_disco"] = "1"
+        for name, copilot, param in _PARAM_FIELDS:
+            value = getattr(c, param) if copilot == c.copilot else None
+            if value is None:
+                continue
+            shown = value if isinstance(value, str) else _num(value)
+            values[name] = "" if shown == preset[name] else shown  # blank: the preset
     return values
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import Field, SecretStr, ValidationError, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 ENV_PREFIX = "DISCO_"
 DEFAULT_DATABASE_URL = "sqlite:///./disco.db"
@@ -97,6 +97,21 @@ class Settings(BaseSettings):
         return value
 
 
+class _GivenSettings(Settings):
+    """Settings read from a given mapping only (its values passed as keyword arguments)."""
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (init_settings,)
+
+
 def env_name(field: str) -> str:
     """The environment variable of settings field ``field`` (``DISCO_DATABASE_URL`` ...)."""
     if field not in Settings.model_fields:
@@ -128,6 +143,6 @@ def get_settings(environ: Mapping[str, str] | None = None) -> Settings:
             name = key[len(ENV_PREFIX) :].lower()
             if name in Settings.model_fields:
                 values[name] = value
-        return Settings.model_validate(values)  # the given mapping only, not os.environ
+        return _GivenSettings(**values)  # the given mapping only, not os.environ
     except ValidationError as exc:
         raise _error(exc) from None

@@ -9,7 +9,7 @@ together (one network call per denoising step for all N). Both are used the same
 
 :class:`Copilot` is :class:`BatchCopilot` with N = 1 and the leading axis removed.
 
-Conventions (DESIGN §3):
+Conventions:
 
 - Everything the networks see is normalized with the checkpoint's normalizer; the corrupted
   user action is sanitized (:func:`sim.actions.sanitize_action`) and normalized with the action
@@ -46,11 +46,12 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
 
+from core.kinds import CLOCKS, COPILOT_KINDS, SEEDINGS, Clock, CopilotKind, Seeding
 from policies.checkpoint import (
     Checkpoint,
     CheckpointError,
@@ -68,27 +69,37 @@ from policies.realtime import (
 )
 from policies.sampler import PlanNoise
 from sim.actions import sanitize_action
+from sim.tasks import UnknownTaskError, task_spec
 
-CopilotKind = Literal["none", "state-based", "disco"]
-COPILOT_KINDS: tuple[str, ...] = ("none", "state-based", "disco")
-SEEDINGS: tuple[str, ...] = ("user", "hybrid")
-CLOCKS: tuple[str, ...] = ("virtual", "wall")
-
-#: Real-time settings of our copilots, by measurement rather than the paper's: a plan takes
-#: 15 ms (γ = 0.3) to 60 ms (γ = 1) here, so it is ready one frame after it is requested
-#: (D = 1; the paper's D = 4 bounds its 356 ms inference) and a new one can be requested every
-#: frame. On the intersection with the paper's D = 4 and a replan every O = 6 frames each plan
-#: executes the user's action 4–9 frames late: DiSCo (0.3, 0.5, β = 0.3) drove a corrupted
-#: pilot to 0.047 success, against 0.620 with D = 1 and a replan every frame (README).
+#: The real-time settings of every DiSCo preset, on every task: a plan is released one frame
+#: after it is requested (virtual-clock delay D = 1) and a new one is requested every frame. The
+#: paper's D = 4 with a replan every O frames bounds its slower inference; a plan of ours is
+#: ready within a frame, and the later a plan plays the later it answers the user's action.
 REAL_TIME_PRESET: dict[str, Any] = {"inference_delay": 1, "replan_interval": 1}
-#: The paper's settings per task (Methods; Block Choice / Drawers: user-centric anchoring).
-TASK_PRESETS: dict[str, dict[str, Any]] = {
-    "block-choice": {"gamma": 0.3, "rho": 1.0, "beta": 0.3, "seeding": "user"},
-    "drawers": {"gamma": 0.3, "rho": 1.0, "beta": 0.3, "seeding": "user"},
-    "intersection": {"gamma": 0.3, "rho": 0.5, "beta": 0.0, "seeding": "user"},
-}
-#: The State-Based Copilot baseline as the paper ran it: γ = 0.3, no blending.
-STATE_BASED_PRESET: dict[str, Any] = {"gamma": 0.3, "rho": 0.0, "beta": 0.0}
+#: The State-Based Copilot as the paper ran it: no inpainting, no blending (its γ is the
+#: task's, :attr:`sim.tasks.TaskSpec.state_based_gamma`).
+STATE_BASED_FIXED: dict[str, Any] = {"rho": 0.0, "beta": 0.0}
+#: No Copilot: the user's action, unblended.
+NO_COPILOT_FIXED: dict[str, Any] = {"beta": 1.0}
+
+
+def preset_params(task: str, kind: str) -> dict[str, Any]:
+    """The settings of copilot ``kind`` on ``task`` before overrides (see :meth:`preset`).
+
+    DiSCo: the task's :class:`~sim.tasks.DiscoPreset` and :data:`REAL_TIME_PRESET`; State-Based:
+    the task's γ, no inpainting or blending; No Copilot: β = 1.
+    """
+    try:
+        spec = task_spec(task)
+    except UnknownTaskError as exc:
+        raise CopilotConfigError(f"no copilot preset: {exc}") from None
+    if kind == "disco":
+        return {**REAL_TIME_PRESET, **spec.disco.as_dict()}
+    if kind == "state-based":
+        return {"gamma": spec.state_based_gamma, **STATE_BASED_FIXED}
+    if kind == "none":
+        return dict(NO_COPILOT_FIXED)
+    raise CopilotConfigError(f"unknown copilot {kind!r}; expected one of {list(COPILOT_KINDS)}")
 
 
 class CopilotConfigError(ValueError):
@@ -145,19 +156,20 @@ def hybrid_seed(
 
 @dataclass(frozen=True)
 class CopilotConfig:
-    """How a copilot behaves; the defaults are the paper's (Block Choice and Drawers)."""
+    """How a copilot behaves. A task's settings come from :meth:`preset` (the task registry,
+    :mod:`sim.tasks`); the field defaults only serve direct construction (tests, benchmarks)."""
 
     kind: CopilotKind = "disco"
     gamma: float = 0.3  # diffusion ratio γ = k_sw / K
     rho: float = 1.0  # inpainting ratio ρ = k_ip / k_sw (DiSCo only)
     beta: float = 0.3  # blending ratio β (1 = the user's action)
-    seeding: Literal["user", "hybrid"] = "user"
+    seeding: Seeding = "user"
     replan_interval: int | None = None  # frames between plan requests; None → O
     inference_delay: int | None = None  # virtual-clock delay D in frames; None → checkpoint's
     seed: int = 0
-    clock: Literal["virtual", "wall"] = "virtual"
-    # torch.set_num_threads at creation (process-wide; None leaves it). 1 by measurement: on
-    # the shared 2-core machines two intra-op threads made plans 10-100x slower under load.
+    clock: Clock = "virtual"
+    # torch.set_num_threads at creation (process-wide; None leaves it). 1: on a shared machine
+    # more intra-op threads made plans much slower under load.
     threads: int | None = 1
     fast: bool = True  # frozen TorchScript body (tested equal to eager)
 
@@ -185,23 +197,12 @@ class CopilotConfig:
 
     @classmethod
     def preset(cls, task: str, kind: str = "disco", **overrides: Any) -> CopilotConfig:
-        """The paper's setting of ``kind`` for ``task``, with ``overrides`` applied."""
-        if task not in TASK_PRESETS:
-            raise CopilotConfigError(
-                f"no copilot preset for task {task!r}; have {list(TASK_PRESETS)}"
-            )
-        if kind == "disco":
-            base = {**REAL_TIME_PRESET, **TASK_PRESETS[task]}
-        elif kind == "state-based":
-            base = dict(STATE_BASED_PRESET)
-        elif kind == "none":
-            base = {"beta": 1.0}
-        else:
-            raise CopilotConfigError(
-                f"unknown copilot {kind!r}; expected one of {list(COPILOT_KINDS)}"
-            )
-        base.update(overrides)
-        return cls(kind=kind, **base)
+        """Copilot ``kind`` at ``task``'s preset (:func:`preset_params`), ``overrides`` applied.
+
+        Every default of a task's copilot comes from here: ``disco evaluate``, ``disco compare``
+        and a study's trials build their copilots with it.
+        """
+        return cls(kind=kind, **{**preset_params(task, kind), **overrides})
 
     def with_overrides(self, **overrides: Any) -> CopilotConfig:
         return replace(self, **overrides)

@@ -18,8 +18,6 @@ from sim.demos import Demos
 from sim.tasks import balanced_goals, make_env, make_expert, task_spec
 from sim.version import code_version, library_versions
 
-DEFAULT_EPISODES: dict[str, int] = {"intersection": 400, "block-choice": 200, "drawers": 120}
-
 
 class ExpertFailedError(ValueError):
     """The (noisy) expert succeeded too rarely to record the episodes asked for."""
@@ -29,13 +27,15 @@ def record_demos(
     task: str,
     episodes: int | None = None,
     seed: int = 0,
-    noise: float = 0.0,
+    noise: float | None = None,
     progress: bool = True,
     max_attempts_factor: int = 3,
 ) -> Demos:
-    """Record ``episodes`` successful expert episodes of ``task`` from ``seed``."""
+    """Record ``episodes`` successful expert episodes of ``task`` from ``seed``; ``episodes`` /
+    ``noise`` None: the task's ``demo_episodes`` / ``demo_noise`` (:class:`sim.tasks.TaskSpec`)."""
     spec = task_spec(task)
-    n = DEFAULT_EPISODES[task] if episodes is None else episodes
+    n = spec.demo_episodes if episodes is None else episodes
+    noise = spec.demo_noise if noise is None else noise
     if n < 1:
         raise ValueError(f"episodes must be >= 1, got {n}")
     if not 0.0 <= noise <= 1.0:

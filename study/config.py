@@ -2,14 +2,15 @@
 
 Every field except ``task`` has a default taken from the paper, so a file holding only
 ``task = "block-choice"`` (and perhaps ``trials_per_condition = 2``) is a complete study:
-three conditions — No Copilot; State-Based (γ = 0.3); DiSCo (γ = 0.3, ρ = 1, β = 0.3,
-user-centric seeding) — in a randomized interleaved order, the paper's corruption, the task's
-time limit, Ease / Control / Effect and the NASA-TLX items after every trial, a five-minute No
-Copilot practice and Appendix B's demographics form.
+three conditions — No Copilot; State-Based; DiSCo, both at the task's copilot preset (the task
+registry, :mod:`sim.tasks`) — in a randomized interleaved order, the paper's corruption, the
+task's time limit, Ease / Control / Effect and the NASA-TLX items after every trial, a
+five-minute No Copilot practice and Appendix B's demographics form.
 
 Invalid input raises :class:`~study.errors.StudyConfigError` whose message names the field
 (``conditions[1].gamma: ...``). A study stores :meth:`StudyConfig.resolved` — defaults that
-depend on the task (time limit, goals) and the random seed filled in — as its snapshot.
+depend on the task (time limit, goals, every copilot parameter a condition leaves out) and the
+random seed filled in — as its snapshot.
 """
 
 from __future__ import annotations
@@ -18,43 +19,54 @@ import json
 import secrets
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from core.kinds import COPILOT_KINDS, CopilotKind, Seeding
 from sim.tasks import TASK_NAMES
-from study.corruption import CorruptionConfig
+from study.corruption import CorruptionConfig, CorruptionKind
 from study.errors import StudyConfigError
 from study.questionnaires import FormField, default_demographics
 
-CopilotKind = Literal["none", "state-based", "disco"]
-COPILOT_KINDS: tuple[str, ...] = ("none", "state-based", "disco")
 OrderScheme = Literal["randomized-interleaved", "latin-square", "blocked"]
-ORDER_SCHEMES: tuple[str, ...] = ("randomized-interleaved", "latin-square", "blocked")
+ORDER_SCHEMES: tuple[str, ...] = get_args(OrderScheme)
 
-# Which copilot parameters apply to which kind, and their defaults (the paper's Block Choice /
-# Drawers settings). Parameters that do not apply must be left out (they are stored as null).
-_PARAMS: dict[str, dict[str, Any]] = {
-    "none": {},
-    "state-based": {"gamma": 0.3, "checkpoint": None},
-    "disco": {
-        "gamma": 0.3,
-        "rho": 1.0,
-        "beta": 0.3,
-        "seeding": "user",
-        "replan_interval": None,
-        "checkpoint": None,
-    },
+# Which copilot parameters apply to which kind. Parameters that do not apply must be left out
+# (they are stored as null); those that apply and are left out get the task's preset when the
+# study is resolved (:func:`task_preset`).
+_PARAMS: dict[str, tuple[str, ...]] = {
+    "none": (),
+    "state-based": ("gamma", "checkpoint"),
+    "disco": ("gamma", "rho", "beta", "seeding", "replan_interval", "checkpoint"),
 }
+_ALL_PARAMS: tuple[str, ...] = _PARAMS["disco"]
+assert set(_PARAMS) == set(COPILOT_KINDS)
+
+
+def task_preset(task: str, copilot: str) -> dict[str, Any]:
+    """The copilot parameters a condition of ``copilot`` on ``task`` gets when it leaves them
+    out: the task's preset (:class:`sim.tasks.TaskSpec` ``disco`` / ``state_based_gamma``).
+    ``replan_interval`` stays None (the copilot's real-time preset) and is not listed."""
+    from sim.tasks import task_spec
+
+    spec = task_spec(task)
+    if copilot == "disco":
+        return spec.disco.as_dict()
+    if copilot == "state-based":
+        return {"gamma": spec.state_based_gamma}
+    return {}
 
 
 class ConditionConfig(BaseModel):
     """One experimental condition: a label the experimenter reads and a copilot with parameters.
 
     ``gamma`` (diffusion ratio), ``rho`` (inpainting ratio), ``beta`` (blending ratio) are in
-    [0, 1]; ``seeding`` is ``user`` (user-centric anchoring) or ``hybrid``; ``replan_interval``
-    in frames (None: the copilot's default, every O frames); ``checkpoint`` the policy file (None:
-    ``<checkpoint dir>/<task>-<diffusion|state-based>.pt``, see :mod:`study.runner`).
+    [0, 1]; ``seeding`` is ``user`` (user-centric anchoring) or ``hybrid``; left out, each gets
+    the task's preset when the study is resolved (:meth:`StudyConfig.resolved`).
+    ``replan_interval`` in frames (None: the copilot's real-time preset, a new plan every
+    frame); ``checkpoint`` the policy file (None: ``<checkpoint dir>/<task>-<diffusion|
+    state-based>.pt``, see :mod:`study.runner`).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -64,39 +76,40 @@ class ConditionConfig(BaseModel):
     gamma: float | None = Field(default=None, ge=0.0, le=1.0)
     rho: float | None = Field(default=None, ge=0.0, le=1.0)
     beta: float | None = Field(default=None, ge=0.0, le=1.0)
-    seeding: Literal["user", "hybrid"] | None = None
+    seeding: Seeding | None = None
     replan_interval: int | None = Field(default=None, ge=1)
     checkpoint: str | None = Field(default=None, min_length=1)
 
     @model_validator(mode="before")
     @classmethod
-    def _fill_kind_defaults(cls, data: Any) -> Any:
+    def _only_applicable_params(cls, data: Any) -> Any:
         if not isinstance(data, dict):
             return data
         kind = data.get("copilot", "none")
         if kind not in _PARAMS:
             return data  # the Literal check reports it
-        out = dict(data)
-        for name in ("gamma", "rho", "beta", "seeding", "replan_interval", "checkpoint"):
-            if name not in _PARAMS[kind] and out.get(name) is not None:
+        for name in _ALL_PARAMS:
+            if name not in _PARAMS[kind] and data.get(name) is not None:
                 raise ValueError(f"{name} does not apply to copilot {kind!r}")
-        for name, default in _PARAMS[kind].items():
-            if out.get(name) is None:
-                out[name] = default
-        return out
+        return data
 
     def copilot_params(self) -> dict[str, Any]:
-        """The parameters that apply to this copilot kind (without the checkpoint)."""
+        """The parameters that apply to this copilot kind (without the checkpoint); None where
+        left out (the task's preset, filled in by :meth:`StudyConfig.resolved`)."""
         return {name: getattr(self, name) for name in _PARAMS[self.copilot] if name != "checkpoint"}
+
+    def with_task_preset(self, task: str) -> ConditionConfig:
+        """A copy with every parameter left out set to ``task``'s preset (:func:`task_preset`)."""
+        preset = task_preset(task, self.copilot)
+        update = {k: v for k, v in preset.items() if getattr(self, k) is None}
+        return self.model_copy(update=update) if update else self
 
 
 def _default_conditions() -> tuple[ConditionConfig, ...]:
     return (
         ConditionConfig(label="No Copilot", copilot="none"),
-        ConditionConfig(label="State-Based Copilot", copilot="state-based", gamma=0.3),
-        ConditionConfig(
-            label="DiSCo", copilot="disco", gamma=0.3, rho=1.0, beta=0.3, seeding="user"
-        ),
+        ConditionConfig(label="State-Based Copilot", copilot="state-based"),
+        ConditionConfig(label="DiSCo", copilot="disco"),
     )
 
 
@@ -105,7 +118,7 @@ class CorruptionSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    kind: Literal["none", "paper", "broken-pedal"] = "paper"
+    kind: CorruptionKind = "paper"
     delay_frames: int | None = Field(default=None, ge=0, le=100)
     delay_prob: float | None = Field(default=None, ge=0.0, le=1.0)
     negate_prob: float | None = Field(default=None, ge=0.0, le=1.0)
@@ -236,9 +249,16 @@ class StudyConfig(BaseModel):
             raise StudyConfigError(f"invalid {source}: {format_validation_error(exc)}") from None
 
     def resolved(self) -> StudyConfig:
-        """A copy with the task-dependent defaults and the seed filled in (the stored snapshot)."""
+        """A copy with the task-dependent defaults and the seed filled in (the stored snapshot):
+        time limit, goals, and the task's copilot preset for every parameter a condition (or the
+        practice condition) leaves out."""
         facts = task_facts(self.task)
-        update: dict[str, Any] = {}
+        update: dict[str, Any] = {
+            "conditions": tuple(c.with_task_preset(self.task) for c in self.conditions),
+            "practice": self.practice.model_copy(
+                update={"condition": self.practice.condition.with_task_preset(self.task)}
+            ),
+        }
         if self.time_limit_s is None:
             update["time_limit_s"] = facts["time_limit_s"]
         if self.goals is None:

@@ -17,11 +17,12 @@ batch of N episodes corrupts exactly as N single episodes with the same seeds wo
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
 CorruptionKind = Literal["none", "paper", "broken-pedal"]
+CORRUPTION_KINDS: tuple[str, ...] = get_args(CorruptionKind)
 _BLOCK = 256  # frames of random numbers drawn at a time per episode
 
 
@@ -66,7 +67,7 @@ class CorruptionConfig:
         }
         if kind not in presets:
             raise CorruptionConfigError(
-                f"unknown corruption {kind!r}; expected one of {sorted(presets)}"
+                f"unknown corruption {kind!r}; expected one of {list(CORRUPTION_KINDS)}"
             )
         return replace(presets[kind], **overrides)
 

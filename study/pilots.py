@@ -13,7 +13,7 @@ exactly like N single episodes with the same seeds.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -21,7 +21,7 @@ from sim.tasks import make_expert, task_spec
 from study.corruption import CorruptionConfig, Corruptor
 
 PilotKind = Literal["clean", "corrupted", "broken-pedal"]
-PILOT_KINDS: tuple[str, ...] = ("clean", "corrupted", "broken-pedal")
+PILOT_KINDS: tuple[str, ...] = get_args(PilotKind)
 
 
 class PilotConfigError(ValueError):
@@ -64,8 +64,9 @@ class HumanModel:
 
     @classmethod
     def for_task(cls, task: str) -> HumanModel:
-        """The default imperfect human for ``task`` (arm pilots push at 40 % of the expert)."""
-        return cls() if task == "intersection" else cls(gain=0.4)
+        """The default imperfect human for ``task``: its gain is the task's ``pilot_gain``
+        (:class:`sim.tasks.TaskSpec`)."""
+        return cls(gain=task_spec(task).pilot_gain)
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, is_dataclass
 from dataclasses import replace as dc_replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -41,6 +41,9 @@ from study.corruption import CorruptionConfig, Corruptor
 from study.errors import CopilotUnavailableError
 from study.pilots import HumanModel, PilotConfig, SurrogatePilots
 from study.trajectory import FrameRecorder, Frames
+
+if TYPE_CHECKING:  # annotations only: the server imports this module without torch
+    from policies.copilots import CopilotConfig
 
 # --- seeds ---------------------------------------------------------------------------------
 
@@ -282,20 +285,32 @@ class _AdaptedCopilot:
             close()
 
 
+def copilot_config(
+    condition: ConditionConfig,
+    task: str,
+    seed: int = 0,
+    clock: str = "virtual",
+) -> CopilotConfig:
+    """The :class:`~policies.copilots.CopilotConfig` a trial of ``condition`` runs: the task's
+    preset (``CopilotConfig.preset``) with the condition's parameters (None: the preset's)."""
+    from policies.copilots import CopilotConfig
+
+    params = {k: v for k, v in condition.copilot_params().items() if v is not None}
+    return CopilotConfig.preset(task, condition.copilot, seed=seed, clock=clock, **params)
+
+
 def make_copilot(condition: ConditionConfig, task: str, seed: int, clock: str) -> Copilot:
     """The condition's copilot, from the one copilot factory (``policies.copilots``), with its
     checkpoint. Anything missing raises :class:`CopilotUnavailableError` naming the condition."""
     try:
-        from policies.copilots import CopilotConfig
         from policies.copilots import make_copilot as factory
     except ImportError as exc:
         raise CopilotUnavailableError(
             f"copilot {condition.copilot!r} (condition {condition.label!r}) is not available: {exc}"
         ) from None
-    params = {k: v for k, v in condition.copilot_params().items() if v is not None}
     path = checkpoint_path(condition, task) if condition.copilot != "none" else None
     try:
-        config = CopilotConfig.preset(task, condition.copilot, seed=seed, clock=clock, **params)
+        config = copilot_config(condition, task, seed, clock)
         return _AdaptedCopilot(factory(config, path, task=task))
     except ValueError as exc:  # CopilotConfigError, CheckpointError
         raise CopilotUnavailableError(

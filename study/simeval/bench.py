@@ -110,8 +110,8 @@ def bench_sweep(
     task: str = "intersection",
     sizes: tuple[int, ...] = (50, 500),
     *,
-    gamma: float = 0.3,
-    rho: float = 0.5,
+    gamma: float | None = None,
+    rho: float | None = None,
     pilot: str = "corrupted",
     checkpoint: str | Path | None = None,
     seed: int = 0,
@@ -119,7 +119,8 @@ def bench_sweep(
     cell_repeats: int = 10,
     workers: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64),
 ) -> dict[str, Any]:
-    """Throughput at each batch size and the projected full-grid cost (module docstring)."""
+    """Throughput at each batch size and the projected full-grid cost (module docstring);
+    ``gamma`` / ``rho`` None: the task's DiSCo preset."""
     task = check_task(task)
     if not sizes or any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in sizes):
         raise SimEvalError(f"sizes must be integers >= 1, got {sizes!r}")
@@ -131,8 +132,9 @@ def bench_sweep(
             path, weights = _random_checkpoint(task, Path(tmp)), "random (no shipped checkpoint)"
         policy = load_policy(path, "diffusion", task)
         flops_row = forward_flops(policy.model)
-        config = CopilotConfig.preset(task, "disco", gamma=gamma, rho=rho)
-        k_sw, k_ip = diffusion_levels(gamma, rho, policy.config.num_train_timesteps)
+        over = {k: v for k, v in (("gamma", gamma), ("rho", rho)) if v is not None}
+        config = CopilotConfig.preset(task, "disco", **over)
+        k_sw, k_ip = diffusion_levels(config.gamma, config.rho, policy.config.num_train_timesteps)
         peak_before = matmul_peak_gflops(threads=1)
         runs = []
         for n in sizes:
@@ -180,7 +182,7 @@ def bench_sweep(
     return {
         "task": task,
         "pilot": pilot,
-        "copilot": {"gamma": gamma, "rho": rho, "k_sw": k_sw, "k_ip": k_ip},
+        "copilot": {"gamma": config.gamma, "rho": config.rho, "k_sw": k_sw, "k_ip": k_ip},
         "checkpoint": str(path) if weights == "checkpoint" else None,
         "weights": weights,
         "seed": seed,

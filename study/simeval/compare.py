@@ -24,13 +24,13 @@ from analysis import compare_groups
 from analysis.stats import PAIR_TEST_DESCRIPTIONS, check_alpha, check_test
 from study.pilots import PilotConfig
 from study.simeval.conditions import (
-    TASK_MEASURES,
     Condition,
     check_counts,
     check_pilot,
     check_task,
     paper_conditions,
     resolve_checkpoints,
+    task_measures,
 )
 from study.simeval.errors import SimEvalError
 from study.simeval.jobs import CellJob, file_sha256, run_jobs, snapshot
@@ -85,7 +85,7 @@ def condition_statistics(
     """
     kruskal_rows: list[dict[str, Any]] = []
     pair_rows: list[dict[str, Any]] = []
-    for measure in TASK_MEASURES[task]:
+    for measure in task_measures(task):
         groups = {
             label: [float("nan") if v is None else float(v) for v in m[measure]]
             for label, m in per_repeat.items()
@@ -226,7 +226,7 @@ def compare(
             continue
         row: dict[str, Any] = {"label": c.label, **c.params()}
         row.update(res["summary"])
-        series = {m: [rep[m] for rep in res["per_repeat"]] for m in TASK_MEASURES[task]}
+        series = {m: [rep[m] for rep in res["per_repeat"]] for m in task_measures(task)}
         for m, values in series.items():
             row[f"per_repeat_{short_name(m)}"] = values
         row["seconds"] = res["seconds"]
@@ -324,7 +324,7 @@ def _sd(values: Sequence[float | None]) -> float | None:
 def to_markdown(result: dict[str, Any]) -> str:
     """The paper-format table (mean over all episodes ± SD over repeats), then the tests."""
     task = result["task"]
-    measures = TASK_MEASURES[task]
+    measures = task_measures(task)
     lines = [
         f"## {task}: {result['pilot']} pilot, {result['repeats']} × {result['episodes']} "
         f"episodes per condition, seed {result['seed']}",
@@ -422,7 +422,7 @@ def _csv_text(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:
 def conditions_csv(result: dict[str, Any]) -> str:
     """One row per condition: settings, measures and ``;``-joined per-repeat values."""
     task = result["task"]
-    measures = TASK_MEASURES[task]
+    measures = task_measures(task)
     columns = ["task", "pilot", "episodes", "repeats", "seed", "label", "copilot", "gamma"]
     columns += ["rho", "beta", "seeding", *measures]
     columns += [f"per_repeat_{short_name(m)}" for m in measures] + ["seconds"]

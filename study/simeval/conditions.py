@@ -29,30 +29,11 @@ from study.evaluation import ConditionResult, episode_seeds, run_episodes
 from study.pilots import PILOT_KINDS, PilotConfig
 from study.simeval.errors import SimEvalError
 
-#: Episodes stepped together at most, per task, unless told otherwise (the arm tasks hold one
-#: MuJoCo model per episode, so they batch one repeat at a time).
-DEFAULT_MAX_BATCH: dict[str, int] = {"intersection": 500, "block-choice": 50, "drawers": 50}
 
-#: Per-repeat measures reported for each task (keys of ``ConditionResult.rates()``).
-TASK_MEASURES: dict[str, tuple[str, ...]] = {
-    "intersection": ("success_rate", "crash_rate", "wrong_rate", "timeout_rate", "mean_time_s"),
-    "block-choice": (
-        "success_rate",
-        "wrong_rate",
-        "timeout_rate",
-        "mean_time_s",
-        "mean_collisions",
-    ),
-    "drawers": (
-        "success_rate",
-        "wrong_rate",
-        "timeout_rate",
-        "mean_time_s",
-        "mean_collisions",
-        "correct_drawer_rate",
-        "correct_object_rate",
-    ),
-}
+def task_measures(task: str) -> tuple[str, ...]:
+    """The per-repeat measures reported for ``task`` (keys of ``ConditionResult.rates()``;
+    :attr:`sim.tasks.TaskSpec.measures`)."""
+    return task_spec(task).measures
 
 
 def check_task(task: str) -> str:
@@ -112,10 +93,17 @@ def _fmt(x: float) -> str:
     return f"{x:g}" if x != int(x) else f"{x:.1f}"
 
 
+def state_based_label(config: CopilotConfig) -> str:
+    """``State-Based (γ=0.3)``."""
+    return f"State-Based (γ={_fmt(config.gamma)})"
+
+
 def disco_label(config: CopilotConfig, task: str) -> str:
-    """``DiSCo (γ=0.3, ρ=0.5)``; arm tasks add β and the seeding."""
+    """``DiSCo (γ=0.3, ρ=0.5)``; β and the seeding are added where the task's compared DiSCo
+    conditions differ in them or its preset blends (the arm tasks)."""
     parts = [f"γ={_fmt(config.gamma)}", f"ρ={_fmt(config.rho)}"]
-    if task != "intersection":
+    spec = task_spec(task)
+    if spec.disco.beta != 0.0 or len(spec.compared_seedings) > 1 or config.beta != 0.0:
         parts += [f"β={_fmt(config.beta)}", "hybrid" if config.seeding == "hybrid" else "user"]
     return f"DiSCo ({', '.join(parts)})"
 
@@ -123,21 +111,19 @@ def disco_label(config: CopilotConfig, task: str) -> str:
 def paper_conditions(task: str) -> list[Condition]:
     """The conditions of the paper's comparison for ``task`` (Table 1; the arm tasks' study).
 
-    Intersection: No Copilot, State-Based (γ = 0.3) and DiSCo at (γ, ρ) = (0.3, 0), (0.3, 0.5),
-    (1.0, 0.9) with β = 0. Arm tasks: No Copilot, State-Based (γ = 0.3) and DiSCo at γ = 0.3,
-    ρ = 1, β = 0.3 with user-centric and with hybrid seeding.
+    No Copilot, State-Based at the task's γ and DiSCo at each of the task's compared settings
+    (:attr:`sim.tasks.TaskSpec.compare`; one of them is the task's preset). Intersection: (γ, ρ)
+    = (0.3, 0), (0.3, 0.5), (1.0, 0.9) with β = 0; arm tasks: γ = 0.3, ρ = 1, β = 0.3 with
+    user-centric and with hybrid seeding.
     """
     task = check_task(task)
+    sb = CopilotConfig.preset(task, "state-based")
     out = [
         Condition("No Copilot", CopilotConfig.preset(task, "none")),
-        Condition("State-Based (γ=0.3)", CopilotConfig.preset(task, "state-based", gamma=0.3)),
+        Condition(state_based_label(sb), sb),
     ]
-    if task == "intersection":
-        grid = [{"gamma": 0.3, "rho": 0.0}, {"gamma": 0.3, "rho": 0.5}, {"gamma": 1.0, "rho": 0.9}]
-    else:
-        grid = [{"seeding": "user"}, {"seeding": "hybrid"}]
-    for over in grid:
-        cfg = CopilotConfig.preset(task, "disco", **over)
+    for setting in task_spec(task).compare:
+        cfg = CopilotConfig.preset(task, "disco", **setting.as_dict())
         out.append(Condition(disco_label(cfg, task), cfg))
     return out
 
@@ -216,13 +202,13 @@ class ConditionRun:
 
     def per_repeat(self) -> list[dict[str, float | None]]:
         """The task's measures per repeat."""
-        keys = TASK_MEASURES[self.task]
+        keys = task_measures(self.task)
         return [{k: ConditionResult(r).rates()[k] for k in keys} for r in self.repeats]
 
     def summary(self) -> dict[str, float | None]:
         """The task's measures over all episodes."""
         rates = ConditionResult([e for r in self.repeats for e in r]).rates()
-        return {k: rates[k] for k in TASK_MEASURES[self.task]}
+        return {k: rates[k] for k in task_measures(self.task)}
 
 
 def run_condition(
@@ -242,13 +228,14 @@ def run_condition(
     """Run ``repeats`` × ``episodes`` episodes of one condition (see the module docstring).
 
     ``checkpoint``: the policy for ``copilot`` (None: the shipped one). ``batch_size``: episodes
-    stepped together (default :data:`DEFAULT_MAX_BATCH`); outcomes do not depend on it.
+    stepped together (default: the task's ``eval_batch``, :class:`sim.tasks.TaskSpec`);
+    outcomes do not depend on it.
     ``goal``: give every episode this goal instead of the balanced cycle.
     """
     task = check_task(task)
     check_pilot(pilot)
     check_counts(episodes, repeats)
-    limit = batch_size or DEFAULT_MAX_BATCH[task]
+    limit = batch_size or task_spec(task).eval_batch
     if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
         raise SimEvalError(f"batch size must be an integer >= 1, got {batch_size!r}")
     spec = task_spec(task)

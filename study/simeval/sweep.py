@@ -28,16 +28,18 @@ from pathlib import Path
 from typing import Any
 
 from analysis import compare_groups
-from policies.copilots import SEEDINGS, CopilotConfig
+from core.kinds import SEEDINGS
+from policies.copilots import CopilotConfig
+from sim.tasks import task_spec
 from sim.version import code_version, library_versions
 from study.simeval.conditions import (
-    TASK_MEASURES,
     Condition,
     check_counts,
     check_pilot,
     check_ratio,
     check_task,
     resolve_checkpoints,
+    task_measures,
 )
 from study.simeval.errors import SimEvalError
 from study.simeval.jobs import CellJob, file_sha256, run_jobs, snapshot
@@ -73,7 +75,8 @@ def _key(seeding: str, gamma: float, rho: float) -> str:
 
 @dataclass(frozen=True)
 class SweepSpec:
-    """What a sweep evaluates; ``seedings`` default: both on the arm tasks, user on the car."""
+    """What a sweep evaluates; ``seedings`` default: those the task's compared DiSCo conditions
+    use (:attr:`sim.tasks.TaskSpec.compared_seedings`: both on the arm tasks, user on the car)."""
 
     task: str
     gammas: tuple[float, ...]
@@ -102,7 +105,7 @@ class SweepSpec:
             check_ratio("beta", self.beta)
         seedings = self.seedings
         if seedings is None:
-            seedings = ("user",) if self.task == "intersection" else tuple(SEEDINGS)
+            seedings = task_spec(self.task).compared_seedings
         seedings = tuple(seedings)
         bad = [s for s in seedings if s not in SEEDINGS]
         if bad or not seedings:
@@ -138,7 +141,7 @@ class SweepSpec:
 
 def cell_columns(task: str) -> list[str]:
     """The columns of ``cells.csv`` for ``task``."""
-    measures = list(TASK_MEASURES[task])
+    measures = list(task_measures(task))
     return [
         "key",
         "task",
@@ -282,7 +285,7 @@ def sweep(
     """
     out = Path(out_dir)
     _check_out(out)
-    probe = Condition("probe", spec.config(spec.seedings[0], 0.3, 0.5))  # type: ignore[index]
+    probe = Condition("probe", spec.config(spec.cells()[0][0], spec.gammas[0], spec.rhos[0]))
     checkpoint = resolve_checkpoints(
         spec.task, [probe], {"diffusion": spec.checkpoint} if spec.checkpoint else None
     )["diffusion"]

@@ -39,11 +39,6 @@ OUTCOME_COLOURS: dict[str, str] = {
     "success": "#2ca02c",
     "timeout": "#999999",
 }
-DEFAULT_GOAL: dict[str, str | None] = {
-    "intersection": "left",
-    "block-choice": None,
-    "drawers": None,
-}
 
 
 def outcome_label(task: str, outcome: str) -> str:
@@ -77,9 +72,10 @@ def trajectory_figure(
 ) -> Figure:
     """One panel per condition with every episode's path, coloured by outcome."""
     n = len(runs)
-    cols = min(n, 3 if task == "intersection" else 4)
+    layout = task_spec(task).plot
+    cols = min(n, layout.columns)
     rows = (n + cols - 1) // cols
-    size = 4.2 if task == "intersection" else 3.6
+    size = layout.panel_in
     fig = Figure(figsize=(size * cols, size * rows + 0.6), layout="constrained")
     axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
     seen: set[str] = set()
@@ -140,14 +136,15 @@ def plot_trajectories(
 ) -> dict[str, Any]:
     """Run ``episodes`` per condition with positions recorded and write the PNG ``out``.
 
-    ``goal``: ``"default"`` (left for the intersection, balanced on the arm tasks), None
+    ``goal``: ``"default"`` (the task's plot goal, :class:`sim.tasks.PlotDefaults`: left for the
+    intersection, balanced on the arm tasks), None
     (balanced) or a goal name given to every episode. Returns what was plotted.
     """
     task = check_task(task)
     check_pilot(pilot)
     check_counts(episodes, 1)
     if goal == "default":
-        goal = DEFAULT_GOAL[task]
+        goal = task_spec(task).plot.goal
     if goal is not None and goal not in task_spec(task).goals:
         raise SimEvalError(
             f"unknown goal {goal!r} for {task}; expected one of {list(task_spec(task).goals)}"

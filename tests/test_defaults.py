@@ -4,6 +4,7 @@ copilots at the same settings — the task's preset in the registry (``sim.tasks
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -40,7 +41,7 @@ def _compare_configs(task: str) -> dict[str, list[CopilotConfig]]:
 def test_study_evaluate_and_compare_build_the_same_copilots(task: str) -> None:
     spec = task_spec(task)
     study = _study_configs(task)
-    # what `disco evaluate TASK --copilot KIND` builds: the CLI passes None for every option left out
+    # what `disco evaluate TASK --copilot KIND` builds: the CLI passes None for each unset option
     unset = dict(gamma=None, rho=None, beta=None, seeding=None)
     unset |= dict(inference_delay=None, replan_interval=None)
     evaluate = {kind: evaluate_config(task, kind, **unset) for kind in ("state-based", "disco")}
@@ -141,3 +142,108 @@ def test_settings_read_the_environment_at_call_time(monkeypatch: pytest.MonkeyPa
     assert env_name("checkpoint_dir") == "DISCO_CHECKPOINT_DIR"
     with pytest.raises(KeyError):
         env_name("nope")
+
+
+def test_the_admin_form_shows_and_uses_each_tasks_preset() -> None:
+    import json
+
+    from app.study_forms import (
+        NEW_STUDY_DEFAULTS,
+        config_from_form,
+        edit_form_values,
+        form_context,
+        form_values,
+    )
+    from app.web import Form
+
+    context = form_context()
+    assert json.loads(context["presets_json"]) == context["presets"]
+    assert tuple(context["seedings"]) == SEEDINGS
+    for task in TASK_NAMES:
+        spec = task_spec(task)
+        shown = context["presets"][task]
+        assert float(shown["disco_gamma"]) == spec.disco.gamma
+        assert float(shown["disco_rho"]) == spec.disco.rho
+        assert float(shown["disco_beta"]) == spec.disco.beta
+        assert shown["disco_seeding"] == spec.disco.seeding
+        assert float(shown["sb_gamma"]) == spec.state_based_gamma
+        # the new-study form leaves the parameters blank: the study gets the task's preset
+        form = Form(list({**NEW_STUDY_DEFAULTS, "task": task}.items()))
+        cfg = config_from_form(form).resolved()
+        assert _study_configs(task) == {
+            c.copilot: trial_config(c, task) for c in cfg.conditions if c.copilot != "none"
+        }
+        # a stored study at the preset shows blank fields, and saving it again changes nothing
+        values, needs_toml = edit_form_values(cfg)
+        assert not needs_toml
+        assert values["disco_rho"] == values["disco_beta"] == values["sb_gamma"] == ""
+    own = StudyConfig(
+        task="intersection", conditions=(ConditionConfig(label="DiSCo", copilot="disco", rho=1.0),)
+    ).resolved()
+    values = form_values(own)
+    assert (values["disco_rho"], values["disco_beta"]) == ("1", "")
+    assert edit_form_values(own)[1] is False
+
+
+def test_the_admin_page_renders_every_tasks_preset_and_stores_the_resolved_values(
+    tmp_path: Path,
+) -> None:
+    import html
+    import json
+    import re
+
+    from fastapi.testclient import TestClient
+    from sqlalchemy import select
+
+    from app.server import ServerSettings, build_server, create_app
+    from app.study_forms import NEW_STUDY_DEFAULTS
+    from study.db import transaction
+    from study.models import Condition
+
+    server = build_server(
+        ServerSettings(
+            database_url=f"sqlite:///{tmp_path}/app.db",
+            admin_password="defaults password",
+            admin_file=tmp_path / "admin.json",
+            demo_studies=False,
+            view_port=0,
+        )
+    )
+    try:
+        with TestClient(create_app(server), base_url="http://127.0.0.1:8000") as c:
+            page = c.get("/admin/login")
+            csrf = re.search(r'name="csrf" value="([^"]+)"', page.text).group(1)
+            login = {"csrf": csrf, "password": "defaults password"}
+            assert c.post("/admin/login", data=login, follow_redirects=False).status_code == 303
+            csrf = re.search(r'data-csrf="([^"]+)"', c.get("/admin").text).group(1)
+            page = c.get("/admin/studies/new").text
+            data = re.search(r'data-presets="([^"]*)"', page).group(1)
+            presets = json.loads(html.unescape(data))
+            assert set(presets) == set(TASK_NAMES)
+            assert presets["intersection"]["disco_beta"] == "0"
+            assert presets["intersection"]["disco_rho"] == "0.5"
+            chosen = presets[NEW_STUDY_DEFAULTS["task"]]
+            field = re.search(r'<input[^>]*name="disco_rho"[^>]*>', page).group(0)
+            assert f'placeholder="{chosen["disco_rho"]}"' in field and 'value=""' in field
+            assert '<script src="/static/study_form.js"></script>' in page
+            assert c.get("/static/study_form.js").status_code == 200
+            form = {
+                "csrf": csrf,
+                "task": "intersection",
+                "trials_per_condition": "1",
+                "practice_s": "0",
+                "c_sb": "1",
+                "c_disco": "1",
+            }
+            r = c.post("/admin/studies", data=form, follow_redirects=False)
+            assert r.status_code == 303, r.text
+            study_id = int(r.headers["location"].rsplit("/", 1)[1])
+        with transaction(server.engine) as db:
+            rows = db.scalars(
+                select(Condition).where(Condition.study_id == study_id, ~Condition.is_practice)
+            ).all()
+            got = {r.copilot: (r.gamma, r.rho, r.beta, r.seeding) for r in rows}
+        assert got == {"state-based": (0.3, None, None, None), "disco": (0.3, 0.5, 0.0, "user")}
+    finally:
+        server.replays.shutdown()
+        server.manager.shutdown()

@@ -22,7 +22,8 @@ def test_minimal_toml_is_a_whole_study_with_the_papers_defaults(tmp_path: Path) 
         ("State-Based Copilot", "state-based"),
         ("DiSCo", "disco"),
     ]
-    none, state, disco = cfg.conditions
+    assert all(c.gamma is None for c in cfg.conditions)  # the task's preset, when resolved
+    none, state, disco = cfg.resolved().conditions
     assert (none.gamma, none.rho, none.beta, none.seeding) == (None, None, None, None)
     assert (state.gamma, state.rho, state.beta) == (0.3, None, None)
     assert (disco.gamma, disco.rho, disco.beta, disco.seeding) == (0.3, 1.0, 0.3, "user")
@@ -47,7 +48,8 @@ def test_json_loads_the_same_as_toml(tmp_path: Path) -> None:
     }
     (tmp_path / "s.json").write_text(json.dumps(data))
     cfg = load_study_config(tmp_path / "s.json")
-    assert cfg.conditions[0].beta == 0.3 and cfg.conditions[0].rho == 0.5
+    assert cfg.conditions[0].beta is None and cfg.conditions[0].rho == 0.5
+    assert cfg.resolved().conditions[0].beta == 0.0  # the intersection's preset
     assert cfg.corruption.runtime().pedal_zero_prob == 0.85
 
 

@@ -14,6 +14,8 @@ from typing import Annotated, Any
 
 import typer
 
+from core.kinds import COPILOT_KINDS, PILOT_KINDS, SEEDINGS, choices
+
 app = typer.Typer(
     name="disco",
     help="disco-study: shared-autonomy user studies with diffusion copilots (DiSCo, HRI '26).",
@@ -106,8 +108,8 @@ def _check_writable(path: Path) -> None:
 @app.command()
 def evaluate(
     task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],
-    copilot: Annotated[str, typer.Option(help="none | state-based | disco")] = "none",
-    pilot: Annotated[str, typer.Option(help="clean | corrupted | broken-pedal")] = "corrupted",
+    copilot: Annotated[str, typer.Option(help=choices(COPILOT_KINDS))] = "none",
+    pilot: Annotated[str, typer.Option(help=choices(PILOT_KINDS))] = "corrupted",
     episodes: Annotated[int, typer.Option(help="episodes per repeat")] = 50,
     repeats: Annotated[int, typer.Option(help="independent repeats")] = 1,
     seed: Annotated[int, typer.Option()] = 0,
@@ -119,7 +121,7 @@ def evaluate(
         float | None, typer.Option(help="blending ratio β (1 = user only; default: preset)")
     ] = None,
     seeding: Annotated[
-        str | None, typer.Option(help="user | hybrid (DiSCo; default: preset)")
+        str | None, typer.Option(help=f"{choices(SEEDINGS)} (DiSCo; default: preset)")
     ] = None,
     delay: Annotated[
         int | None, typer.Option(help="virtual-clock inference delay D in frames (DiSCo)")
@@ -253,7 +255,7 @@ def bench_web(
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     seconds: Annotated[float, typer.Option(help="seconds of live trial measured")] = 20.0,
     copilot: Annotated[
-        str, typer.Option(help="the trial's copilot: none, state-based or disco")
+        str, typer.Option(help=f"the trial's copilot: {choices(COPILOT_KINDS, ', ')}")
     ] = "none",
     loop_process: Annotated[
         bool, typer.Option(help="serve with --loop-process (default) or --no-loop-process")
@@ -288,7 +290,7 @@ def compare(
     task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],
     episodes: Annotated[int, typer.Option(help="episodes per repeat")] = 50,
     repeats: Annotated[int, typer.Option(help="repeats per condition (the test's samples)")] = 10,
-    pilot: Annotated[str, typer.Option(help="clean | corrupted | broken-pedal")] = "corrupted",
+    pilot: Annotated[str, typer.Option(help=choices(PILOT_KINDS))] = "corrupted",
     seed: Annotated[int, typer.Option(help="seed of the episode seeds (stored in the output)")] = 0,
     checkpoint: Annotated[
         Path | None, typer.Option(help="DiSCo diffusion checkpoint (default: the shipped one)")
@@ -359,11 +361,15 @@ def sweep(
     rhos: Annotated[str, typer.Option(help="comma-separated ρ values in [0, 1]")],
     episodes: Annotated[int, typer.Option(help="episodes per repeat")] = 50,
     repeats: Annotated[int, typer.Option(help="repeats per cell")] = 10,
-    pilot: Annotated[str, typer.Option(help="clean | corrupted | broken-pedal")] = "corrupted",
+    pilot: Annotated[str, typer.Option(help=choices(PILOT_KINDS))] = "corrupted",
     seed: Annotated[int, typer.Option(help="seed of the episode seeds (every cell the same)")] = 0,
     beta: Annotated[float | None, typer.Option(help="blending ratio β (default: preset)")] = None,
     seedings: Annotated[
-        str | None, typer.Option(help="user,hybrid (default: both on arm tasks, user on the car)")
+        str | None,
+        typer.Option(
+            help=f"{choices(SEEDINGS, ',')} (default: the task's compared seedings: both on "
+            "the arm tasks, user on the car)"
+        ),
     ] = None,
     checkpoint: Annotated[
         Path | None, typer.Option(help="diffusion checkpoint (default: the shipped one)")
@@ -421,7 +427,7 @@ def plot_trajectories(
     task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],
     out: Annotated[Path, typer.Option(help="PNG file to write")],
     episodes: Annotated[int, typer.Option(help="episodes per condition")] = 10,
-    pilot: Annotated[str, typer.Option(help="clean | corrupted | broken-pedal")] = "corrupted",
+    pilot: Annotated[str, typer.Option(help=choices(PILOT_KINDS))] = "corrupted",
     seed: Annotated[int, typer.Option()] = 0,
     goal: Annotated[
         str | None,

@@ -2,8 +2,9 @@
 
 These are the kinds more than one layer names: the task registry (:mod:`sim.tasks`) stores a
 seeding in each task's copilot preset, :mod:`policies.copilots` runs them and the study validates
-them. Kinds only one package uses stay there (surrogate pilots: :mod:`study.pilots`;
-corruptions: :mod:`study.corruption`; policy kinds and prediction types: :mod:`policies`).
+them; the surrogate pilots are named by the study and by the CLI's help. Kinds only one package
+uses stay there (corruptions: :mod:`study.corruption`; order schemes: :mod:`study.config`;
+policy kinds and prediction types: :mod:`policies`).
 
 The tuples are the ``Literal``'s arguments, so the two cannot drift apart; validate with the
 tuple, annotate with the ``Literal``. This module imports nothing heavy: the study app's server
@@ -25,3 +26,12 @@ SEEDINGS: tuple[str, ...] = get_args(Seeding)
 #: When a plan becomes available: after a fixed delay in frames, or when the worker finishes.
 Clock = Literal["virtual", "wall"]
 CLOCKS: tuple[str, ...] = get_args(Clock)
+
+#: The surrogate pilots of the simulated evaluation (``--pilot``; :mod:`study.pilots`).
+PilotKind = Literal["clean", "corrupted", "broken-pedal"]
+PILOT_KINDS: tuple[str, ...] = get_args(PilotKind)
+
+
+def choices(kinds: tuple[str, ...], sep: str = " | ") -> str:
+    """``"none | state-based | disco"``: the kinds as a help text lists them."""
+    return sep.join(kinds)

@@ -13,15 +13,12 @@ exactly like N single episodes with the same seeds.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Literal, get_args
 
 import numpy as np
 
+from core.kinds import PILOT_KINDS, PilotKind
 from sim.tasks import make_expert, task_spec
 from study.corruption import CorruptionConfig, Corruptor
-
-PilotKind = Literal["clean", "corrupted", "broken-pedal"]
-PILOT_KINDS: tuple[str, ...] = get_args(PilotKind)
 
 
 class PilotConfigError(ValueError):

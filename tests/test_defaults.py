@@ -247,3 +247,17 @@ def test_the_admin_page_renders_every_tasks_preset_and_stores_the_resolved_value
     finally:
         server.replays.shutdown()
         server.manager.shutdown()
+
+
+def test_only_the_settings_object_reads_disco_variables() -> None:
+    import re
+
+    root = Path(__file__).resolve().parent.parent
+    reads = re.compile(r"""(environ(\.get)?\s*[\[(]|getenv\()\s*["']DISCO_""")
+    offenders = [
+        str(path.relative_to(root))
+        for package in ("sim", "policies", "study", "app", "analysis", "migrations")
+        for path in (root / package).rglob("*.py")
+        if reads.search(path.read_text(encoding="utf-8"))
+    ]
+    assert offenders == []

@@ -32,6 +32,7 @@ from sim.demos import Demos, load_demos
 from sim.panda.base import PandaConfig
 from sim.panda.block_choice import BLOCK_CHOICE_OBS_FIELDS
 from sim.panda.expert import ExpertGains
+from sim.tasks import TASK_NAMES
 
 FRAME_BINS = ((0, 4), (4, 8), (8, 14), (14, 20), (20, 1000))
 
@@ -94,7 +95,7 @@ def block_choice_modes(policy: DiffusionPolicy, demos: Demos, episodes: int, sam
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("task", choices=("intersection", "block-choice", "drawers"))
+    parser.add_argument("task", choices=TASK_NAMES)
     parser.add_argument("--checkpoint", type=Path, default=None, help="default: the shipped one")
     parser.add_argument("--demos", type=Path, default=None, help="default: demos/TASK.npz")
     parser.add_argument("--windows", type=int, default=300)

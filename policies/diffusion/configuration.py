@@ -62,8 +62,8 @@ class DiffusionConfig:
     # What the network predicts: "epsilon" (the noise; DDPM and the paper), "sample" (the
     # clean window x0), "v_prediction", or "hybrid" (x0 at levels >= hybrid_level, ε below;
     # the default level round(0.3 K) keeps a DiSCo plan at the paper's γ = 0.3 on ε alone).
-    # Measured on the arm tasks (README): x0 lifts the autonomous policy (most with more
-    # demos) but weakens DiSCo's repair of a corrupted pilot; the shipped checkpoints are ε.
+    # The default is the paper's ε; each checkpoint records its own (scripts/make_checkpoints.sh
+    # trains the shipped arm-task networks on x0 and keeps ε ones in checkpoints/epsilon/).
     prediction_type: str = "epsilon"
     hybrid_level: int = 30
     # Per-level weight of the training MSE: "uniform" (DDPM's simple loss) or "min-snr" —

@@ -60,8 +60,8 @@ class DiscoPreset:
 
 
 #: DiSCo on the arm tasks (Block Choice, Drawers): the paper's setting there, γ = 0.3, ρ = 1,
-#: β = 0.3, user-centric seeding. Blending in 30 % of the user's own action keeps the slow arm
-#: responsive to what the user does now while the plan catches up.
+#: β = 0.3, user-centric seeding. β = 0.3 blends the user's current action into every executed
+#: one, so the arm answers what the user does now while a plan catches up.
 ARM_DISCO = DiscoPreset(gamma=0.3, rho=1.0, beta=0.3, seeding="user")
 
 #: DiSCo on the intersection: the paper's intersection (MetaDrive) setting, γ = 0.3, ρ = 0.5,

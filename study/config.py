@@ -24,7 +24,7 @@ from typing import Any, Literal, get_args
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from core.kinds import COPILOT_KINDS, CopilotKind, Seeding
-from sim.tasks import TASK_NAMES
+from sim.tasks import TASK_NAMES, task_spec
 from study.corruption import CorruptionConfig, CorruptionKind
 from study.errors import StudyConfigError
 from study.questionnaires import FormField, default_demographics
@@ -48,8 +48,6 @@ def task_preset(task: str, copilot: str) -> dict[str, Any]:
     """The copilot parameters a condition of ``copilot`` on ``task`` gets when it leaves them
     out: the task's preset (:class:`sim.tasks.TaskSpec` ``disco`` / ``state_based_gamma``).
     ``replan_interval`` stays None (the copilot's real-time preset) and is not listed."""
-    from sim.tasks import task_spec
-
     spec = task_spec(task)
     if copilot == "disco":
         return spec.disco.as_dict()

@@ -13,15 +13,12 @@ exactly like N single episodes with the same seeds.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Literal
 
 import numpy as np
 
+from core.kinds import PILOT_KINDS, PilotKind
 from sim.tasks import make_expert, task_spec
 from study.corruption import CorruptionConfig, Corruptor
-
-PilotKind = Literal["clean", "corrupted", "broken-pedal"]
-PILOT_KINDS: tuple[str, ...] = ("clean", "corrupted", "broken-pedal")
 
 
 class PilotConfigError(ValueError):
@@ -64,8 +61,9 @@ class HumanModel:
 
     @classmethod
     def for_task(cls, task: str) -> HumanModel:
-        """The default imperfect human for ``task`` (arm pilots push at 40 % of the expert)."""
-        return cls() if task == "intersection" else cls(gain=0.4)
+        """The default imperfect human for ``task``: its gain is the task's ``pilot_gain``
+        (:class:`sim.tasks.TaskSpec`)."""
+        return cls(gain=task_spec(task).pilot_gain)
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from fastapi.responses import PlainTextResponse, Response
 from app.admin.deps import Admin, check_csrf, server_of
 from app.admin.queries import check_study, studies_overview, study_detail, study_for_edit
 from app.auth import AdminSession
-from app.study_forms import NEW_STUDY_DEFAULTS, config_from_form, edit_form_values
+from app.study_forms import NEW_STUDY_DEFAULTS, config_from_form, edit_form_values, form_context
 from app.web import Form, read_form, redirect, render
 from study.errors import StateError, StudyConfigError
 from study.store import add_participant, create_study, update_study
@@ -195,15 +195,13 @@ def _new_study_page(
     status_code: int | None = None,
     **edit: Any,
 ) -> Response:
-    from sim.tasks import TASK_NAMES
-
     return render(
         request,
         "admin_study_new.html",
         status_code=status_code or (400 if error else 200),
         admin=admin,
         values=values,
-        tasks=TASK_NAMES,
+        **form_context(),
         error=error,
         **edit,
     )

@@ -25,6 +25,8 @@ import tempfile
 import threading
 from pathlib import Path
 
+from core.settings import get_settings
+
 SOURCE = Path(__file__).with_name("kernels.c")
 FLAGS = ("-O2", "-fPIC", "-ffp-contract=off", "-fno-fast-math", "-std=c11")
 _LOCK = threading.Lock()
@@ -32,13 +34,14 @@ _STATE: dict[str, object] = {}
 
 
 def _mode_off() -> bool:
-    return os.environ.get("DISCO_SIM_KERNELS", "1").strip().lower() in ("0", "false", "no", "off")
+    return not get_settings().sim_kernels
 
 
 def _cache_dir() -> Path:
     """Where the library is kept: ``$DISCO_KERNEL_CACHE``, else the user's cache directory."""
-    if os.environ.get("DISCO_KERNEL_CACHE"):
-        return Path(os.environ["DISCO_KERNEL_CACHE"])
+    configured = get_settings().kernel_cache
+    if configured is not None:
+        return configured
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "disco-study" / "kernels"
 

@@ -81,3 +81,17 @@ def test_nothing_refers_outside_the_repository() -> None:
             if bad.search(line):
                 offenders.append(f"{path.relative_to(ROOT)}:{i + 1}: {line.strip()[:80]}")
     assert not offenders, "\n".join(offenders)
+
+
+CODE_PATH = re.compile(
+    r"`((?:sim|policies|study|app|analysis|core|scripts|migrations|examples|tests)/[\w./-]+)`"
+)
+
+
+@pytest.mark.parametrize("page", _markdown_files(), ids=lambda p: p.name)
+def test_named_files_exist(page: Path) -> None:
+    """Every repository path a page names in code quotes is there (placeholders in capitals)."""
+    for name in CODE_PATH.findall(page.read_text(encoding="utf-8")):
+        if any(part.isupper() for part in re.split(r"[-./]", name)):
+            continue  # a pattern such as policies/checkpoints/TASK-diffusion.pt
+        assert (ROOT / name).exists(), f"{page.name} names {name}, which does not exist"

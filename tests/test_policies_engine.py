@@ -20,6 +20,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from core import cbuild
 from policies.diffusion import engine as E
 from policies.diffusion.configuration import DiffusionConfig
 from policies.diffusion.loop import FusedReverseLoop
@@ -63,7 +64,7 @@ def kernels(request: pytest.FixtureRequest, lib: ctypes.CDLL) -> ctypes.CDLL:
 
 
 def test_the_native_build_takes_the_avx512_path_where_the_cpu_has_it(lib: ctypes.CDLL) -> None:
-    has = " avx512f " in f" {E._cpu_flags()} " and E._mode() == "native"
+    has = " avx512f " in f" {cbuild.cpu_flags()} " and E._mode() == "native"
     assert lib.disco_kernel_path() == (b"avx512" if has else b"portable")
 
 
@@ -383,19 +384,6 @@ def test_engine_film_shapes(lib: ctypes.CDLL) -> None:
             engine(x, torch.randn(3, model.unet.film_dim))
 
 
-def test_the_temp_dir_fallback_must_be_private(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: object
-) -> None:
-    monkeypatch.setattr(E.tempfile, "gettempdir", lambda: str(tmp_path))
-    shared = tmp_path / f"disco-study-kernels-{os.getuid()}"
-    shared.mkdir(mode=0o777)
-    shared.chmod(0o777)  # as if another user had made it first, writable by all
-    with pytest.raises(E.EngineError, match="not a private directory"):
-        E._private_temp_dir()
-    shared.chmod(0o700)
-    assert E._private_temp_dir() == shared
-
-
 def test_an_unwritable_cache_falls_back_to_a_temp_dir(
     monkeypatch: pytest.MonkeyPatch, tmp_path: object
 ) -> None:
@@ -631,7 +619,7 @@ def test_fused_loop_is_a_snapshot_and_refresh_rebuilds_it(lib: ctypes.CDLL) -> N
 def test_the_portable_build_runs_the_narrower_loop_vectors(kernels: ctypes.CDLL) -> None:
     """Native AVX-512 builds use 16 lanes; the portable build takes the 8-lane tiles (4 without
     AVX), so the paths CPUs without AVX-512 compile are the ones the forward tests compare."""
-    flags = f" {E._cpu_flags()} "
+    flags = f" {cbuild.cpu_flags()} "
     lanes = kernels.disco_loop_vector_lanes()
     if kernels.disco_kernel_path() == b"avx512":
         assert lanes == 16

@@ -8,10 +8,10 @@ its matmul rate. This engine keeps every activation channels-last, ``(B, C, 1, L
 machine's matmul rate, and does GroupNorm → Mish → FiLM / + residual in one C call per block
 (:file:`kernels.c`).
 
-The C source is compiled at first use with the system's C compiler (``$CC``, else ``cc``),
-``-O3 -march=native``, into a per-user cache (``$DISCO_KERNEL_CACHE``, else
-``$XDG_CACHE_HOME/disco-study/kernels``), keyed by the source, the flags, the compiler's
-version and the CPU's feature flags — so a cache shared between different machines never
+The C sources are compiled at first use with the system's C compiler (``$CC``, else ``cc``),
+``-O3 -march=native -ffast-math`` (compile only, never at link), into the per-user kernel
+cache by :mod:`core.cbuild`, keyed by the sources, the flags, the compiler's version and what
+``-march=native`` resolves to on this CPU — so a cache shared between different machines never
 hands one a library built for another. Nothing is downloaded. Without a compiler (or with
 ``DISCO_FUSED_KERNELS=0``) :func:`load_kernels` returns None, says why in
 :func:`kernel_status`, and the sampler keeps the TorchScript path: same samples, slower.
@@ -28,14 +28,8 @@ shapes); Mish's exponential is a degree-6 polynomial with relative error < 2e-7.
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
 import platform
-import shlex
-import shutil
-import stat
 import subprocess
-import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from core import cbuild
 from core.settings import SettingsError, env_name, get_settings
 from policies.diffusion.modeling import (
     ConditionalResidualBlock1D,
@@ -55,6 +50,9 @@ SOURCE = Path(__file__).with_name("kernels.c")
 #: Every C source of the library: the fused kernels, and the batch-1 reverse loop built on them
 #: (:mod:`policies.diffusion.loop`).
 SOURCES: tuple[Path, ...] = (SOURCE, Path(__file__).with_name("loop.c"))
+LIBRARY = "disco_kernels"  # the cached file's name: disco_kernels_<key>.so
+#: Link flags: never -ffast-math here (it would turn on flush-to-zero process-wide).
+LINK_FLAGS = ("-lm",)
 CL = torch.channels_last
 MAX_CHANNELS = 4096  # DISCO_MAX_CHANNELS in kernels.c
 _LOCK = threading.Lock()
@@ -66,6 +64,7 @@ class EngineError(RuntimeError):
 
 
 def _flags() -> list[str]:
+    """Compile flags (compile only: :mod:`core.cbuild` links with :data:`LINK_FLAGS`)."""
     flags = ["-O3", "-march=native", "-ffast-math", "-fPIC"]
     if platform.machine() in ("x86_64", "AMD64"):
         # 16-wide AVX-512 where the CPU has it (GCC defaults to 256-bit vectors there)
@@ -85,60 +84,6 @@ def _mode() -> str:
         raise EngineError(str(exc)) from None
 
 
-def _cpu_flags() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return line
-    except OSError:
-        pass
-    return platform.processor()
-
-
-def cache_dir() -> Path:
-    """Where compiled kernels are kept (``$DISCO_KERNEL_CACHE`` overrides)."""
-    configured = get_settings().kernel_cache
-    if configured is not None:
-        return configured
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "disco-study" / "kernels"
-
-
-def _private_temp_dir() -> Path:
-    """A per-user temp dir for the kernels that no one else can have planted a library in."""
-    uid = os.getuid() if hasattr(os, "getuid") else None
-    path = Path(tempfile.gettempdir()) / f"disco-study-kernels-{uid if uid is not None else 'u'}"
-    path.mkdir(mode=0o700, exist_ok=True)
-    st = os.lstat(path)
-    if (
-        not stat.S_ISDIR(st.st_mode)
-        or (uid is not None and st.st_uid != uid)
-        or (st.st_mode & (stat.S_IWGRP | stat.S_IWOTH))
-    ):
-        raise EngineError(f"{path} is not a private directory of this user: not using it")
-    return path
-
-
-def _compile(cc: list[str], out: Path) -> None:
-    """Compile :data:`SOURCES` into ``out`` atomically (concurrent workers may race here)."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-        objs = [Path(tmp) / f"{src.stem}.o" for src in SOURCES]
-        lib = Path(tmp) / "k.so"
-        # -ffast-math only when compiling: linking with it would add crtfastmath.o, which turns
-        # on flush-to-zero for the whole process when the library is loaded.
-        cmds = [
-            [*cc, *_flags(), "-c", str(src), "-o", str(obj)]
-            for src, obj in zip(SOURCES, objs, strict=True)
-        ]
-        cmds.append([*cc, "-shared", *map(str, objs), "-o", str(lib), "-lm"])
-        for cmd in cmds:
-            done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-            if done.returncode != 0:
-                raise EngineError(f"{' '.join(cmd)} failed: {done.stderr.strip()[:500]}")
-        os.replace(lib, out)
-
-
 def load_kernels() -> ctypes.CDLL | None:
     """The compiled kernel library (built and cached on first use), or None if unavailable."""
     with _LOCK:
@@ -148,44 +93,8 @@ def load_kernels() -> ctypes.CDLL | None:
         try:
             if _mode() == "off":
                 raise EngineError(f"disabled by {env_name('fused_kernels')}")
-            if os.environ.get("CC"):
-                cc = shlex.split(os.environ["CC"])  # may carry arguments ("ccache gcc")
-                exe = shutil.which(cc[0]) if cc else None
-                if exe is None:
-                    raise EngineError(f"CC={os.environ['CC']} is not an executable")
-                cc[0] = exe
-            else:
-                exe = shutil.which("cc") or shutil.which("gcc")
-                if exe is None:
-                    raise EngineError("no C compiler (install gcc, or set CC)")
-                cc = [exe]
-            version = subprocess.run(
-                [*cc, "--version"], capture_output=True, text=True, timeout=30
-            ).stdout
-            # what -march=native resolves to (GCC), beside /proc/cpuinfo's flags: the key must
-            # differ between CPUs that the library may not run on
-            target = subprocess.run(
-                [*cc, "-march=native", "-Q", "--help=target"],
-                capture_output=True,
-                text=True,
-                timeout=30,
-            ).stdout
-            parts = [*(src.read_text() for src in SOURCES), " ".join(_flags()), version]
-            parts += [target, _cpu_flags()]
-            key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
-            path = cache_dir() / f"disco_kernels_{key}.so"
-            if not path.is_file():
-                try:
-                    _compile(cc, path)
-                except OSError:  # an unwritable cache (read-only home): a private temp dir
-                    path = _private_temp_dir() / path.name
-                    if not path.is_file():
-                        _compile(cc, path)
-            try:
-                lib = ctypes.CDLL(str(path))
-            except OSError:  # a damaged cache file (a full disk, say): build it again, once
-                _compile(cc, path)
-                lib = ctypes.CDLL(str(path))
+            lib = cbuild.load_library(LIBRARY, SOURCES, _flags(), LINK_FLAGS)
+            path = lib._name
             fn = lib.disco_group_norm_mish
             i64, p = ctypes.c_int64, ctypes.c_void_p
             fn.argtypes = [p, p, i64, i64, i64, i64, ctypes.c_float, p, p, p, p, i64, p]

@@ -226,15 +226,23 @@ def test_ctrl_c_is_the_servers_and_sigterm_ends_the_trial_with_its_frames() -> N
     proc.wait_ready()
     assert proc.pid is not None
     pid = proc.pid
-    signals = [
-        threading.Timer(0.4, os.kill, args=(pid, signal.SIGINT)),
-        threading.Timer(0.9, os.kill, args=(pid, signal.SIGTERM)),
-    ]
-    for t in signals:
-        t.start()
-    result = proc.run(_plan(time_limit_s=30.0), TrialControl())
+    sent: dict[str, int] = {}
+
+    def signal_on_frames(frame: int, *_: object) -> None:
+        # Signals keyed to the trial's own frames, not wall time, so a slow start cannot move
+        # them: SIGINT after frame 3 (ignored by the child), SIGTERM after frame 8 (ends it).
+        if frame >= 3 and "int" not in sent:
+            sent["int"] = frame
+            os.kill(pid, signal.SIGINT)
+        if frame >= 8 and "term" not in sent:
+            sent["term"] = frame
+            os.kill(pid, signal.SIGTERM)
+
+    result = proc.run(_plan(time_limit_s=30.0), TrialControl(), on_frame=signal_on_frames)
     assert result.status == "aborted" and result.abort_reason == "aborted"
-    assert 7 <= result.frames.n <= 15  # SIGINT ignored, SIGTERM stopped it at the next period
+    # SIGINT was ignored (the trial ran past it), SIGTERM stopped it within a second (the
+    # parent sees frames a little after the child ran them).
+    assert sent["term"] < result.frames.n <= sent["term"] + 10, (sent, result.frames.n)
 
 
 def test_a_stale_mirror_reads_as_no_input() -> None:

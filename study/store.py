@@ -185,12 +185,3 @@ def add_participant(
             )
         )
         return Credentials(p.id, study_id, code, token)
-
-
-def participant_by_token(engine: Engine, token: str) -> Participant:
-    """The participant holding ``token``; :class:`NotFoundError` for an unknown token."""
-    with transaction(engine) as db:
-        p = db.scalar(select(Participant).where(Participant.token_hash == hash_token(token)))
-        if p is None:
-            raise NotFoundError("unknown access token")
-        return p

@@ -212,13 +212,6 @@ def clamp_orientation(r: np.ndarray, max_tilt: float, max_yaw: float) -> np.ndar
     return orthonormalize(r)
 
 
-def rotation_matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """Quaternion (w, x, y, z) of a rotation matrix."""
-    q = np.empty(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(r, dtype=np.float64).reshape(9))
-    return q
-
-
 def yaw_quat(yaw: float) -> np.ndarray:
     """Quaternion (w, x, y, z) of a rotation by ``yaw`` about world z."""
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])

@@ -22,7 +22,7 @@ import tempfile
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -90,8 +90,9 @@ def execute_job(job: CellJob) -> dict[str, Any]:
 def cost_rank(job: CellJob) -> tuple[int, float]:
     """Sort key, most expensive first: DiSCo by γ (denoiser steps), then State-Based, then none.
 
-    A measured ranking on the intersection: DiSCo γ = 1 costs ~3x γ = 0.3, which costs a bit
-    less than the State-Based Copilot's per-frame small network; No Copilot is nearly free.
+    A measured ranking on the intersection: DiSCo γ = 1 costs several times γ = 0.3, which costs
+    a bit less than the State-Based Copilot's per-frame small network; No Copilot is nearly free
+    (docs/performance.md, ``disco compare`` wall time).
     """
     kind = job.copilot["kind"]
     if kind == "disco":
@@ -251,11 +252,6 @@ def _run_ray(
     finally:
         if started_here:
             ray.shutdown()
-
-
-def job_dict(job: CellJob) -> dict[str, Any]:
-    """The job as a plain dict (for manifests)."""
-    return asdict(job)
 
 
 def file_sha256(path: str | Path) -> str:

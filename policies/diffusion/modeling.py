@@ -18,8 +18,8 @@ levels or min-SNR weighted (``loss_weighting``).
 
 Because the condition depends only on the level and the observations — never on the noisy
 sample — the network is split into :meth:`ConditionalUnet1D.film` (condition → every block's
-scale and bias, one matrix product) and :meth:`ConditionalUnet1D.denoise` (sample + FiLM →
-ε). ``forward`` is exactly ``denoise(x, film(condition(k, obs)))``; the sampler computes the
+scale and bias, one matrix product) and its ``body`` (sample + FiLM → ε).
+``forward`` is exactly ``body(x, film(condition(k, obs)))``; the sampler computes the
 FiLM parameters of all levels of a plan in one batched call before its loop.
 """
 
@@ -61,13 +61,13 @@ def mish(x: torch.Tensor) -> torch.Tensor:
     exponential.
 
     ``tanh(log(1 + eˣ)) = n / (n + 2)`` with ``n = eˣ (eˣ + 2)``, so inference needs one
-    ``exp`` and three vectorised arithmetic passes instead of ATen's scalar-loop Mish kernel:
-    measured 1.2 vs 2.1 ms on a (500, 64, 16) tensor, one thread — Mish had been 35 % of the
-    denoiser's time in batched evaluation. It agrees with ``F.mish`` to 1e-6 (tested); ``x`` is
+    ``exp`` and three vectorised arithmetic passes instead of ATen's scalar-loop Mish kernel
+    (measured faster on a batched evaluation's tensors, one thread, where Mish had been a large
+    share of the denoiser's time). It agrees with ``F.mish`` to 1e-6 (tested); ``x`` is
     clamped at 20 inside the exponential (``n / (n + 2)`` is 1 in float32 there) so nothing
     overflows. Below 4,096 elements (a live plan, batch 1) ATen's in-place kernel is faster and
-    is used (measured: 1,024 elements 11.0 vs 5.0 µs — five small ops cost more than one; 8,192:
-    19 vs 35 µs). TorchScript compiles this function, so the threshold is a literal.
+    is used (measured: there five small ops cost more than one; docs/history.md, "Inference
+    speed"). TorchScript compiles this function, so the threshold is a literal.
     """
     if torch.is_grad_enabled():
         return F.mish(x)
@@ -253,10 +253,6 @@ class ConditionalUnet1D(nn.Module):
         weight = torch.cat([b.film.weight for b in blocks], dim=0)
         bias = torch.cat([b.film.bias for b in blocks], dim=0)
         return F.linear(F.mish(cond), weight, bias).unsqueeze(-1)
-
-    def denoise(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
-        """ε for samples ``x`` (B, P, A) given precomputed FiLM parameters ``film`` (B, F, 1)."""
-        return self.body(x, film)
 
     def forward(self, x: torch.Tensor, k: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         """ε for ``x`` (B, P, A) at levels ``k`` (B,) given observations ``global_cond`` (B, G)."""

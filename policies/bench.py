@@ -101,8 +101,9 @@ def _time(fn: Callable[[], Any], n: int, warm: int = 5) -> list[float]:
 def _time_interleaved(fns: Sequence[Callable[[], Any]], n: int, warm: int = 2) -> list[list[float]]:
     """Times of each of ``fns`` run in turn ``n`` times (ms), so drift hits all of them alike.
 
-    The machines we measure on change speed by up to a third within minutes; timing one recipe
-    after the other let that drift into their ratio (peer ratios 1.6–3.6 on one machine).
+    The shared machines we measure on change speed within minutes; timing one recipe after the
+    other let that drift into their ratio (measured: the peer ratio varied widely between runs
+    on one machine; docs/performance.md, ``disco bench copilot``).
     """
     for _ in range(warm):
         for fn in fns:

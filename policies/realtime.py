@@ -119,11 +119,11 @@ class WallClockScheduler:
     the worker put itself under ``SCHED_FIFO`` at that priority before its next plan. Why: the
     worker holds the interpreter lock (and this scheduler's lock) between its C calls, and a
     worker at normal priority preempted there by other programs — a participant's browser —
-    made a real-time control loop in the same process wait for it: single periods 27–401 ms
-    late in 9 of 26 `disco bench web --copilot disco` runs; alternating 4 + 4 runs, max 198 ms
-    at normal priority against 0.39 ms with the worker at ``SCHED_FIFO`` 8 (README, "The live
-    reverse loop in C"). A plan takes a few ms of one core (the fused C loop), so a real-time
-    worker costs the other programs little. ``obtained`` says what it runs at.
+    made a real-time control loop in the same process wait for it (measured with ``disco bench
+    web --copilot disco``: single periods came far later with the worker at normal priority than
+    with it under ``SCHED_FIFO``; docs/history.md, "The live loop"). A plan is short work for
+    one core (the fused C loop), so a real-time worker costs the other programs little.
+    ``obtained`` says what it runs at.
     """
 
     def __init__(self, planner: Planner, priority: int = 0) -> None:

@@ -43,17 +43,17 @@ from policies.diffusion.modeling import DiffusionModel, UnetBody
 from policies.schedule import ddpm_step, q_sample_scalar
 
 #: Batch size from which oneDNN (mkldnn) convolutions beat ATen's im2col path on these
-#: sequence lengths (measured on the 2-core CPU: batch 2: 17 vs 44 ms, 12: 71 vs 76, 16: 434
-#: vs 104 for a 30-step plan of the default network, 1 thread).
+#: sequence lengths (measured on a 30-step plan of the default network, one thread: ATen's path
+#: is faster for small batches, oneDNN far faster for large ones; docs/performance.md).
 MKLDNN_MIN_BATCH = 12
 
 #: Batch size from which a fast sampler runs its body on the channels-last engine with fused
-#: kernels (:mod:`policies.diffusion.engine`) instead of the frozen TorchScript loop. Measured
-#: (intersection network, 30-step plan, one thread): batch 4: 18 vs 30 ms, 64: 110 vs 190 ms,
-#: 500: 0.71 vs 1.1 s. A batch-1 plan (a live copilot) takes the fused reverse loop instead
-#: (:mod:`policies.diffusion.loop`): one C call for the whole plan, which holds no interpreter
-#: lock — the engine, stepped from Python, would hold it between its operations, and the study's
-#: control loop shares that lock with its copilot's planning thread.
+#: kernels (:mod:`policies.diffusion.engine`) instead of the frozen TorchScript loop (measured
+#: on the intersection network, 30-step plan, one thread: faster at every batch size from 2;
+#: docs/performance.md, ``disco bench sweep``). A batch-1 plan (a live copilot) takes the fused
+#: reverse loop instead (:mod:`policies.diffusion.loop`): one C call for the whole plan, which
+#: holds no interpreter lock — the engine, stepped from Python, would hold it between its
+#: operations, and the study's control loop shares that lock with its copilot's planning thread.
 ENGINE_MIN_BATCH = 2
 
 
@@ -246,9 +246,9 @@ class Sampler:
             was_training = unet.training
             unet.eval()
             with torch.no_grad(), warnings.catch_warnings():
-                # TorchScript is deprecated in favour of torch.compile, which needs ~40 s to
-                # compile a U-Net on these CPUs and was not faster than frozen TorchScript
-                # (1.5 vs 1.4 ms for a 1.3 M-parameter U-Net); it still works in torch 2.13.
+                # TorchScript is deprecated in favour of torch.compile, which takes long to
+                # compile a U-Net on a CPU and was not faster than frozen TorchScript here
+                # (docs/history.md, "Inference speed"); it still works in torch 2.13.
                 warnings.simplefilter("ignore", DeprecationWarning)
                 self._body = torch.jit.freeze(torch.jit.script(unet.body))
                 self._loop = torch.jit.freeze(torch.jit.script(ReverseLoop(unet.body).eval()))

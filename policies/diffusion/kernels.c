@@ -54,8 +54,8 @@ static inline float mish(float x) {
 /* Mish of 16 floats with AVX-512: the same reduction and polynomial as exp_small (evaluated by
  * Estrin's scheme), 2^n by scalef (no exponent-bit arithmetic), and Mish as x n / (n + 2) with
  * n = e (e + 2) and one Newton step on rcp14 — relative error a few ulp for every x (the form
- * x - 2x / (n + 2) cancels for negative x). About 30 % fewer cycles than what the compiler
- * makes of mish() (measured on this form: 4.8-5.0 vs 6.6-7.0 ns per 16 floats). */
+ * x - 2x / (n + 2) cancels for negative x). Measured: fewer cycles than what the compiler
+ * makes of mish(). */
 static inline __m512 mish16(__m512 x) {
   const __m512 one = _mm512_set1_ps(1.0f), two = _mm512_set1_ps(2.0f);
   /* xm = max(-100, x) keeps a NaN (maxps returns its second operand then); below -100 Mish
@@ -119,8 +119,8 @@ static inline __attribute__((always_inline)) void row(
   /* Per group, relative to the mean m0 of the shifts: the mean and variance of x - m0 from the
    * per-channel sums and dc = x0[c] - m0. m0 is near the group mean ((m0 - mean)^2 <= L var),
    * so the variance does not cancel; each channel's share is divided by n before it is
-   * summed, so float overflows only where the variance itself would (double here was 60 %
-   * slower for the whole kernel). */
+   * summed, so float overflows only where the variance itself would (double here made the whole
+   * kernel measurably slower). */
   const float inv_n = 1.0f / (float)(cg * L), inv_cg = 1.0f / (float)cg;
   for (int64_t g = 0; g < G; ++g) {
     const int64_t c0 = g * cg;

@@ -24,7 +24,7 @@ int disco_group_norm_mish(float *y, const float *x, int64_t B, int64_t L, int64_
                           int64_t film_stride, const float *res); /* kernels.c */
 
 /* The vector: as wide as the target's registers (GCC splits a wider generic vector through the
- * stack: measured 15x slower for a 64-byte vector on an AVX2 target). ACC is how many vector
+ * stack: measured far slower for a 64-byte vector on an AVX2 target; docs/history.md). ACC is how many vector
  * accumulators a convolution tile keeps in registers beside its weight vectors (32 registers
  * with AVX-512, 16 otherwise). DISCO_PORTABLE (the test build of the plain paths) takes the
  * 8-lane AVX code where the CPU has it, so the narrower tiles are tested on AVX-512 machines too. */

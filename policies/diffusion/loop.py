@@ -1,9 +1,9 @@
 """The reverse loop of a live (batch-1) plan as one C call: :class:`FusedReverseLoop`.
 
 Why: a live plan runs one episode through 30–100 network forwards of a few MFLOP each. At that
-size a forward is mostly per-operation overhead — the frozen TorchScript loop spent about 0.35
-ms per forward of the (32, 64) U-Net, the channels-last engine 0.24 ms, of which the
-convolutions' arithmetic is a fraction — and the engine, stepped from Python, holds the
+size a forward is mostly per-operation overhead — in both the frozen TorchScript loop and the
+channels-last engine the convolutions' arithmetic was a fraction of a forward's measured time
+(docs/history.md, "Inference speed") — and the engine, stepped from Python, holds the
 interpreter lock between its operations, the lock the study's control loop needs every frame.
 :file:`loop.c` runs the whole plan (every forward, the DDPM steps and the RePaint inpainting
 between them) over a flat list of operations built here once per weight set, with hand-tiled

@@ -20,12 +20,12 @@ offer and accepts the browser with what the upstream selected. Frames are relaye
 (binary stays binary, text stays text); when either side closes, the other is closed with the same
 code and reason where the protocol allows it.
 
-Process isolation (measured, see the report of issue 6): a same-origin iframe shares the
+Process isolation (measured; docs/history.md, "The live loop"): a same-origin iframe shares the
 participant page's main thread, and with software WebGL (headless Chromium, SwiftShader) viser's
-rendering starved the page's input loop to 1-5 messages/s while poses streamed at 10 Hz. The
-viewer served from *another origin* (another port or host name of the same app) with
-``Origin-Agent-Cluster: ?1`` — which these responses send — gets its own renderer process and the
-page kept ~100 messages/s. So embed ``{prefix}/{token}/`` from a second origin when you can; the
+rendering starved the page's input loop while poses streamed at 10 Hz. The viewer served from
+*another origin* (another port or host name of the same app) with ``Origin-Agent-Cluster: ?1`` —
+which these responses send — gets its own renderer process and the page kept its full input
+rate. So embed ``{prefix}/{token}/`` from a second origin when you can; the
 token check is the same either way.
 
 ``resolve(token)`` returns the port of that token's live viewer or ``None``: HTTP requests get

@@ -483,7 +483,7 @@ def freeze_heap() -> None:
     """Collect once, then move every object alive now (torch, MuJoCo, viser, the imports) to
     the collector's permanent generation: a full collection then walks only what trials and
     requests allocate. Measured with ``disco bench web``: full collections of the warmed-up
-    heap took up to ~230 ms and were the worst stalls of the 10 Hz loop."""
+    heap were the worst stalls of the 10 Hz loop (docs/history.md, "The live loop")."""
     gc.collect()
     gc.freeze()
 

@@ -3,7 +3,7 @@ C library once (building it on the machine's first run).
 
 Trial processes fork from that server and inherit the loaded library, so a trial's process does
 not run the C compiler twice to find its cached build (``policies.diffusion.engine`` keys the
-cache by the compiler's version and target) — 25 ms and, for a moment, the compiler's memory,
+cache by the compiler's version and target) — time and, for a moment, the compiler's memory,
 per trial.
 """
 

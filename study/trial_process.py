@@ -2,14 +2,14 @@
 
 Why: in the web server the loop thread shares one interpreter lock with uvicorn, the viser
 servers and the websocket proxy, and on a small machine the participant's headless browser
-competes for the cores. Measured on our 2-core machine with the browser running, a 10 Hz
-``time.sleep`` loop missed its period by 36–274 ms at p99 in a normal process, 74 ms at nice
--10 and 0.08 ms under ``SCHED_FIFO``; a ``SCHED_FIFO`` thread *inside* the server still reached
-1.6–5.6 ms at p99 (max 22 ms) waiting for the lock. So the loop runs in a child process (its
-own interpreter lock) and, once the copilot's planner thread and torch's worker pool exist at
-normal priority, raises its own thread to ``SCHED_FIFO`` (needs root, ``CAP_SYS_NICE`` or an
-rtprio limit; otherwise it stays at normal priority and says so in
-:attr:`TrialProcess.priority`).
+competes for the cores. Measured on a small machine with the browser running: a 10 Hz
+``time.sleep`` loop in a normal process (or at a negative nice) missed its period by far more
+than one under ``SCHED_FIFO``, and a ``SCHED_FIFO`` thread *inside* the server still waited
+for the lock (docs/history.md, "The live loop"; docs/performance.md, ``disco bench web``). So
+the loop runs in a child process (its own interpreter lock) and, once the copilot's planner
+thread and torch's worker pool exist at normal priority, raises its own thread to
+``SCHED_FIFO`` (needs root, ``CAP_SYS_NICE`` or an rtprio limit; otherwise it stays at normal
+priority and says so in :attr:`TrialProcess.priority`).
 
 The parent keeps everything else: the database, the session state machine, the input channel and
 the viewer. The child gets the :class:`~study.runner.TrialPlan`, builds the copilot and the
@@ -24,8 +24,8 @@ environment, and runs :func:`study.runner.run_trial` with
 * an abort flag the parent sets from the :class:`~study.runner.TrialControl`.
 
 Children fork from a ``forkserver`` that has imported the simulator, torch and the copilots once,
-so a trial's child is ready in ~0.3 s for No Copilot (~1.6 s with DiSCo's checkpoint and
-warm-up). A child that dies mid-trial is a :class:`TrialProcessError` (the trial is then
+so a trial's child does not import them again (it still loads a DiSCo checkpoint and warms
+the planner up). A child that dies mid-trial is a :class:`TrialProcessError` (the trial is then
 recorded as aborted with that error).
 """
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Rebuild the shipped demos and checkpoints (policies/checkpoints/) exactly as committed.
-# Demos are not committed (they are large and reproducible within one install; README
-# "Reproducing a demo file"); each checkpoint records the sha256 of the demo file it was trained
+# Demos are not committed (they are large and reproducible within one install; docs/tasks.md,
+# "Demonstrations"); each checkpoint records the sha256 of the demo file it was trained
 # on, the seed, the steps, the final loss and the numeric libraries' versions.
 # Learning rate: the config default (1e-3 since the (32, 64) U-Net; see configuration.py).
 set -euo pipefail
@@ -11,19 +11,18 @@ PYTHON=${PYTHON:-.venv/bin/python}
 declare -A EPISODES=([intersection]=400 [block-choice]=4800 [drawers]=960)
 # Executed-action noise of the demos (DART-style state diversity; labels stay the expert's):
 # 0.25 on the intersection and Block Choice, where the corrupted pilot drives far from the
-# expert's path (with 0.1, DiSCo at beta = 0 crashed in 56 % of corrupted intersection episodes,
-# and on Block Choice it stalled in 25 %; README "Where the copilots stand").
+# expert's path (with 0.1, DiSCo at beta = 0 often crashed in corrupted intersection episodes
+# and stalled on Block Choice; figures in docs/results.md and docs/history.md).
 declare -A NOISE=([intersection]=0.25 [block-choice]=0.25 [drawers]=0.1)
 declare -A DIFFUSION_STEPS=([intersection]=8000 [block-choice]=40000 [drawers]=10000)
 # The arm tasks' diffusion networks predict the clean window x0 instead of the noise: with the
-# epsilon target their autonomous policies stayed far below the bars (Block Choice 0.15, Drawers
-# 0.30), with x0, six / three times the demos and (Block Choice) 40,000 steps they meet them
-# (README "Where the copilots stand"). The intersection keeps the paper's epsilon.
+# epsilon target their autonomous policies stayed far below the bars; with x0, six / three times
+# the demos and (Block Choice) 40,000 steps they meet them (figures in docs/results.md). The intersection keeps the paper's epsilon.
 declare -A DIFFUSION_SET=([intersection]="" [block-choice]="prediction_type=sample" [drawers]="prediction_type=sample")
 STATE_STEPS=${STATE_STEPS:-4000}
 # The arm tasks' epsilon alternatives (policies/checkpoints/epsilon/): the diffusion checkpoints
 # shipped before x0, on fewer demos; DiSCo repairs a corrupted pilot more with them and their
-# autonomous policies miss the bars (README "Where the copilots stand").
+# autonomous policies miss the bars (docs/copilots.md, "The ε alternatives"; docs/results.md).
 declare -A EPSILON_EPISODES=([block-choice]=800 [drawers]=320)
 declare -A EPSILON_STEPS=([block-choice]=20000 [drawers]=10000)
 

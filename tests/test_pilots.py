@@ -62,8 +62,9 @@ def test_evaluation_is_reproducible_and_records_its_settings() -> None:
 
 
 def test_corrupted_pilot_succeeds_markedly_less_on_drawers() -> None:
-    # Measured (seed 0, 12 episodes): clean 1.00, corrupted 0.08. Block Choice shows no such gap
-    # with the default arm human model (gain 0.4): its corrupted pilot still succeeds.
+    # Measured at seed 0: the clean pilot always succeeds and the corrupted one rarely does, so a
+    # gap of 0.5 leaves a wide margin. Block Choice shows no such gap with the default arm human
+    # model (gain 0.4): its corrupted pilot still succeeds.
     clean = evaluate("drawers", pilot="clean", episodes=4, seed=0)
     corrupted = evaluate("drawers", pilot="corrupted", episodes=8, seed=0)
     assert clean["success_rate"] == 1.0

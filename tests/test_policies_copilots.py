@@ -178,7 +178,7 @@ def test_virtual_clock_plays_each_plan_from_t_plus_d_by_absolute_frame(
 
 
 def test_autonomous_with_no_delay_never_executes_the_user(disco_ckpt: Checkpoint) -> None:
-    # gamma 1, rho 0, beta 0 and D = 0 is the autonomous policy the README's bars are judged on:
+    # gamma 1, rho 0, beta 0 and D = 0 is the autonomous policy the success bars are judged on:
     # with D > 0 the warm-up frames execute the pilot's action, which can tell the policy the goal.
     def run(user_seed: int, delay: int) -> np.ndarray:
         cop = _disco(disco_ckpt, gamma=1.0, rho=0.0, beta=0.0, inference_delay=delay, seed=3)

@@ -428,7 +428,7 @@ def _recipe() -> dict[str, dict[str, str]]:
 @pytest.mark.parametrize("task", ["intersection", "block-choice", "drawers"])
 def test_shipped_checkpoints_were_made_by_the_committed_recipe(task: str) -> None:
     # A recipe change in make_checkpoints.sh without retrained checkpoints (or the reverse)
-    # would leave the README's "made by this command" untrue.
+    # would leave docs/copilots.md's "made by scripts/make_checkpoints.sh" untrue.
     from policies.checkpoint import default_checkpoint_path
 
     recipe = _recipe()

@@ -55,9 +55,6 @@ BOT_COLUMNS: tuple[str, ...] = ("is_bot", "synthetic")
 #: The trial status that is analysed; every other status (e.g. "aborted") is excluded and counted.
 COMPLETED_STATUS = "completed"
 
-#: Outcome labels of the contract.
-OUTCOMES: tuple[str, ...] = ("success", "wrong", "crash", "timeout")
-
 #: The three tasks of the study, in the order the paper reports them.
 TASK_ORDER: tuple[str, ...] = ("intersection", "block-choice", "drawers")
 

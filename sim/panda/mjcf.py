@@ -45,7 +45,6 @@ from sim.scene import Geom
 ARM_JOINTS: tuple[str, ...] = tuple(f"robot:panda0_joint{i}" for i in range(1, 8))
 FINGER_JOINTS: tuple[str, str] = ("robot:panda0_finger_joint1", "robot:panda0_finger_joint2")
 FINGER_BODIES: tuple[str, str] = ("panda0_leftfinger", "panda0_rightfinger")
-HAND_BODY = "panda0_link7"
 EE_SITE = "end_effector"
 ROBOT_PREFIX = "panda0_"
 FINGER_OPEN = 0.04  # finger joint range is [0, 0.04] m each; 0 = closed

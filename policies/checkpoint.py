@@ -173,7 +173,7 @@ def default_checkpoint_path(task: str, policy: str) -> Path:
     """Where the checkpoint of ``policy`` for ``task`` lives unless told otherwise.
 
     ``$DISCO_CHECKPOINT_DIR/<task>-<policy>.pt`` when that variable is set, else the checkpoint
-    shipped in the package (``policies/checkpoints/``), made by the commands in the README.
+    shipped in the package (``policies/checkpoints/``), made by ``scripts/make_checkpoints.sh``.
     """
     base = get_settings().checkpoint_dir
     return (base or SHIPPED_DIR) / f"{task}-{policy}.pt"

@@ -69,7 +69,7 @@ from policies.realtime import (
 )
 from policies.sampler import PlanNoise
 from sim.actions import sanitize_action
-from sim.tasks import UnknownTaskError, task_spec
+from sim.tasks import ARM_DISCO, UnknownTaskError, task_spec
 
 #: The real-time settings of every DiSCo preset, on every task: a plan is released one frame
 #: after it is requested (virtual-clock delay D = 1) and a new one is requested every frame. The
@@ -157,13 +157,13 @@ def hybrid_seed(
 @dataclass(frozen=True)
 class CopilotConfig:
     """How a copilot behaves. A task's settings come from :meth:`preset` (the task registry,
-    :mod:`sim.tasks`); the field defaults only serve direct construction (tests, benchmarks)."""
+    :mod:`sim.tasks`); the field defaults, the arm tasks' preset, serve direct construction."""
 
     kind: CopilotKind = "disco"
-    gamma: float = 0.3  # diffusion ratio γ = k_sw / K
-    rho: float = 1.0  # inpainting ratio ρ = k_ip / k_sw (DiSCo only)
-    beta: float = 0.3  # blending ratio β (1 = the user's action)
-    seeding: Seeding = "user"
+    gamma: float = ARM_DISCO.gamma  # diffusion ratio γ = k_sw / K
+    rho: float = ARM_DISCO.rho  # inpainting ratio ρ = k_ip / k_sw (DiSCo only)
+    beta: float = ARM_DISCO.beta  # blending ratio β (1 = the user's action)
+    seeding: Seeding = ARM_DISCO.seeding
     replan_interval: int | None = None  # frames between plan requests; None → O
     inference_delay: int | None = None  # virtual-clock delay D in frames; None → checkpoint's
     seed: int = 0

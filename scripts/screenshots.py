@@ -1,4 +1,4 @@
-"""Take the README's two pictures: a participant in a Block Choice trial, and the admin live page.
+"""The README's two pictures: a participant in a Block Choice trial and the admin live page.
 
     .venv/bin/python scripts/screenshots.py [--out docs/images]
 

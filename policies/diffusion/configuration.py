@@ -75,8 +75,7 @@ class DiffusionConfig:
     # training (Diffusion Policy's recipe)
     batch_size: int = 256
     # 1e-4 is Diffusion Policy's rate for its 256-1024-wide U-Net; it left this (32, 64) net
-    # under-trained (intersection, 6000 steps: loss 0.051, chunks no better than holding the
-    # last action). 1e-3, 8000 steps: loss 0.031 and 90 % autonomous any-goal (README).
+    # under-trained on the intersection, where 1e-3 trained it (docs/history.md).
     lr: float = 1e-3
     adam_betas: tuple[float, float] = (0.95, 0.999)
     adam_eps: float = 1e-8

@@ -142,10 +142,8 @@ def keep_freed_memory() -> bool:
 
     Why: a batched forward allocates and frees MB-sized activations dozens of times; with
     glibc's defaults each comes back from the OS as fresh pages, and their page faults cost
-    more than some of the convolutions (measured at batch 500, intersection network, one
-    thread: about 1,500 minor faults and 24.5–33 ms per forward by default, none and
-    20.4–21.3 ms with this). Process-wide and kept for the process's life; the resident size
-    stays at its peak (unchanged in that measurement, 300 MB). Called when a batched engine is
+    more than some of the convolutions (measured; docs/history.md). Process-wide and kept for
+    the process's life; the resident size stays at its peak. Called when a batched engine is
     built — the live copilot (batch 1) never builds one. Returns whether it took effect (glibc
     only; elsewhere nothing changes).
     """

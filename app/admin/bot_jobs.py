@@ -70,14 +70,19 @@ class BotJobs:
             "--db",
             self.database_url,
         ]
-        job.process = subprocess.Popen(
-            cmd,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            text=True,
-            preexec_fn=lambda: os.nice(10),  # below the live trials
-        )
+        try:
+            job.process = subprocess.Popen(
+                cmd,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                text=True,
+                preexec_fn=lambda: os.nice(10),  # below the live trials
+            )
+        except OSError as exc:
+            # A run that never started is finished, so it does not hold a slot for ever.
+            job.output, job.returncode = f"could not start the bots: {exc}", -1
+            raise StateError(job.output) from None
         threading.Thread(target=self._watch, args=(job,), daemon=True).start()
         return job
 

@@ -346,7 +346,7 @@ def cast_rays_numpy(
     chunk: int = 256,
 ) -> np.ndarray:
     """The brute force: every ray against every ``(S, 4)`` segment, in chunks of ``chunk`` origins
-    (bounded ``(chunk, R, S)`` temporaries). The reference the grid walk reproduces."""
+    (bounded ``(chunk, R, S)`` temporaries). The reference the table lookup reproduces."""
     sx, sy = segments[:, 0], segments[:, 1]
     ex, ey = segments[:, 2], segments[:, 3]
     out = np.empty(dx.shape)

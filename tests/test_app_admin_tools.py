@@ -350,3 +350,20 @@ def test_an_arm_trial_re_simulates_exactly(server: DiscoServer, tmp_path: Path) 
     assert arm, "the arm's links are in the poses"
     moved = [b for b in arm if (data.poses[0][b][0] != data.poses[-1][b][0]).any()]
     assert moved, "the replayed arm moves"
+
+
+def test_a_bot_run_that_cannot_start_frees_its_slot(monkeypatch: pytest.MonkeyPatch) -> None:
+    import subprocess
+
+    from app.admin.bot_jobs import BotJobs
+    from study.errors import StateError
+
+    def no_spawn(*args: object, **kwargs: object) -> None:
+        raise OSError("no such interpreter")
+
+    monkeypatch.setattr(subprocess, "Popen", no_spawn)
+    jobs = BotJobs("sqlite:///:memory:")
+    for _ in range(jobs.max_running + 1):  # each failure is finished, so none holds a slot
+        with pytest.raises(StateError, match="could not start the bots: no such interpreter"):
+            jobs.start(1, 1)
+    assert all(j.returncode == -1 for j in jobs._jobs)

@@ -103,6 +103,16 @@ class Settings(BaseSettings):
             return word
         return value
 
+    @field_validator("sim_kernels", mode="before")
+    @classmethod
+    def _sim_word(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            word = _FUSED_WORDS.get(value.strip().lower())
+            if word not in ("native", "off"):
+                raise ValueError("expected 1 (default) or 0")
+            return word == "native"
+        return value
+
 
 class _GivenSettings(Settings):
     """Settings read from a given mapping only (its values passed as keyword arguments)."""

@@ -135,6 +135,13 @@ def test_settings_read_the_environment_at_call_time(monkeypatch: pytest.MonkeyPa
     monkeypatch.setenv("DISCO_FUSED_KERNELS", "foo")
     with pytest.raises(SettingsError, match=r"DISCO_FUSED_KERNELS='foo': expected 1"):
         get_settings()
+    monkeypatch.delenv("DISCO_FUSED_KERNELS")
+    assert get_settings({"DISCO_SIM_KERNELS": "0"}).sim_kernels is False
+    assert get_settings({"DISCO_SIM_KERNELS": "on"}).sim_kernels is True
+    with pytest.raises(
+        SettingsError, match=r"DISCO_SIM_KERNELS='portable': expected 1 \(default\) or 0"
+    ):
+        get_settings({"DISCO_SIM_KERNELS": "portable"})
     # an explicit mapping is read instead of the process environment
     got = get_settings({"DISCO_ADMIN_PASSWORD": "secret-123", "OTHER": "x"})
     assert got.admin_password is not None and got.admin_password.get_secret_value() == "secret-123"

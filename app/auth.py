@@ -9,11 +9,19 @@
 * Every state-changing admin request carries the session's CSRF token: a hidden ``csrf`` form
   field, or the ``X-CSRF-Token`` header for JSON calls. The login form itself is protected by a
   double-submit cookie.
-* Failed logins are throttled per client address (``max_failures`` per ``window_s``).
+* Logins are throttled per client address: at most ``max_attempts`` per ``window_s`` (a
+  successful login clears its address's count). An attempt is counted, atomically, *before* its
+  password is hashed, so a burst of concurrent logins cannot all slip past the check.
+* At most ``max_verifying`` Argon2id verifications run at once (each holds its memory cost), on
+  the auth's own small thread pool, never on the pool that serves participant routes; a login
+  that finds every slot busy is refused at once (429) instead of queueing.
+* The client address is the socket's peer; forwarded headers count only from the proxies named
+  with ``disco serve --forwarded-allow-ips`` (:mod:`app.http_limits`).
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import secrets
@@ -21,6 +29,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +42,8 @@ PASSWORD_ENV = env_name("admin_password")
 ADMIN_FILE_ENV = env_name("admin_file")
 ADMIN_FILE_NAME = "disco-admin.json"
 MIN_PASSWORD_LEN = 8
+MAX_PASSWORD_LEN = 1024  # longer is refused unhashed (and counted as an attempt)
+MAX_VERIFYING = 2  # concurrent Argon2id verifications (one experimenter logs in at a time)
 
 
 class AuthError(ValueError):
@@ -152,8 +163,13 @@ class AdminSession:
 
 
 @dataclass
-class _Failures:
+class _Attempts:
     times: deque[float] = field(default_factory=deque)
+
+
+class LoginRefused(Exception):
+    """A login turned away before its password is checked (HTTP 429): too many attempts from
+    this address, or every verification slot busy."""
 
 
 class AdminAuth:
@@ -164,42 +180,79 @@ class AdminAuth:
         password_hash: str,
         *,
         idle_s: float = 12 * 3600.0,
-        max_failures: int = 10,
+        max_attempts: int = 10,
         window_s: float = 60.0,
+        max_verifying: int = MAX_VERIFYING,
     ) -> None:
+        if max_verifying < 1:
+            raise ValueError(f"max_verifying must be at least 1, got {max_verifying}")
         self.password_hash = password_hash
         self.idle_s = float(idle_s)
-        self.max_failures = int(max_failures)
+        self.max_attempts = int(max_attempts)
         self.window_s = float(window_s)
+        self.max_verifying = int(max_verifying)
         self._sessions: dict[str, AdminSession] = {}
-        self._failures: dict[str, _Failures] = {}
+        self._attempts: dict[str, _Attempts] = {}
         self._lock = threading.Lock()
+        self._slots = threading.BoundedSemaphore(self.max_verifying)
+        # one worker per slot: a login that holds a slot never waits for a thread
+        self._pool = ThreadPoolExecutor(self.max_verifying, thread_name_prefix="disco-argon2")
+        self._verifying = 0
+        self.peak_verifying = 0  # the most verifications seen running at once
 
-    def throttled(self, client: str) -> bool:
-        """Whether ``client`` has failed too often recently."""
+    def _admit(self, client: str) -> None:
+        """Count an attempt by ``client`` and take a verification slot, in one step; raises
+        :class:`LoginRefused` (nothing counted, no slot taken) when throttled or busy."""
         now = time.monotonic()
         with self._lock:
-            f = self._failures.get(client)
-            if f is None:
-                return False
-            while f.times and now - f.times[0] > self.window_s:
-                f.times.popleft()
-            return len(f.times) >= self.max_failures
+            a = self._attempts.get(client)
+            if a is not None:
+                while a.times and now - a.times[0] > self.window_s:
+                    a.times.popleft()
+                if len(a.times) >= self.max_attempts:
+                    raise LoginRefused("too many login attempts from this address; wait a minute")
+            if not self._slots.acquire(blocking=False):
+                raise LoginRefused("another login is being checked; try again in a moment")
+            if a is None:
+                a = self._attempts[client] = _Attempts()
+                if len(self._attempts) > 10_000:  # bounded: forget the oldest clients
+                    self._attempts.pop(next(iter(self._attempts)))
+            a.times.append(now)
 
-    def login(self, client: str, password: str) -> AdminSession | None:
-        """A new session if ``password`` is right; ``None`` (and a counted failure) if not."""
-        if len(password) > 1024 or not verify_password(self.password_hash, password):
+    def _verify(self, password: str) -> bool:
+        """One Argon2id verification (on the auth's pool, inside a slot)."""
+        with self._lock:
+            self._verifying += 1
+            self.peak_verifying = max(self.peak_verifying, self._verifying)
+        try:
+            return verify_password(self.password_hash, password)
+        finally:
             with self._lock:
-                f = self._failures.setdefault(client, _Failures())
-                f.times.append(time.monotonic())
-                if len(self._failures) > 10_000:  # bounded: forget the oldest clients
-                    self._failures.pop(next(iter(self._failures)))
+                self._verifying -= 1
+
+    async def login(self, client: str, password: str) -> AdminSession | None:
+        """A new session if ``password`` is right; ``None`` if not (the attempt counts either
+        way until a success). Raises :class:`LoginRefused` before any hashing when ``client``
+        has used up its attempts or no verification slot is free."""
+        self._admit(client)
+        if len(password) > MAX_PASSWORD_LEN:
+            self._slots.release()
+            return None
+        try:
+            job = self._pool.submit(self._verify, password)
+        except BaseException:
+            self._slots.release()
+            raise
+        # the slot is freed when the hash is done (or the job was cancelled before it ran),
+        # not when this coroutine is: a client that disconnects mid-hash keeps its slot busy
+        job.add_done_callback(lambda _: self._slots.release())
+        if not await asyncio.wrap_future(job):
             return None
         now = time.monotonic()
         s = AdminSession(secrets.token_urlsafe(32), secrets.token_urlsafe(32), now, now)
         with self._lock:
             self._sessions[s.id] = s
-            self._failures.pop(client, None)
+            self._attempts.pop(client, None)
         return s
 
     def session(self, session_id: str | None) -> AdminSession | None:

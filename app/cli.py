@@ -509,6 +509,14 @@ def serve(
             "rtprio limit, else it runs at normal priority; 0 = normal scheduling)",
         ),
     ] = None,
+    forwarded_allow_ips: Annotated[
+        str | None,
+        typer.Option(
+            help="comma-separated addresses or networks of reverse proxies whose "
+            "X-Forwarded-For / X-Forwarded-Proto are trusted (default: none; the socket's peer "
+            "is the client)",
+        ),
+    ] = None,
 ) -> None:
     """Run the study web app: participant pages, admin pages, API, 3-D views (one server
     process; each live trial's control loop in a child process of it)."""
@@ -527,6 +535,7 @@ def serve(
         database_url=db,
         demo_studies=demo,
         loop_process=loop_process,
+        forwarded_allow_ips=forwarded_allow_ips,
         **({} if loop_priority is None else {"loop_priority": loop_priority}),
     )
     run_server(settings, echo=typer.echo)

@@ -31,6 +31,10 @@ token check is the same either way.
 ``resolve(token)`` returns the port of that token's live viewer or ``None``: HTTP requests get
 403; a websocket is refused with a 403 handshake response (or closed with 1008 and the reason if
 the server cannot send a denial response).
+
+The upstream handshake carries this process's viewer secret
+(:data:`~app.viewer.server.VIEWER_SECRET_HEADER`): a viewer closes any websocket without it, so the
+token check here is the only way in.
 """
 
 from __future__ import annotations
@@ -49,6 +53,8 @@ from starlette.websockets import WebSocketDisconnect, WebSocketState
 from websockets.asyncio.client import ClientConnection
 from websockets.asyncio.client import connect as ws_connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
+
+from app.viewer.server import VIEWER_SECRET_HEADER, viewer_secret
 
 log = logging.getLogger(__name__)
 
@@ -188,6 +194,7 @@ async def _relay(websocket: WebSocket, port: int | None, host: str, open_timeout
         upstream = await ws_connect(
             f"ws://{host}:{port}/",
             subprotocols=[proto],  # type: ignore[list-item]
+            additional_headers={VIEWER_SECRET_HEADER: viewer_secret()},
             max_size=UPSTREAM_MAX_SIZE,
             compression=None,
             open_timeout=open_timeout_s,

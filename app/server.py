@@ -11,7 +11,9 @@
 :func:`build_server` opens (and upgrades) the database, records trials a crashed process left
 ``running`` as aborted (they are re-run), and resolves the admin password;
 :func:`create_demo_studies` makes one demo study per task on a first start; :func:`serve` binds
-both ports and runs until interrupted, stopping live trials cleanly (recorded as aborted).
+both ports and runs until interrupted, stopping live trials cleanly (recorded as aborted), with
+the limits of :mod:`app.http_limits` (body size, request-head and keep-alive timeouts, trusted
+proxies) set by :func:`uvicorn_config`.
 """
 
 from __future__ import annotations
@@ -38,6 +40,14 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.auth import AdminAuth, NeedLogin, PasswordSetup, admin_file_for, setup_password
+from app.http_limits import (
+    HEAD_TIMEOUT_S,
+    KEEP_ALIVE_S,
+    MAX_HEAD_BYTES,
+    BodyLimit,
+    head_timeout_protocol,
+    parse_forwarded_allow_ips,
+)
 from app.input.websocket import input_router
 from app.live import LiveManager
 from app.proxy import viser_proxy_router
@@ -82,6 +92,8 @@ class ServerSettings:
     demo_studies: bool = True
     loop_process: bool = True  # each trial's control loop in its own process (study.trial_process)
     loop_priority: int = REALTIME_PRIORITY  # its SCHED_FIFO priority where allowed (0: normal)
+    forwarded_allow_ips: str | None = None  # proxies whose X-Forwarded-* count (None: none)
+    head_timeout_s: float = HEAD_TIMEOUT_S  # to send a request head before the server closes
 
     @property
     def split_origins(self) -> bool:
@@ -215,6 +227,7 @@ def create_app(server: DiscoServer) -> FastAPI:
     _install_error_handlers(app, server)
     app.add_middleware(SecurityHeaders, server=server)
     app.add_middleware(ViewOriginGuard, server=server)
+    app.add_middleware(BodyLimit)  # outermost: an oversized body is refused before anything
     return app
 
 
@@ -495,10 +508,38 @@ def display_host(host: str) -> str:
     return f"[{host}]" if ":" in host else host
 
 
+def trusted_proxies(settings: ServerSettings) -> list[str]:
+    """The peers whose ``X-Forwarded-For`` / ``-Proto`` are believed (``ServeError`` for a bad
+    ``--forwarded-allow-ips``); empty: the socket's peer is the client."""
+    try:
+        return parse_forwarded_allow_ips(settings.forwarded_allow_ips)
+    except ValueError as exc:
+        raise ServeError(str(exc)) from None
+
+
+def uvicorn_config(app: ASGIApp, settings: ServerSettings) -> Any:
+    """The ``uvicorn.Config`` :func:`serve` runs ``app`` with: every limit set explicitly, none
+    left to uvicorn's defaults or environment (its ``FORWARDED_ALLOW_IPS`` is not read)."""
+    import uvicorn
+
+    trusted = trusted_proxies(settings)
+    return uvicorn.Config(
+        app,
+        log_level="warning",
+        ws_max_size=1 << 20,
+        http=head_timeout_protocol(settings.head_timeout_s),
+        h11_max_incomplete_event_size=MAX_HEAD_BYTES,
+        timeout_keep_alive=KEEP_ALIVE_S,
+        proxy_headers=bool(trusted),
+        forwarded_allow_ips=trusted,
+    )
+
+
 def serve(settings: ServerSettings, echo: Callable[[str], None] = print) -> None:
     """Bind, start, print the banner, run until interrupted."""
     import uvicorn
 
+    trusted = trusted_proxies(settings)  # a bad option fails before anything starts
     sockets = bind_sockets(settings)
     try:
         server = build_server(settings)
@@ -522,7 +563,9 @@ def serve(settings: ServerSettings, echo: Callable[[str], None] = print) -> None
                 "note: browsers allow the Gamepad API only in a secure context (https or "
                 "localhost); put a TLS proxy in front for remote participants"
             )
-        config = uvicorn.Config(app, log_level="warning", ws_max_size=1 << 20)
+        if trusted:
+            echo(f"X-Forwarded-For / -Proto trusted from: {', '.join(trusted)}")
+        config = uvicorn_config(app, settings)
         try:
             uvicorn.Server(config).run(sockets=sockets)
         except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after its clean shutdown

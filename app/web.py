@@ -8,7 +8,7 @@ from urllib.parse import parse_qsl, urlsplit
 from fastapi import HTTPException, Request
 from fastapi.responses import Response
 
-MAX_FORM_BYTES = 256 * 1024  # a pasted study config fits; nothing else comes close
+from app.http_limits import MAX_BODY_BYTES, body_too_large
 
 
 class Form(dict[str, str]):
@@ -26,19 +26,21 @@ class Form(dict[str, str]):
 async def read_form(request: Request) -> Form:
     """The request's ``application/x-www-form-urlencoded`` body (a FastAPI dependency).
 
-    415 for another content type, 413 over :data:`MAX_FORM_BYTES`, 400 when it does not decode.
+    415 for another content type, 413 over :data:`~app.http_limits.MAX_BODY_BYTES` (the app's
+    :class:`~app.http_limits.BodyLimit` refuses it first; this keeps a router that is mounted
+    without it bounded too), 400 when it does not decode.
     """
     ctype = request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
     if ctype != "application/x-www-form-urlencoded":
         raise HTTPException(415, "expected a form (application/x-www-form-urlencoded)")
     declared = request.headers.get("content-length")
-    if declared is not None and (not declared.isdigit() or int(declared) > MAX_FORM_BYTES):
-        raise HTTPException(413, f"form larger than {MAX_FORM_BYTES // 1024} KiB")
+    if declared is not None and (not declared.isdigit() or int(declared) > MAX_BODY_BYTES):
+        raise HTTPException(413, body_too_large())
     body = bytearray()
     async for chunk in request.stream():
         body.extend(chunk)
-        if len(body) > MAX_FORM_BYTES:
-            raise HTTPException(413, f"form larger than {MAX_FORM_BYTES // 1024} KiB")
+        if len(body) > MAX_BODY_BYTES:
+            raise HTTPException(413, body_too_large())
     try:
         text = body.decode("utf-8")
         pairs = parse_qsl(text, keep_blank_values=True, strict_parsing=False, max_num_fields=500)

@@ -24,7 +24,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from app.proxy import VISER_BUILD, VISER_SUBPROTOCOL, viser_proxy_router
-from app.viewer.server import LiveViewer
+from app.viewer.server import REFUSED_CODE, VIEWER_SECRET_HEADER, LiveViewer
 from sim.tasks import make_env
 
 WAIT_S = 20.0  # upper bound for anything to arrive (never an assertion on speed)
@@ -201,6 +201,26 @@ def test_relay_passes_subprotocol_and_viser_messages_both_ways(
         )
     # closing the browser side closes the upstream one
     _wait(lambda: not viewer.server.get_clients(), "viser to drop the client")
+
+
+def test_the_viewer_port_streams_nothing_to_a_websocket_without_the_secret(
+    server: _Server, viewer: LiveViewer
+) -> None:
+    direct = f"ws://127.0.0.1:{viewer.port}/"
+    for headers in ({}, {VIEWER_SECRET_HEADER: "a guess"}):
+        with connect(
+            direct, subprotocols=[VISER_SUBPROTOCOL], additional_headers=headers, max_size=None
+        ) as ws:
+            frames = []
+            with pytest.raises(ConnectionClosed):
+                while True:
+                    frames.append(ws.recv(timeout=WAIT_S))
+        assert frames == [], f"the scene leaked: {len(frames)} frame(s)"
+        assert ws.close_code == REFUSED_CODE, ws.close_code
+    assert not viewer.server.get_clients()
+    # the proxy, which holds the secret, still gets the scene (more in the relay test)
+    with connect(server.ws + "/view/tok", subprotocols=[VISER_SUBPROTOCOL], max_size=None) as ws:
+        _recv_until(ws, lambda m: m.get("name") == "/disco/road")
 
 
 def test_websocket_refusals(server: _Server) -> None:

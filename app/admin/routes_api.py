@@ -5,12 +5,30 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Depends, Header, Query, Request
+from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request
+from pydantic import ValidationError
 
 from app.admin.actions import ActionName, SessionAction, session_action
 from app.admin.deps import Admin, check_csrf, require_admin, server_of
 from app.admin.live_table import live_rows
 from app.admin.queries import studies_overview, study_detail
+
+
+async def action_body(request: Request, admin: Admin) -> SessionAction:
+    """The JSON body of a session action, read only after the session and the CSRF token were
+    checked (a FastAPI ``Body()`` parameter is read and parsed before any dependency runs, so an
+    anonymous peer could make the server take in a body before being refused). Empty: no
+    reason."""
+    check_csrf(request, admin)
+    raw = await request.body()  # bounded by app.http_limits.BodyLimit
+    if not raw.strip():
+        return SessionAction()
+    try:
+        return SessionAction.model_validate_json(raw)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(x) for x in err.get("loc", ())) or "body"
+        raise HTTPException(422, f"invalid request: {loc}: {err.get('msg', 'invalid')}") from None
 
 
 def admin_api_router() -> APIRouter:
@@ -53,17 +71,23 @@ def admin_api_router() -> APIRouter:
         """Pilot bot runs started from the admin page."""
         return [j.as_dict() for j in server_of(request).jobs.jobs(study)]
 
-    @router.post("/sessions/{session_id}/{action}")
+    @router.post(
+        "/sessions/{session_id}/{action}",
+        openapi_extra={
+            "requestBody": {
+                "required": False,
+                "content": {"application/json": {"schema": SessionAction.model_json_schema()}},
+            }
+        },
+    )
     def api_act(
         request: Request,
-        admin: Admin,
         session_id: int,
         action: ActionName,
-        body: Annotated[SessionAction, Body()] = SessionAction(),
+        body: Annotated[SessionAction, Depends(action_body)],
         x_csrf_token: Annotated[str | None, Header()] = None,  # for the schema; check_csrf reads it
     ) -> dict[str, str]:
         """Pause / resume / abort the running trial (reason) / end the session (reason)."""
-        check_csrf(request, admin)
         return {"result": session_action(request, session_id, action, body.reason)}
 
     return router

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import Response
 
 from app.admin.deps import Admin, check_csrf, safe_next, server_of
+from app.auth import LoginRefused
 from app.web import Form, check_same_origin, read_form, redirect, render
 
 
@@ -36,7 +37,9 @@ def auth_router() -> APIRouter:
         return response
 
     @router.post("/admin/login")
-    def login(request: Request, form: Annotated[Form, Depends(read_form)]) -> Response:
+    async def login(request: Request, form: Annotated[Form, Depends(read_form)]) -> Response:
+        # async: the password is checked on the auth's own pool (app.auth), so a burst of
+        # logins holds none of the threads that serve the participants' routes
         check_same_origin(request)
         server = server_of(request)
         expected = request.cookies.get(login_cookie(request), "")
@@ -44,9 +47,10 @@ def auth_router() -> APIRouter:
         if not expected or not given or not secrets.compare_digest(expected, given):
             raise HTTPException(403, "the login form expired; reload it and try again")
         client = request.client.host if request.client else "?"
-        if server.auth.throttled(client):
-            raise HTTPException(429, "too many failed logins; wait a minute")
-        session = server.auth.login(client, form.get("password", ""))
+        try:
+            session = await server.auth.login(client, form.get("password", ""))
+        except LoginRefused as exc:
+            raise HTTPException(429, str(exc)) from None
         nxt = safe_next(form.get("next", "/admin"))
         if session is None:
             return render(

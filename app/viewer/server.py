@@ -1,10 +1,21 @@
 """One viser server per session: :class:`LiveViewer` starts it on 127.0.0.1 and a free port (no
 share button, no logo) with the session's :class:`~app.viewer.scene.SceneView` in it; the
 FastAPI app reaches it through :mod:`app.proxy`.
+
+Only the proxy may open its websocket. viser has no authentication, and a loopback port is
+reachable by every local user and by any web page the machine's browser opens (a browser's
+websocket is not bound by the same-origin policy). So each server closes, before sending it
+anything, every websocket whose opening handshake lacks :data:`VIEWER_SECRET_HEADER` with this
+process's :func:`viewer_secret` — a header browsers cannot set on a websocket, and a value only
+this process (whose proxy adds it) knows. viser 1.1 offers no hook into its websocket handshake,
+so the check is a connect callback of its websocket server, which runs after the handshake and
+before the client's first message (:func:`_require_secret`). Its plain HTTP answers — viser's
+client build, the same files as in the wheel — stay open.
 """
 
 from __future__ import annotations
 
+import secrets
 from types import TracebackType
 from typing import Any
 
@@ -12,6 +23,35 @@ import viser
 
 from app.viewer.scene import SceneView
 from sim.scene import Poses, SceneDescription
+
+VIEWER_SECRET_HEADER = "X-Disco-Viewer-Secret"
+_SECRET = secrets.token_urlsafe(32)  # per process: made at import, never written anywhere
+REFUSED_CODE = 1008  # policy violation: the close code a websocket without the secret gets
+
+
+def viewer_secret() -> str:
+    """This process's secret for its viewers' websockets (the proxy sends it upstream)."""
+    return _SECRET
+
+
+def _require_secret(server: viser.ViserServer) -> None:
+    """Make ``server`` close every websocket whose handshake lacks the secret header before
+    anything is sent to it, and close any that connected before this check existed."""
+    infra = server._websock_server
+    # client id -> websockets ServerConnection; viser 1.1 fills it before the connect callbacks
+    # run and starts streaming only after they all returned
+    live = infra._live_connections
+
+    async def gate(client: Any) -> None:
+        connection = live.get(client.client_id)
+        if connection is None:  # cannot check it: refuse by failing the handler
+            raise ConnectionRefusedError("viewer connection without a handshake")
+        given = connection.request.headers.get(VIEWER_SECRET_HEADER, "")
+        if not secrets.compare_digest(given.encode(), _SECRET.encode()):
+            await connection.close(REFUSED_CODE, "connect through the study server")
+
+    infra.on_client_connect(gate)
+    infra.disconnect_all_clients()  # a connection made in the moment before the gate existed
 
 
 class LiveViewer:
@@ -44,6 +84,7 @@ class LiveViewer:
             raise ValueError(f"port must be in [0, 65535], got {port}")
         server = viser.ViserServer(host=host, port=port, verbose=False)
         try:
+            _require_secret(server)  # first: nothing of the study is sent before the gate
             server.gui.configure_theme(
                 dark_mode=dark_mode,
                 show_logo=False,

@@ -13,8 +13,9 @@
   successful login clears its address's count). An attempt is counted, atomically, *before* its
   password is hashed, so a burst of concurrent logins cannot all slip past the check.
 * At most ``max_verifying`` Argon2id verifications run at once (each holds its memory cost), on
-  the auth's own small thread pool, never on the pool that serves participant routes; a login
-  that finds every slot busy is refused at once (429) instead of queueing.
+  the auth's own small thread pool at the lowest CPU priority, never on the pool that serves
+  participant routes; a login that finds every slot busy is refused at once (429) instead of
+  queueing.
 * The client address is the socket's peer; forwarded headers count only from the proxies named
   with ``disco serve --forwarded-allow-ips`` (:mod:`app.http_limits`).
 """
@@ -22,9 +23,11 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import secrets
+import sys
 import threading
 import time
 from collections import deque
@@ -162,6 +165,15 @@ class AdminSession:
     last_seen: float
 
 
+def _lowest_priority() -> None:
+    """Lower the calling thread — and the lane threads Argon2 starts from it, which inherit it —
+    to nice 19, so a login's hash takes only the CPU the server's other threads leave (Linux: the
+    nice value is per thread; elsewhere this would renice the whole process, so it is skipped)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+
+
 @dataclass
 class _Attempts:
     times: deque[float] = field(default_factory=deque)
@@ -196,7 +208,9 @@ class AdminAuth:
         self._lock = threading.Lock()
         self._slots = threading.BoundedSemaphore(self.max_verifying)
         # one worker per slot: a login that holds a slot never waits for a thread
-        self._pool = ThreadPoolExecutor(self.max_verifying, thread_name_prefix="disco-argon2")
+        self._pool = ThreadPoolExecutor(
+            self.max_verifying, thread_name_prefix="disco-argon2", initializer=_lowest_priority
+        )
         self._verifying = 0
         self.peak_verifying = 0  # the most verifications seen running at once
 

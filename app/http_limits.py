@@ -1,11 +1,12 @@
 """What the HTTP server allows a network peer: body size, time to send a request head, idle
 keep-alive, whose forwarded headers count. :func:`app.server.uvicorn_config` applies them.
 
-* **Bodies** (:class:`BodyLimit`, outermost ASGI middleware): a declared ``Content-Length`` over
-  :data:`MAX_BODY_BYTES` is answered 413 before the app runs and before any of the body is read;
-  a body without one (chunked) is counted as it streams and refused with 413 once over. The
-  routes that read a body do so only after their own checks (the admin API authenticates first:
-  :mod:`app.admin.routes_api`), and uvicorn buffers at most a small window of an unread body.
+* **Bodies** (:class:`BodyLimit`, ASGI middleware in front of every route): a declared
+  ``Content-Length`` over :data:`MAX_BODY_BYTES` is answered 413 before any route runs and before
+  any of the body is read; a body without one (chunked) is counted as it streams and refused
+  with 413 once over. The routes that read a body do so only after their own checks (the admin
+  API authenticates first: :mod:`app.admin.routes_api`), and uvicorn buffers at most a small
+  window of an unread body.
 * **Request heads** (:class:`HeadTimeoutProtocol`): uvicorn times out only an idle kept-alive
   connection (``timeout_keep_alive``, armed after a response); a connection that opens and then
   sends a partial request line, or trickles its headers, would be held forever. This subclass of

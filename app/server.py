@@ -225,9 +225,9 @@ def create_app(server: DiscoServer) -> FastAPI:
         return {"ok": True, "live_sessions": len(server.manager.sessions())}
 
     _install_error_handlers(app, server)
-    app.add_middleware(SecurityHeaders, server=server)
+    app.add_middleware(BodyLimit)  # an oversized body is refused before any route runs
+    app.add_middleware(SecurityHeaders, server=server)  # (the last added runs first)
     app.add_middleware(ViewOriginGuard, server=server)
-    app.add_middleware(BodyLimit)  # outermost: an oversized body is refused before anything
     return app
 
 

@@ -8,6 +8,7 @@ is answered and closed."""
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 import select
 import socket
@@ -20,7 +21,9 @@ from typing import Any
 import httpx
 import pytest
 import uvicorn
+from fastapi import FastAPI, WebSocket
 from fastapi.routing import APIRoute
+from websockets.sync.client import connect
 
 from app.auth import MAX_VERIFYING, AdminAuth
 from app.http_limits import MAX_BODY_BYTES, parse_forwarded_allow_ips
@@ -192,6 +195,9 @@ def test_a_burst_of_wrong_logins_is_throttled_before_hashing(
     refused = [t for s, t in zip(statuses, texts, strict=True) if s == 429]
     assert all("too many login attempts" in t or "another login" in t for t in refused)
     assert 1 <= auth.peak_verifying <= MAX_VERIFYING
+    # the hashes ran on the auth's own threads, at the lowest CPU priority
+    hashers = [t for t in threading.enumerate() if t.name.startswith("disco-argon2")]
+    assert hashers and all(os.getpriority(os.PRIO_PROCESS, t.native_id) == 19 for t in hashers)
     # the attempts that were checked count: the address is throttled now, even the right
     # password is refused without being hashed
     with _client(served.url) as c:
@@ -341,3 +347,24 @@ def test_a_request_head_that_never_completes_is_closed(served: _Served) -> None:
     assert first.startswith(b"HTTP/1.1 200 ")
     sock.sendall(b"GET /healthz HT")
     assert _read_until_closed(sock).startswith(b"HTTP/1.1 408 ")
+
+
+def test_a_websocket_outlives_the_head_deadline(disco: DiscoServer) -> None:
+    echo = FastAPI()
+
+    @echo.websocket("/echo")
+    async def _echo(ws: WebSocket) -> None:
+        await ws.accept()
+        async for text in ws.iter_text():
+            await ws.send_text(text)
+
+    s = _Served(echo, disco.settings)
+    try:
+        with connect(f"ws://127.0.0.1:{s.port}/echo", open_timeout=WAIT_S) as ws:
+            ws.send("before")
+            assert ws.recv(timeout=WAIT_S) == "before"
+            time.sleep(3 * HEAD_TIMEOUT_S)  # past the deadline its upgrade request had
+            ws.send("after")
+            assert ws.recv(timeout=WAIT_S) == "after"
+    finally:
+        s.stop()

@@ -46,7 +46,7 @@ ADMIN_FILE_ENV = env_name("admin_file")
 ADMIN_FILE_NAME = "disco-admin.json"
 MIN_PASSWORD_LEN = 8
 MAX_PASSWORD_LEN = 1024  # longer is refused unhashed (and counted as an attempt)
-MAX_VERIFYING = 2  # concurrent Argon2id verifications (one experimenter logs in at a time)
+MAX_VERIFYING = 2  # Argon2id verifications at once (each holds its memory cost; logins are rare)
 
 
 class AuthError(ValueError):

@@ -518,8 +518,10 @@ def trusted_proxies(settings: ServerSettings) -> list[str]:
 
 
 def uvicorn_config(app: ASGIApp, settings: ServerSettings) -> Any:
-    """The ``uvicorn.Config`` :func:`serve` runs ``app`` with: every limit set explicitly, none
-    left to uvicorn's defaults or environment (its ``FORWARDED_ALLOW_IPS`` is not read)."""
+    """The ``uvicorn.Config`` :func:`serve` runs ``app`` with: the request-head deadline, head
+    size and keep-alive of :mod:`app.http_limits`, and forwarded headers trusted only from
+    ``settings.forwarded_allow_ips`` (uvicorn's own default trusts 127.0.0.1, and its
+    ``FORWARDED_ALLOW_IPS`` variable is never consulted: the list is always passed)."""
     import uvicorn
 
     trusted = trusted_proxies(settings)

@@ -3,6 +3,12 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# The package's extras `make install` adds, one a line (the tests need each of them).
+EXTRAS := test
+EXTRAS += ray
+comma := ,
+empty :=
+space := $(empty) $(empty)
 
 .PHONY: serve test install lint clean chromium
 
@@ -10,8 +16,8 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(STAMP): $(BIN)/python pyproject.toml
-	$(BIN)/pip install --quiet -e '.[test]'
+$(STAMP): $(BIN)/python pyproject.toml Makefile
+	$(BIN)/pip install --quiet -e '.[$(subst $(space),$(comma),$(strip $(EXTRAS)))]'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -415,6 +415,9 @@ def sweep(
             ray_address=ray_address,
             progress=lambda: bar.update(1),
             on_start=started,
+            on_retry=lambda r: typer.echo(
+                f"retrying: {r['params']} (try {r['attempt']}): {r['error']}", err=True
+            ),
         )
     finally:
         bar.close()

@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import importlib.util
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -167,15 +172,65 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_ray_backend_on_a_tiny_grid(
-    full: tuple[Path, dict[str, Any]], ckpts: dict[str, Path], tmp_path: Path
-) -> None:
-    pytest.importorskip("ray")
+@dataclass(frozen=True)
+class RayHead:
+    """A local one-node Ray cluster this module started."""
+
+    address: str
+    temp: Path  # its --temp-dir, and the TMPDIR of its workers
+
+
+def _ray_command() -> Path:
+    """The ``ray`` command beside this Python; skip — fail under CI=true — without Ray."""
     ray_bin = Path(sys.executable).with_name("ray")
-    if not ray_bin.exists():
-        pytest.skip("the ray command is not installed beside this Python")
+    why = None
+    if importlib.util.find_spec("ray") is None:  # not imported: see ray_head
+        why = "could not import 'ray' (pip install -e '.[ray]')"
+    elif not ray_bin.exists():
+        why = f"the ray command is not installed beside {sys.executable}"
+    if why is not None:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"Ray test cannot run under CI=true: {why}", pytrace=False)
+        pytest.skip(why)
+    return ray_bin
+
+
+def _cluster_pids(temp: Path) -> list[int]:
+    """Processes of the cluster whose TMPDIR is ``temp`` (workers rename themselves ray::…)."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            environ = (proc / "environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if f"TMPDIR={temp}".encode() in environ:
+            pids.append(int(proc.name))
+    return pids
+
+
+@pytest.fixture(scope="module")
+def ray_head() -> Iterator[RayHead]:
+    """``ray start --head`` on a free loopback port, 2 CPUs, no dashboard, no usage stats; ended
+    (its process group, then any process left with its TMPDIR) after the module's tests.
+
+    Ray (≥ 2.61) refuses a cluster without an authentication token: a random one is given to the
+    head and to this process (the driver). Ray turns 127.0.0.1 into the machine's network address
+    unless RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 (a one-node cluster on loopback only), which Ray
+    reads when it is imported — so this test process must not import ray before.
+    """
+    ray_bin = _ray_command()
+    if "ray" in sys.modules:
+        pytest.fail("ray was imported before this fixture set RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0")
     port = _free_port()
-    temp = tempfile.mkdtemp(prefix="r", dir="/tmp")  # short: Ray's socket paths must fit
+    temp = Path(tempfile.mkdtemp(prefix="disco-ray-", dir="/tmp"))  # Ray's socket paths are short
+    env = {
+        "RAY_AUTH_TOKEN": secrets.token_hex(32),
+        "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+        "RAY_USAGE_STATS_ENABLED": "0",
+    }
+    log = open(temp / "head.log", "wb")  # noqa: SIM115 - closed below
     head = subprocess.Popen(
         [
             str(ray_bin),
@@ -183,15 +238,16 @@ def test_ray_backend_on_a_tiny_grid(
             "--head",
             f"--port={port}",
             "--num-cpus=2",
+            "--object-store-memory=100000000",
             "--include-dashboard=false",
             "--disable-usage-stats",
             f"--temp-dir={temp}",
             "--block",
         ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env={**os.environ, "TMPDIR": temp},  # workers keep their checkpoint copies there
-        start_new_session=True,  # its own process group, so the test can end all of it
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env={**os.environ, **env, "TMPDIR": str(temp)},  # workers keep checkpoint copies there
+        start_new_session=True,  # its own process group, so the fixture can end all of it
     )
     try:
         deadline = time.monotonic() + 120
@@ -201,26 +257,120 @@ def test_ray_backend_on_a_tiny_grid(
                 break
             except OSError:
                 if time.monotonic() > deadline or head.poll() is not None:
-                    pytest.fail("the local Ray head did not start")
+                    tail = (temp / "head.log").read_text(errors="replace")[-2000:]
+                    pytest.fail(f"the local Ray head did not start:\n{tail}")
                 time.sleep(0.5)
-        result = sweep(spec(ckpts["diffusion"]), tmp_path / "grid", ray_address=f"127.0.0.1:{port}")
-        assert result["failures"] == [] and result["cells_done"] == 4
-        rows = load_cells(tmp_path / "grid")
-        assert os.getpid() not in {r["worker_pid"] for r in rows}  # ran in Ray workers
-        assert rates(rows) == rates(load_cells(full[0]))
+        with pytest.MonkeyPatch.context() as mp:
+            for key, value in env.items():
+                mp.setenv(key, value)
+            yield RayHead(f"127.0.0.1:{port}", temp)
     finally:
-        for sig, wait in ((signal.SIGTERM, 2), (signal.SIGKILL, 10)):
-            try:
-                os.killpg(head.pid, sig)
-            except ProcessLookupError:
-                break
-            try:
-                head.wait(timeout=wait)
-            except subprocess.TimeoutExpired:
-                continue
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(head.pid, signal.SIGTERM)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            head.wait(timeout=2)
+        with contextlib.suppress(ProcessLookupError):  # what of its group is left
+            os.killpg(head.pid, signal.SIGKILL)
+        head.wait(timeout=10)
+        for pid in _cluster_pids(temp):  # a worker outside the group, if any
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        log.close()
         shutil.rmtree(temp, ignore_errors=True)
+
+
+def read_cells(out: Path) -> dict[str, dict[str, str]]:
+    """``cells.csv`` as written, by key, less what differs between runs (time, worker)."""
+    with (out / "cells.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len({r["key"] for r in rows}) == len(rows)
+    skip = ("seconds", "worker_pid")
+    return {r["key"]: {k: v for k, v in r.items() if k not in skip} for r in rows}
+
+
+def test_ray_sweep_writes_the_cells_of_local_workers(
+    full: tuple[Path, dict[str, Any]],
+    ckpts: dict[str, Path],
+    ray_head: RayHead,
+    tmp_path: Path,
+    run_cli: CliRunner,
+) -> None:
+    out = tmp_path / "grid"
+    code, stdout, err = run_cli(
+        *sweep_args(out, ckpts["diffusion"], "--ray-address", ray_head.address, "--json")
+    )
+    assert code == 0, err
+    result = json.loads(stdout)
+    assert result["failures"] == [] and result["retries"] == [] and result["cells_run"] == 4
+    assert read_cells(out) == read_cells(full[0])  # every column, as text: bit for bit
+    assert os.getpid() not in {r["worker_pid"] for r in load_cells(out)}  # ran in Ray workers
     with pytest.raises(SimEvalError, match="cannot connect to Ray"):
         sweep(spec(ckpts["diffusion"]), tmp_path / "g2", ray_address=f"127.0.0.1:{_free_port()}")
+
+
+def test_a_ray_worker_killed_mid_cell_is_retried(
+    full: tuple[Path, dict[str, Any]],
+    ckpts: dict[str, Path],
+    ray_head: RayHead,
+    tmp_path: Path,
+    run_cli: CliRunner,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The first try of one cell writes its worker's pid, runs the cell and then waits, so the
+    test's SIGKILL always lands before that try returns (no race); the cell is run again, by
+    another worker, and its row is the one local workers write."""
+    victim = "user|1|0.9"
+    pid_file = tmp_path / "victim.pid"
+
+    def report_then_run(job: jobs_module.CellJob, blob: bytes | None) -> dict[str, Any]:
+        # Runs in a Ray worker (a local function: Ray ships it by value); there the module
+        # holds the real ray_execute.
+        from study.simeval import jobs
+
+        first = job.key == victim and not pid_file.exists()
+        if first:
+            tmp = pid_file.with_suffix(f".{os.getpid()}")
+            tmp.write_text(str(os.getpid()))
+            os.replace(tmp, pid_file)
+        result = jobs.ray_execute(job, blob)
+        if first:
+            time.sleep(300)  # killed before this returns; if not, the test fails below
+        return result
+
+    seen: list[tuple[int, bytes]] = []  # (pid, its command line)
+    killed: list[int] = []
+
+    def kill_the_first_try() -> None:
+        deadline = time.monotonic() + 240
+        while not pid_file.exists():
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.05)
+        pid = int(pid_file.read_text())
+        seen.append((pid, Path(f"/proc/{pid}/cmdline").read_bytes()))
+        if pid != os.getpid() and seen[0][1].startswith(b"ray::report_then_run"):  # its worker
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    monkeypatch.setattr(jobs_module, "ray_execute", report_then_run)
+    killer = threading.Thread(target=kill_the_first_try, daemon=True)
+    killer.start()
+    out = tmp_path / "grid"
+    args = sweep_args(out, ckpts["diffusion"], "--ray-address", ray_head.address, "--json")
+    args[args.index("--rhos") + 1] = "0.9"  # two cells: (0.2, 0.9) and the victim (1, 0.9)
+    code, stdout, err = run_cli(*args)
+    killer.join(timeout=10)
+    assert code == 0, err
+    assert len(killed) == 1, seen
+    result = json.loads(stdout)
+    assert result["failures"] == [] and result["cells_run"] == 2
+    assert [(r["key"], r["attempt"]) for r in result["retries"]] == [(victim, 2)]
+    assert "WorkerCrashedError" in result["retries"][0]["error"]
+    assert f"retrying: {victim} (disco, gamma=1, rho=0.9" in err and "(try 2)" in err
+    local = read_cells(full[0])
+    assert read_cells(out) == {k: local[k] for k in ("user|0.2|0.9", victim)}  # bit for bit
+    row = next(r for r in load_cells(out) if r["key"] == victim)
+    assert row["worker_pid"] != killed[0]  # the retry ran in another worker
 
 
 def test_a_crashing_cell_is_reported_and_loses_nothing(

@@ -10,14 +10,20 @@ that job). Backends:
 - ``workers > 1``: a pool of spawned worker processes (each job single-threaded torch);
 - ``ray_address``: Ray tasks on an existing cluster (``ray.init(address=...)``; the optional
   ``ray`` extra). The checkpoint files travel through Ray's object store, so workers need the
-  package installed but no shared file system.
+  package installed but no shared file system. A cell whose worker dies (killed, out of memory,
+  its node lost) is submitted again, up to :data:`RAY_ATTEMPTS` tries in all, and
+  ``on_retry(job, attempt, message)`` says so; an exception raised by the cell itself is not
+  retried (it would fail again) and goes to ``on_error``. A cell's episodes are seeded from the
+  job alone, so a retried cell gives the same result as a first try.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import socket
+import sys
 import tempfile
 import traceback
 from collections.abc import Callable, Sequence
@@ -33,6 +39,10 @@ from study.simeval.errors import SimEvalError
 
 OnResult = Callable[["CellJob", dict[str, Any]], None]
 OnError = Callable[["CellJob", str], None]
+OnRetry = Callable[["CellJob", int, str], None]
+
+RAY_ATTEMPTS = 3
+"""Tries of a Ray cell whose worker died, the first included (then it is a failure)."""
 
 
 @dataclass(frozen=True)
@@ -127,6 +137,7 @@ def run_jobs(
     workers: int | None = None,
     ray_address: str | None = None,
     progress: Callable[[], None] | None = None,
+    on_retry: OnRetry | None = None,
 ) -> None:
     """Run ``jobs`` on the chosen backend (module docstring); callbacks run in this process."""
     if workers is not None and (isinstance(workers, bool) or workers < 1):
@@ -136,7 +147,7 @@ def run_jobs(
     jobs = sorted(jobs, key=cost_rank)  # longest first: a shorter makespan on W workers
     tick = progress or (lambda: None)
     if ray_address:
-        _run_ray(jobs, on_result, on_error, ray_address, tick)
+        _run_ray(jobs, on_result, on_error, on_retry or (lambda *_: None), ray_address, tick)
         return
     n = min(workers or default_workers(), len(jobs))
     if n == 1:
@@ -211,14 +222,40 @@ def _check_reachable(address: str, timeout: float = 10.0) -> None:
         raise SimEvalError(f"cannot connect to Ray at {address}: {exc.strerror or exc}") from None
 
 
+def _worker_died(ray: Any, exc: BaseException) -> bool:
+    """Whether ``exc`` says the process running the task died (not that the task raised)."""
+    died = (
+        ray.exceptions.WorkerCrashedError,
+        ray.exceptions.NodeDiedError,
+        ray.exceptions.OutOfMemoryError,
+    )
+    return isinstance(exc, died)
+
+
 def _run_ray(
     jobs: Sequence[CellJob],
     on_result: OnResult,
     on_error: OnError,
+    on_retry: OnRetry,
     address: str,
     tick: Callable[[], None],
 ) -> None:
     ray = _import_ray()
+    # Ray's driver prints the cluster's error reports (a worker died, ...) to stdout from a
+    # thread of its own; they go to stderr, so stdout holds only what the command prints (--json).
+    with contextlib.redirect_stdout(sys.stderr):
+        _run_ray_session(ray, jobs, on_result, on_error, on_retry, address, tick)
+
+
+def _run_ray_session(
+    ray: Any,
+    jobs: Sequence[CellJob],
+    on_result: OnResult,
+    on_error: OnError,
+    on_retry: OnRetry,
+    address: str,
+    tick: Callable[[], None],
+) -> None:
     started_here = not ray.is_initialized()
     if started_here:
         _check_reachable(address)
@@ -227,16 +264,23 @@ def _run_ray(
         except Exception as exc:  # ConnectionError and Ray's own errors
             raise SimEvalError(f"cannot connect to Ray at {address}: {_error_text(exc)}") from None
     try:
+        # Ray's own retries are off: ours are counted and reported (on_retry).
         remote = ray.remote(num_cpus=1, max_retries=0)(ray_execute)
         blobs: dict[str, Any] = {}
         pending: dict[Any, CellJob] = {}
-        for job in jobs:
+        tries: dict[str, int] = {}
+
+        def submit(job: CellJob) -> None:
             ref = None
             if job.checkpoint is not None:
                 if job.checkpoint not in blobs:
                     blobs[job.checkpoint] = ray.put(Path(job.checkpoint).read_bytes())
                 ref = blobs[job.checkpoint]
+            tries[job.key] = tries.get(job.key, 0) + 1
             pending[remote.remote(job, ref)] = job
+
+        for job in jobs:
+            submit(job)
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:
@@ -244,8 +288,15 @@ def _run_ray(
                 try:
                     result = ray.get(ref)
                 except Exception as exc:  # RayTaskError wraps the cell's error
-                    cause = getattr(exc, "cause", None) or exc
-                    on_error(job, _error_text(cause))
+                    if _worker_died(ray, exc):
+                        if tries[job.key] < RAY_ATTEMPTS:
+                            on_retry(job, tries[job.key] + 1, _error_text(exc))
+                            submit(job)
+                            continue
+                        on_error(job, f"{_error_text(exc)} (tried {RAY_ATTEMPTS} times)")
+                    else:
+                        cause = getattr(exc, "cause", None) or exc
+                        on_error(job, _error_text(cause))
                 else:
                     on_result(job, result)
                 tick()

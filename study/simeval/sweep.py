@@ -12,6 +12,10 @@ cell) run as a :class:`~study.simeval.jobs.CellJob` on the chosen backend. Outpu
 - ``heatmap.png``: success rate per cell, one panel per seeding, best cell(s) outlined;
 - ``seeding.csv`` (arm tasks): user-centric vs hybrid seeding over the grid;
 - ``failures.csv``: cells that crashed in the last run, with their parameters and the error.
+
+On Ray, a cell whose worker died is run again (:data:`~study.simeval.jobs.RAY_ATTEMPTS`); each
+retry is reported to ``on_retry`` and listed under ``retries`` in the summary. Cells are seeded
+from the sweep's seed alone, so ``cells.csv`` holds the same results on every backend.
 """
 
 from __future__ import annotations
@@ -278,10 +282,12 @@ def sweep(
     ray_address: str | None = None,
     progress: Callable[[], None] | None = None,
     on_start: Callable[[int, int], None] | None = None,
+    on_retry: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Run the cells of ``spec`` not yet in ``out_dir`` and write the outputs; a summary dict.
 
-    ``on_start(to_run, already_done)`` is called once the resume state is known.
+    ``on_start(to_run, already_done)`` is called once the resume state is known;
+    ``on_retry(entry)`` with each entry of the summary's ``retries`` as it happens.
     """
     out = Path(out_dir)
     _check_out(out)
@@ -322,6 +328,13 @@ def sweep(
     if on_start is not None:
         on_start(len(jobs), done_before)
     failures: list[dict[str, Any]] = []
+    retries: list[dict[str, Any]] = []
+
+    def retried(job: CellJob, attempt: int, message: str) -> None:
+        entry = {"key": job.key, "params": job.describe(), "attempt": attempt, "error": message}
+        retries.append(entry)
+        if on_retry is not None:
+            on_retry(entry)
 
     def on_result(job: CellJob, res: dict[str, Any]) -> None:
         c = job.copilot
@@ -359,7 +372,13 @@ def sweep(
     t0 = time.perf_counter()
     try:
         run_jobs(
-            jobs, on_result, on_error, workers=workers, ray_address=ray_address, progress=progress
+            jobs,
+            on_result,
+            on_error,
+            workers=workers,
+            ray_address=ray_address,
+            progress=progress,
+            on_retry=retried,
         )
     finally:
         _write_failures(out / FAILURES, failures)
@@ -383,6 +402,7 @@ def sweep(
         "cells_resumed": done_before,
         "cells_run": len(jobs) - len(failures),
         "failures": failures,
+        "retries": retries,
         "best": best_cells(rows),
         "seeding": seeding_rows,
         "checkpoint": checkpoint,

@@ -21,7 +21,7 @@ from pydantic import BaseModel
 
 from app.goals import CONTROLS, device_kind, goal_prompt
 from app.live import LiveManager, LiveSession
-from app.web import Form, check_same_origin, read_form, redirect, render
+from app.web import Form, check_same_origin, form_id, read_form, redirect, render
 from study.db import transaction
 from study.errors import NotAwaitingError, NotFoundError, StateError
 from study.models import Trial
@@ -220,10 +220,7 @@ def participant_router() -> APIRouter:
         check_same_origin(request)
         live = _live(request, token)
         manager = _manager(request)
-        try:
-            trial_id = int(form.get("trial_id", ""))
-        except ValueError:
-            raise HTTPException(400, "trial_id must be a number") from None
+        trial_id = form_id(form, "trial_id")
         items = {k: v for k, v in form.items() if k != "trial_id"}
         try:
             manager.flow.submit_answers(live.session_id, trial_id, items)

@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 from urllib.parse import parse_qsl, urlsplit
 
 from fastapi import HTTPException, Request
 from fastapi.responses import Response
+from pydantic import Field, TypeAdapter, ValidationError
+
+from study.models import MAX_ID
 
 MAX_FORM_BYTES = 256 * 1024  # a pasted study config fits; nothing else comes close
+
+RowId = Annotated[int, Field(ge=1, le=MAX_ID)]
+"""A database id taken from a request: every ``{..._id}`` path parameter, id query parameter
+and id form field is one, so an id the database cannot hold is a 422 (400 for a form field)
+with the reason instead of a driver error."""
+
+_ROW_ID = TypeAdapter(RowId)
 
 
 class Form(dict[str, str]):
@@ -21,6 +31,14 @@ class Form(dict[str, str]):
     def all(self, name: str) -> list[str]:
         """Every value submitted under ``name``."""
         return [v for k, v in self.pairs if k == name]
+
+
+def form_id(form: Form, name: str) -> int:
+    """The form field ``name`` as a :data:`RowId`; 400 naming the field otherwise."""
+    try:
+        return _ROW_ID.validate_python(int(form.get(name, "")))
+    except (ValueError, ValidationError):
+        raise HTTPException(400, f"{name} must be a whole number from 1 to {MAX_ID}") from None
 
 
 async def read_form(request: Request) -> Form:

@@ -50,6 +50,9 @@ NAMING_CONVENTION = {
 
 SESSION_STATES: tuple[str, ...] = STEP_NAMES  # the stored values; never rename one
 TRIAL_STATUSES: tuple[str, ...] = ("pending", "running", "completed", "aborted")
+MAX_ID = 2**31 - 1
+"""The largest row id: ids are ``Integer`` columns, 32-bit signed on PostgreSQL (64-bit on
+SQLite), and a bound value that does not fit is a driver error, not "no such row"."""
 
 
 def utcnow() -> datetime:

@@ -19,6 +19,7 @@ and self-reported robotics experience (novice / intermediate / master), each opt
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -30,6 +31,15 @@ from study.errors import AnswerError
 ECE = "ease-control-effect"
 TLX = "nasa-tlx"
 INSTRUMENTS: tuple[str, ...] = (ECE, TLX)
+
+
+def _shown(value: object) -> str:
+    """``value`` as an error message quotes it: its repr, cut short (a form field can be long)."""
+    try:
+        text = repr(value)
+    except ValueError:  # an int past Python's 4300-digit conversion limit
+        return "a number too long to show"
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 @dataclass(frozen=True)
@@ -50,18 +60,29 @@ class Item:
 
     def check(self, value: object) -> int:
         """``value`` as an int on this item's scale; raises :class:`AnswerError` otherwise."""
+        wrong = AnswerError(f"{self.key}: answer must be an integer, got {_shown(value)}")
         if isinstance(value, bool) or not isinstance(value, int | float | str):
-            raise AnswerError(f"{self.key}: answer must be an integer, got {value!r}")
-        try:
-            number = float(value)
-        except ValueError:
-            raise AnswerError(f"{self.key}: answer must be an integer, got {value!r}") from None
-        if number != int(number):
-            raise AnswerError(f"{self.key}: answer must be an integer, got {value!r}")
-        answer = int(number)
+            raise wrong
+        if isinstance(value, str):
+            try:
+                value = int(value)
+            except ValueError:
+                pass  # "3.0", "inf", "nan": the float rules below
+        if isinstance(value, int):
+            answer = value
+        else:
+            # "inf", "1e400" and NaN parse as floats that are no integer (int() of them raises)
+            try:
+                number = float(value)
+            except (ValueError, OverflowError):
+                raise wrong from None
+            if not math.isfinite(number) or number != int(number):
+                raise wrong
+            answer = int(number)
         if not self.scale_min <= answer <= self.scale_max:
             raise AnswerError(
-                f"{self.key}: {answer} is outside the scale {self.scale_min}–{self.scale_max}"
+                f"{self.key}: {_shown(answer)} is outside the scale "
+                f"{self.scale_min}–{self.scale_max}"
             )
         return answer
 
@@ -198,12 +219,13 @@ class FormField(BaseModel):
                 raise AnswerError(f"{self.name}: an answer is required")
             return None
         if self.kind == "integer":
+            wrong = AnswerError(f"{self.name}: must be a whole number, got {_shown(value)}")
             if isinstance(value, bool):
-                raise AnswerError(f"{self.name}: must be a whole number, got {value!r}")
+                raise wrong
             try:
                 number = int(str(value).strip())
-            except ValueError:
-                raise AnswerError(f"{self.name}: must be a whole number, got {value!r}") from None
+            except ValueError:  # also "inf", "nan", "1e400" and over 4300 digits
+                raise wrong from None
             if (self.min is not None and number < self.min) or (
                 self.max is not None and number > self.max
             ):

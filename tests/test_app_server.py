@@ -27,7 +27,10 @@ from app.server import DiscoServer, ServerSettings, build_server, create_app
 from study.config import StudyConfig
 from study.db import transaction
 from study.models import DemographicAnswer, Response, Study, Trial
+from study.runner import ScriptedInput
+from study.session.trials import run_next_trial
 from study.store import add_participant, create_study
+from study.testing import LineWorld
 
 PASSWORD = "correct horse battery"
 WAIT_S = 60.0
@@ -136,6 +139,82 @@ def test_every_admin_route_is_refused_without_a_session(server: DiscoServer) -> 
             r = anon.request(method, url, **kw)
             assert r.status_code in (303, 401), (method, path)
             anon.cookies.clear()
+
+
+HUGE_ID = "99999999999999999999"  # past every integer column (and 2**63)
+
+
+def _message(r: Any) -> str:
+    """The error message of a refused request: JSON's detail or the error page's text."""
+    if r.headers["content-type"].startswith("application/json"):
+        return r.json()["detail"]
+    found = re.search(r'id="error-message">([^<]*)<', r.text)
+    return found.group(1) if found else ""
+
+
+def test_every_route_refuses_an_id_the_database_cannot_hold_with_a_4xx(
+    client: TestClient, server: DiscoServer
+) -> None:
+    csrf = _login(client)
+    routes = [
+        (method, path)
+        for path, route in _api_routes(client.app.routes)
+        if re.search(r"\{\w+_id\}", path)
+        for method in sorted(route.methods - {"HEAD"})
+    ]
+    assert len(set(routes)) >= 12, routes  # every admin page and API route with an id
+    anon = TestClient(client.app, base_url="http://127.0.0.1:8000")
+    for method, path in routes:
+        for huge in (HUGE_ID, str(2**63), "0"):
+            url = re.sub(
+                r"\{(\w+)(:\w+)?\}",
+                lambda m, huge=huge: huge if m.group(1).endswith("_id") else "pause",
+                path,
+            )
+            kw: dict[str, Any] = {"follow_redirects": False, "headers": {"x-csrf-token": csrf}}
+            if method == "POST" and path.startswith("/api/"):
+                kw["json"] = {}
+            elif method == "POST":
+                kw["data"] = {"csrf": csrf, "n": "1", "reason": "r", "task": "intersection"}
+            r = client.request(method, url, **kw)
+            assert 400 <= r.status_code < 500, (method, url, r.status_code, r.text[:300])
+            assert "_id" in _message(r), (method, url, r.text[:300])
+            # without a session the id is never looked at: the login comes first
+            assert anon.request(method, url, follow_redirects=False).status_code in (303, 401)
+    r = client.get(f"/api/admin/jobs?study={HUGE_ID}")
+    assert r.status_code == 422 and "study" in r.json()["detail"]
+
+
+def test_huge_trial_ids_and_non_finite_answers_are_refused_with_a_message(
+    client: TestClient, server: DiscoServer
+) -> None:
+    study_id = _study(server)
+    token, p, live = _at_trial(client, server, study_id)
+    run_next_trial(
+        server.manager.flow,
+        live.session_id,
+        ScriptedInput([[1.0, 0.0]]),
+        env_factory=lambda t: LineWorld(),
+    )
+    trial_id = client.get(f"{p}/api/status").json()["trial_id"]
+    assert 'id="questionnaire"' in client.get(p).text
+    for bad_id in (HUGE_ID, str(2**63), "-1", "0", "1e3", ""):
+        r = client.post(f"{p}/answers", data={"trial_id": bad_id, **ANSWERS})
+        assert r.status_code == 400 and "trial_id must be a whole number" in _message(r), bad_id
+    for value in ("inf", "-inf", "1e400", "NaN"):
+        r = client.post(f"{p}/answers", data={"trial_id": str(trial_id), **ANSWERS, "ease": value})
+        assert r.status_code == 400, (value, r.status_code)
+        assert "ease: answer must be an integer" in r.text, value
+        # as JSON the page refuses the body's type (the study core's check is tested on its own)
+        body = json.dumps({"trial_id": trial_id, **ANSWERS, "ease": float(value)})
+        r = client.post(f"{p}/answers", content=body, headers={"content-type": "application/json"})
+        assert r.status_code == 415 and "expected a form" in _message(r), value
+    assert 'id="questionnaire"' in client.get(p).text  # nothing was stored
+    good = {"trial_id": str(trial_id), **ANSWERS}
+    assert client.post(f"{p}/answers", data=good).status_code == 200
+    # a late repeat is checked against what is stored (no 500) and shows where the session is
+    r = client.post(f"{p}/answers", data={**good, "ease": "inf"})
+    assert r.status_code == 200 and "Thank you" in r.text
 
 
 def test_login_sets_a_strict_http_only_cookie_and_rejects_bad_passwords(

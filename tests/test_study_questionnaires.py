@@ -3,6 +3,7 @@ the analysis catalogue (directions must agree)."""
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -82,6 +83,24 @@ def test_answers_are_range_checked_and_complete() -> None:
         check_answers([ECE], {**good, "frustration": 3})
     with pytest.raises(AnswerError, match="frustration: 8 is outside the scale 1–7"):
         check_answers([TLX], {k.key: 8 if k.key == "frustration" else 4 for k in ITEMS[3:]})
+
+
+NON_FINITE = ["inf", "-inf", "1e400", "-1e400", "NaN", "nan"]
+
+
+@pytest.mark.parametrize("text", NON_FINITE)
+def test_non_finite_answers_are_answer_errors_as_json_and_as_form_text(text: str) -> None:
+    # as a form field (text) and as JSON decodes it (1e400 and Infinity are floats, inf)
+    good = {"ease": 1, "control": 5, "effect": 3}
+    as_json = json.loads(text.replace("inf", "Infinity").replace("nan", "NaN"))
+    for value in (text, as_json):
+        with pytest.raises(AnswerError, match="ease: answer must be an integer"):
+            check_answers([ECE], {**good, "ease": value})
+        with pytest.raises(AnswerError, match="age: must be a whole number"):
+            check_demographics(default_demographics(), {"age": value})
+    for huge in (10**400, str(10**400)):  # a whole number, just far off the scale
+        with pytest.raises(AnswerError, match=r"ease: '?10+\.\.\. is outside the scale 1–5"):
+            check_answers([ECE], {**good, "ease": huge})
 
 
 def test_default_demographics_are_appendix_b_and_optional() -> None:

@@ -11,6 +11,7 @@ from app.admin.actions import ActionName, SessionAction, session_action
 from app.admin.deps import Admin, check_csrf, require_admin, server_of
 from app.admin.live_table import live_rows
 from app.admin.queries import studies_overview, study_detail
+from app.web import RowId
 
 
 def admin_api_router() -> APIRouter:
@@ -23,7 +24,7 @@ def admin_api_router() -> APIRouter:
         return studies_overview(server_of(request).engine)
 
     @router.get("/studies/{study_id}")
-    def api_study(request: Request, study_id: int) -> dict[str, Any]:
+    def api_study(request: Request, study_id: RowId) -> dict[str, Any]:
         """One study: config, conditions (and whether their copilots can run), participants,
         the trials that ran (newest first, at most 500; each can be replayed)."""
         return study_detail(server_of(request).engine, study_id)
@@ -36,7 +37,7 @@ def admin_api_router() -> APIRouter:
         return live_rows(server_of(request).manager)
 
     @router.get("/trials/{trial_id}/replay")
-    def api_replay(request: Request, trial_id: int) -> dict[str, Any]:
+    def api_replay(request: Request, trial_id: RowId) -> dict[str, Any]:
         """Open (or reuse) the replay of a stored trial: its viewer path and facts (frames,
         whether the re-simulation matches the stored observations)."""
         server = server_of(request)
@@ -49,7 +50,7 @@ def admin_api_router() -> APIRouter:
         }
 
     @router.get("/jobs")
-    def api_jobs(request: Request, study: Annotated[int | None, Query()] = None) -> list[dict]:
+    def api_jobs(request: Request, study: Annotated[RowId | None, Query()] = None) -> list[dict]:
         """Pilot bot runs started from the admin page."""
         return [j.as_dict() for j in server_of(request).jobs.jobs(study)]
 
@@ -57,7 +58,7 @@ def admin_api_router() -> APIRouter:
     def api_act(
         request: Request,
         admin: Admin,
-        session_id: int,
+        session_id: RowId,
         action: ActionName,
         body: Annotated[SessionAction, Body()] = SessionAction(),
         x_csrf_token: Annotated[str | None, Header()] = None,  # for the schema; check_csrf reads it

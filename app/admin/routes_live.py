@@ -11,7 +11,7 @@ from fastapi.responses import Response
 from app.admin.actions import ActionName, session_action
 from app.admin.deps import Admin, check_csrf, safe_next, server_of
 from app.admin.live_table import live_rows
-from app.web import Form, read_form, redirect, render
+from app.web import Form, RowId, read_form, redirect, render
 
 
 def live_router() -> APIRouter:
@@ -28,7 +28,7 @@ def live_router() -> APIRouter:
     def act(
         request: Request,
         admin: Admin,
-        session_id: int,
+        session_id: RowId,
         action: ActionName,
         form: Annotated[Form, Depends(read_form)],
     ) -> Response:

@@ -13,7 +13,7 @@ from app.admin.deps import Admin, check_csrf, server_of
 from app.admin.queries import check_study, studies_overview, study_detail, study_for_edit
 from app.auth import AdminSession
 from app.study_forms import NEW_STUDY_DEFAULTS, config_from_form, edit_form_values, form_context
-from app.web import Form, read_form, redirect, render
+from app.web import Form, RowId, read_form, redirect, render
 from study.errors import StateError, StudyConfigError
 from study.store import add_participant, create_study, update_study
 
@@ -40,12 +40,12 @@ def studies_router() -> APIRouter:
         return _new_study_page(request, admin, dict(NEW_STUDY_DEFAULTS))
 
     @router.get("/studies/{study_id}/edit")
-    def edit_study_form(request: Request, admin: Admin, study_id: int) -> Response:
+    def edit_study_form(request: Request, admin: Admin, study_id: RowId) -> Response:
         return _edit_page(request, admin, study_id)
 
     @router.post("/studies/{study_id}/edit")
     def edit_study(
-        request: Request, admin: Admin, study_id: int, form: Annotated[Form, Depends(read_form)]
+        request: Request, admin: Admin, study_id: RowId, form: Annotated[Form, Depends(read_form)]
     ) -> Response:
         check_csrf(request, admin, form)
         try:
@@ -71,7 +71,7 @@ def studies_router() -> APIRouter:
         return redirect(f"/admin/studies/{study_id}")
 
     @router.get("/studies/{study_id}")
-    def study(request: Request, admin: Admin, study_id: int) -> Response:
+    def study(request: Request, admin: Admin, study_id: RowId) -> Response:
         detail = study_detail(server_of(request).engine, study_id)
         jobs = [j.as_dict() for j in server_of(request).jobs.jobs(study_id)]
         return render(
@@ -84,7 +84,7 @@ def studies_router() -> APIRouter:
         )
 
     @router.get("/studies/{study_id}/trials/{trial_id}/replay")
-    def replay_page(request: Request, admin: Admin, study_id: int, trial_id: int) -> Response:
+    def replay_page(request: Request, admin: Admin, study_id: RowId, trial_id: RowId) -> Response:
         server = server_of(request)
         replay = server.replays.open(trial_id, study_id)
         return render(
@@ -98,7 +98,7 @@ def studies_router() -> APIRouter:
 
     @router.post("/studies/{study_id}/participants")
     def participants(
-        request: Request, admin: Admin, study_id: int, form: Annotated[Form, Depends(read_form)]
+        request: Request, admin: Admin, study_id: RowId, form: Annotated[Form, Depends(read_form)]
     ) -> Response:
         check_csrf(request, admin, form)
         server = server_of(request)
@@ -119,7 +119,7 @@ def studies_router() -> APIRouter:
     def export_csv(
         request: Request,
         admin: Admin,
-        study_id: int,
+        study_id: RowId,
         include_pilot: bool = False,
         include_practice: bool = False,
     ) -> Response:
@@ -137,7 +137,7 @@ def studies_router() -> APIRouter:
     def analysis_page(
         request: Request,
         admin: Admin,
-        study_id: int,
+        study_id: RowId,
         include_pilot: bool = False,
         format: Literal["md", "latex", "json", "csv"] = "md",
         download: bool = False,
@@ -175,7 +175,7 @@ def studies_router() -> APIRouter:
 
     @router.post("/studies/{study_id}/bots")
     def bots(
-        request: Request, admin: Admin, study_id: int, form: Annotated[Form, Depends(read_form)]
+        request: Request, admin: Admin, study_id: RowId, form: Annotated[Form, Depends(read_form)]
     ) -> Response:
         check_csrf(request, admin, form)
         server = server_of(request)

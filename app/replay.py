@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import Engine, select
 
+from app.viewer.markdown import md_text
 from app.viewer.server import LiveViewer
 from sim.scene import Poses, SceneDescription
 from study.db import transaction
@@ -175,9 +176,12 @@ class Replay:
         self._stop = threading.Event()
         gui = viewer.server.gui
         d = data
-        title = f"**Trial {d.trial_id}** · {d.participant} · {d.condition} · goal *{d.goal}*"
-        result = d.outcome or d.status
-        gui.add_markdown(f"{title} · {result}")
+        # the code, label and goal are the study's text, not ours: md_text shows them literally
+        # (viser renders raw HTML in markdown)
+        self.title = gui.add_markdown(
+            f"**Trial {d.trial_id}** · {md_text(d.participant)} · {md_text(d.condition)} · "
+            f"goal *{md_text(d.goal)}* · {md_text(d.outcome or d.status)}"
+        )
         if d.diverged_at is not None:
             gui.add_markdown(
                 f"⚠ the re-simulation differs from the stored frames from frame {d.diverged_at} "

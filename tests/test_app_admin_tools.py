@@ -16,13 +16,15 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
-from app.replay import load_replay
+from app.replay import Replay, ReplayData, load_replay
 from app.server import DiscoServer, ServerSettings, build_server, create_app
 from app.study_forms import config_toml, edit_form_values
+from app.viewer.markdown import md_text
 from study.bots import run_bots
 from study.config import StudyConfig
 from study.db import transaction
 from study.models import Event, Study, Trial
+from study.runner import make_trial_env
 from study.store import add_participant, create_study
 
 PASSWORD = "admin tools password"
@@ -367,3 +369,65 @@ def test_a_bot_run_that_cannot_start_frees_its_slot(monkeypatch: pytest.MonkeyPa
         with pytest.raises(StateError, match="could not start the bots: no such interpreter"):
             jobs.start(1, 1)
     assert all(j.returncode == -1 for j in jobs._jobs)
+
+
+# ----------------------------------------------------------------------------- replay title
+HOSTILE = '<img src=x onerror="window.__xss = 1">'
+
+
+def _hostile_replay() -> Replay:
+    """A replay whose participant code and condition label are markup (the goal is the task's)."""
+    env = make_trial_env("intersection", 1.0)
+    try:
+        env.reset(seed=0, options={"goal": "left"})
+        scene, poses = env.scene(), [env.poses(), env.poses()]
+    finally:
+        env.close()
+    data = ReplayData(
+        trial_id=7,
+        study_id=1,
+        task="intersection",
+        goal="left",
+        participant="P*1*_[x](http://evil.example)",
+        condition=HOSTILE + "\n# heading",
+        is_practice=False,
+        status="completed",
+        outcome="success",
+        control_dt=0.1,
+        n_frames=1,
+        scene=scene,
+        poses=poses,
+        max_obs_error=0.0,
+        diverged_at=None,
+    )
+    return Replay.open(data)
+
+
+def test_study_text_in_viser_markdown_is_shown_literally() -> None:
+    assert md_text("<script>a & b</script>") == r"&lt;script&gt;a &amp; b&lt;\/script&gt;"
+    assert md_text("*x* [l](u) `c`\n# h") == r"\*x\* \[l\]\(u\) \`c\` \# h"
+    replay = _hostile_replay()
+    try:
+        title = replay.title.content
+    finally:
+        replay.close()
+    assert "<" not in title and ">" not in title, title  # no tag can open
+    assert r"&lt;img src\=x onerror\=&quot;window\.\_\_xss \= 1&quot;&gt;" in title
+    assert "](" not in title and "\n" not in title  # no link, no new block
+
+
+def test_a_hostile_condition_label_runs_no_script_in_the_replay_view(browser: Any) -> None:
+    replay = _hostile_replay()
+    page = browser.new_page()
+    try:
+        page.goto(f"http://127.0.0.1:{replay.port}/")
+        # the label is shown as the characters it holds ...
+        page.wait_for_function(
+            "document.body.innerText.includes('onerror=\"window.__xss = 1\"')", timeout=60_000
+        )
+        assert page.evaluate("window.__xss") is None  # ... and no element was made of it
+        assert page.evaluate("document.querySelectorAll('img[src=\"x\"]').length") == 0
+        assert page.evaluate("document.body.innerText.includes('[x](http://evil.example)')")
+    finally:
+        page.close()
+        replay.close()

@@ -21,6 +21,7 @@ from analysis.columns import (
     MEASURES,
     Measure,
 )
+from analysis.csvsafe import restore_frame
 from analysis.errors import (
     AnalysisError,
     DatabaseUnavailableError,
@@ -74,7 +75,7 @@ def read_long_table_csv(path: Path | str) -> pd.DataFrame:
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise AnalysisError(f"{path} is not a readable CSV file: {first_line}") from exc
     frame.columns = [str(c).strip() for c in frame.columns]
-    return frame
+    return restore_frame(frame)  # the quote the exporter put before formula-like text
 
 
 def check_columns(frame: pd.DataFrame) -> None:

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from analysis.csvsafe import safe_frame
 from analysis.errors import ConfigError
 from analysis.report import AnalysisResult
 from analysis.tables import all_tables, latex_escape
@@ -154,11 +155,11 @@ def to_csv(result: AnalysisResult) -> dict[str, str]:
     data = records(result)
     out = {}
     for name, columns in _RECORD_COLUMNS.items():
-        frame = pd.DataFrame(data[name], columns=columns)
+        frame = safe_frame(pd.DataFrame(data[name], columns=columns))
         out[f"{name}.csv"] = frame.to_csv(index=False, lineterminator="\n")
     for name in ("exclusions", "settings"):
         pairs = [(k, json.dumps(v) if isinstance(v, dict) else v) for k, v in data[name].items()]
-        frame = pd.DataFrame(pairs, columns=["key", "value"])
+        frame = safe_frame(pd.DataFrame(pairs, columns=["key", "value"]))
         out[f"{name}.csv"] = frame.to_csv(index=False, lineterminator="\n")
     return out
 

@@ -21,6 +21,7 @@ import pandas as pd
 from sqlalchemy import Engine, select
 
 from analysis.columns import LONG_TABLE_COLUMNS
+from analysis.csvsafe import safe_frame
 from study.db import transaction
 from study.errors import StudyError
 from study.models import (
@@ -321,7 +322,7 @@ def write_table(frame: pd.DataFrame, path: str | Path, fmt: str) -> Path:
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     try:
         if fmt == "csv":
-            frame.to_csv(tmp, index=False)
+            safe_frame(frame).to_csv(tmp, index=False)  # free text: no formula runs
         else:
             try:
                 import pyarrow  # noqa: F401

@@ -5,6 +5,8 @@ and flooded input over real websockets."""
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
 import re
@@ -191,10 +193,7 @@ def test_huge_trial_ids_and_non_finite_answers_are_refused_with_a_message(
     study_id = _study(server)
     token, p, live = _at_trial(client, server, study_id)
     run_next_trial(
-        server.manager.flow,
-        live.session_id,
-        ScriptedInput([[1.0, 0.0]]),
-        env_factory=lambda t: LineWorld(),
+        server.manager.flow, live.session_id, ScriptedInput([[1.0, 0.0]]), env_factory=_line
     )
     trial_id = client.get(f"{p}/api/status").json()["trial_id"]
     assert 'id="questionnaire"' in client.get(p).text
@@ -215,6 +214,23 @@ def test_huge_trial_ids_and_non_finite_answers_are_refused_with_a_message(
     # a late repeat is checked against what is stored (no 500) and shows where the session is
     r = client.post(f"{p}/answers", data={**good, "ease": "inf"})
     assert r.status_code == 200 and "Thank you" in r.text
+
+
+def test_the_admin_csv_export_neutralises_formula_like_text(
+    client: TestClient, server: DiscoServer
+) -> None:
+    _login(client)
+    study_id = _study(server, conditions=[{"label": "=1+1"}])
+    _, _, live = _at_trial(client, server, study_id)
+    flow = server.manager.flow
+    run_next_trial(flow, live.session_id, ScriptedInput([[1.0, 0.0]]), env_factory=_line)
+    r = client.get(f"/admin/studies/{study_id}/export.csv")
+    (row,) = list(csv.DictReader(io.StringIO(r.text)))
+    assert row["condition"] == "'=1+1" and float(row["time_s"]) > 0
+
+
+def _line(task: str) -> LineWorld:
+    return LineWorld()
 
 
 def test_login_sets_a_strict_http_only_cookie_and_rejects_bad_passwords(

@@ -123,12 +123,13 @@ def studies_router() -> APIRouter:
         include_pilot: bool = False,
         include_practice: bool = False,
     ) -> Response:
+        from analysis.csvsafe import safe_frame
         from study.export import long_table
 
         frame = long_table(server_of(request).engine, study_id, include_pilot, include_practice)
         name = f"study{study_id}-trials{'-with-pilots' if include_pilot else ''}.csv"
         return Response(
-            frame.to_csv(index=False),
+            safe_frame(frame).to_csv(index=False),
             media_type="text/csv; charset=utf-8",
             headers={"content-disposition": f'attachment; filename="{name}"'},
         )

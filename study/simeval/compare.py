@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from analysis import compare_groups
+from analysis.csvsafe import safe_text
 from analysis.stats import PAIR_TEST_DESCRIPTIONS, check_alpha, check_test
 from study.pilots import PilotConfig
 from study.simeval.conditions import (
@@ -410,13 +411,15 @@ def _csv_text(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:
     )
     writer.writeheader()
     for row in rows:
-        writer.writerow(
-            {
-                k: ";".join("" if x is None else f"{x:g}" for x in v) if isinstance(v, list) else v
-                for k, v in row.items()
-            }
-        )
+        writer.writerow({k: _csv_cell(v) for k, v in row.items()})
     return buf.getvalue()
+
+
+def _csv_cell(v: Any) -> Any:
+    """Lists ``;``-joined; text (a condition label is the user's) spreadsheet-safe."""
+    if isinstance(v, list):
+        return ";".join("" if x is None else f"{x:g}" for x in v)
+    return safe_text(v) if isinstance(v, str) else v
 
 
 def conditions_csv(result: dict[str, Any]) -> str:

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from analysis import compare_groups
+from analysis.csvsafe import safe_text
 from core.kinds import SEEDINGS
 from policies.copilots import CopilotConfig
 from sim.tasks import task_spec
@@ -404,7 +405,9 @@ def _table_csv(rows: Sequence[dict[str, Any]]) -> str:
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
     writer.writeheader()
-    writer.writerows(rows)
+    writer.writerows(
+        {k: safe_text(v) if isinstance(v, str) else v for k, v in r.items()} for r in rows
+    )
     return buf.getvalue()
 
 

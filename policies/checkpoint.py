@@ -11,7 +11,8 @@ The file is ``torch.save`` of a plain dict (tensors, dicts, lists, numbers, stri
 
 Anything wrong with a file — missing, truncated, not a checkpoint, an unknown format version,
 the wrong policy kind or dimensions for the caller's task, weights that do not fit the config —
-raises :class:`CheckpointError` naming the file.
+raises :class:`CheckpointError` naming the file. Where checkpoints may live (and the default
+file of a task) is :mod:`policies.checkpoint_paths`, which needs no torch.
 """
 
 from __future__ import annotations
@@ -23,16 +24,29 @@ from typing import Any
 
 import torch
 
-from core.settings import env_name, get_settings
+from policies.checkpoint_paths import (  # re-exported: the file format's module names them too
+    CHECKPOINT_DIR_ENV,
+    SHIPPED_DIR,
+    CheckpointError,
+    default_checkpoint_path,
+    policy_kind_for,
+)
 from policies.diffusion.configuration import DiffusionConfig
 from policies.diffusion.modeling import DiffusionModel, DiffusionPolicy
 from policies.normalize import Normalizer
 
 FORMAT = "disco-policy/1"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file that is missing, unreadable, or does not fit what the caller needs."""
+__all__ = [
+    "CHECKPOINT_DIR_ENV",
+    "FORMAT",
+    "SHIPPED_DIR",
+    "Checkpoint",
+    "CheckpointError",
+    "default_checkpoint_path",
+    "load_checkpoint",
+    "policy_kind_for",
+    "save_checkpoint",
+]
 
 
 def _now() -> str:
@@ -158,22 +172,3 @@ def load_checkpoint(
     except (RuntimeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: weights do not fit its config: {exc}") from None
     return ckpt
-
-
-CHECKPOINT_DIR_ENV = env_name("checkpoint_dir")
-SHIPPED_DIR = Path(__file__).resolve().parent / "checkpoints"
-
-
-def policy_kind_for(copilot: str) -> str:
-    """The policy a copilot kind runs: DiSCo a sequence model, State-Based a one-step model."""
-    return "diffusion" if copilot == "disco" else "state-based"
-
-
-def default_checkpoint_path(task: str, policy: str) -> Path:
-    """Where the checkpoint of ``policy`` for ``task`` lives unless told otherwise.
-
-    ``$DISCO_CHECKPOINT_DIR/<task>-<policy>.pt`` when that variable is set, else the checkpoint
-    shipped in the package (``policies/checkpoints/``), made by ``scripts/make_checkpoints.sh``.
-    """
-    base = get_settings().checkpoint_dir
-    return (base or SHIPPED_DIR) / f"{task}-{policy}.pt"

@@ -91,10 +91,12 @@ class ConditionConfig(BaseModel):
     replan_interval: int | None = Field(default=None, ge=1)
     """Frames between DiSCo plan requests (``disco``): 1 plans every frame."""
     checkpoint: str | None = Field(default=None, min_length=1)
-    """The policy file (``state-based``, ``disco``). A relative path is resolved from the
-    working directory of the ``disco`` process that runs the trials (``disco serve``, ``disco
-    bots``), not from the config file's folder. Left out: ``<task>-diffusion.pt`` (DiSCo) or
-    ``<task>-state-based.pt`` in ``$DISCO_CHECKPOINT_DIR``, else in the shipped
+    """The policy file (``state-based``, ``disco``). It must lie inside a checkpoint folder —
+    the shipped ``policies/checkpoints/`` or ``$DISCO_CHECKPOINT_DIR`` — once symbolic links and
+    ``..`` are resolved; a study naming another file is refused. A relative path is resolved
+    from the working directory of the ``disco`` process that runs the trials (``disco serve``,
+    ``disco bots``), not from the config file's folder. Left out: ``<task>-diffusion.pt``
+    (DiSCo) or ``<task>-state-based.pt`` in ``$DISCO_CHECKPOINT_DIR``, else in the shipped
     ``policies/checkpoints/``."""
 
     @model_validator(mode="before")
@@ -344,6 +346,9 @@ class StudyConfig(BaseModel):
         if self.seed is None:
             update["seed"] = secrets.randbits(62)
         out = self.model_copy(update=update)
+        problems = out.checkpoint_problems()
+        if problems:
+            raise StudyConfigError("invalid study config: " + "; ".join(problems))
         try:
             from study.corruption import Corruptor
 
@@ -351,6 +356,25 @@ class StudyConfig(BaseModel):
         except ValueError as exc:
             raise StudyConfigError(f"invalid study config: {exc}") from None
         return out
+
+    def checkpoint_problems(self) -> list[str]:
+        """``conditions[i].checkpoint: why`` for each given checkpoint outside the checkpoint
+        folders (:func:`policies.checkpoint_paths.checkpoint_roots`); nothing is said about the
+        file itself. A study is created only without any (:meth:`resolved` checks)."""
+        from policies.checkpoint_paths import CheckpointError, checkpoint_roots, confine_checkpoint
+
+        named = [(f"conditions[{i}]", c) for i, c in enumerate(self.conditions)]
+        named.append(("practice.condition", self.practice.condition))
+        roots = checkpoint_roots()
+        problems = []
+        for where, cond in named:
+            if cond.checkpoint is None:
+                continue
+            try:
+                confine_checkpoint(cond.checkpoint, roots)
+            except CheckpointError as exc:
+                problems.append(f"{where}.checkpoint: {exc}")
+        return problems
 
     def snapshot(self) -> dict[str, Any]:
         """JSON-ready dict of this config (store :meth:`resolved` 's)."""

@@ -236,12 +236,19 @@ class Copilot(Protocol):
 
 
 def checkpoint_path(condition: ConditionConfig, task: str) -> Path:
-    """The policy file of a copilot condition: its ``checkpoint``, else the default location
-    (:func:`policies.checkpoint.default_checkpoint_path`)."""
-    if condition.checkpoint:
-        return Path(condition.checkpoint)
-    from policies.checkpoint import default_checkpoint_path, policy_kind_for
+    """The policy file of a copilot condition: its ``checkpoint`` (resolved, and only inside
+    the checkpoint folders: :func:`policies.checkpoint_paths.confine_checkpoint`, else
+    :class:`~policies.checkpoint_paths.CheckpointError`), else the default location
+    (:func:`policies.checkpoint_paths.default_checkpoint_path`)."""
+    from policies.checkpoint_paths import (
+        checkpoint_roots,
+        confine_checkpoint,
+        default_checkpoint_path,
+        policy_kind_for,
+    )
 
+    if condition.checkpoint:
+        return confine_checkpoint(condition.checkpoint, checkpoint_roots())
     return default_checkpoint_path(task, policy_kind_for(condition.copilot))
 
 
@@ -308,8 +315,8 @@ def make_copilot(condition: ConditionConfig, task: str, seed: int, clock: str) -
         raise CopilotUnavailableError(
             f"copilot {condition.copilot!r} (condition {condition.label!r}) is not available: {exc}"
         ) from None
-    path = checkpoint_path(condition, task) if condition.copilot != "none" else None
     try:
+        path = checkpoint_path(condition, task) if condition.copilot != "none" else None
         config = copilot_config(condition, task, seed, clock)
         return _AdaptedCopilot(factory(config, path, task=task))
     except ValueError as exc:  # CopilotConfigError, CheckpointError

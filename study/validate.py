@@ -3,8 +3,9 @@
 :func:`check_study_config` reads a ``.toml`` / ``.json`` study config the way ``disco study
 create`` does and collects every problem it can find instead of stopping at the first: syntax
 errors with their line and column, each invalid field with its path (``conditions[1].gamma``),
-the checks :meth:`StudyConfig.resolved` makes, and — unless told not to — each copilot
-condition's checkpoint: that the file exists, is a policy of the copilot's kind for the task's
+the checks :meth:`StudyConfig.resolved` makes (among them that every given checkpoint lies
+inside the checkpoint folders), and — unless told not to — each copilot condition's
+checkpoint: that the file exists, is a policy of the copilot's kind for the task's
 observation and action sizes, and that the copilot can be built from it with the condition's
 parameters. Nothing is written and no database is opened.
 
@@ -90,6 +91,10 @@ def check_study_config(path: str | Path, *, checkpoints: bool = True) -> Validat
     except ValidationError as exc:
         report.problems += validation_problems(exc)
         return report
+    outside = cfg.checkpoint_problems()  # each on its own line (resolved() joins them)
+    if outside:
+        report.problems += outside
+        return report
     try:
         cfg.resolved()
     except StudyConfigError as exc:
@@ -167,9 +172,13 @@ def _check_checkpoints(cfg: StudyConfig, report: ValidationReport) -> None:
     facts = task_facts(cfg.task)
     loaded: dict[tuple[Path, str], Any] = {}
     for where, cond in conditions:
-        path = checkpoint_path(cond, cfg.task)
         kind = policy_kind_for(cond.copilot)
         given = "" if cond.checkpoint else " (left out: the default)"
+        try:
+            path = checkpoint_path(cond, cfg.task)
+        except CheckpointError as exc:  # outside the checkpoint folders: not looked at
+            report.problems.append(f"{where}.checkpoint: {exc}")
+            continue
         try:
             key = (path.resolve(), kind)
             if key not in loaded:
@@ -183,7 +192,7 @@ def _check_checkpoints(cfg: StudyConfig, report: ValidationReport) -> None:
             ckpt = loaded[key]
         except CheckpointError as exc:
             hint = ""
-            if not path.is_absolute() and not path.exists():
+            if cond.checkpoint and not Path(cond.checkpoint).is_absolute() and not path.exists():
                 hint = f"; a relative path is resolved from the working directory {Path.cwd()}"
             # torch's unpickling errors run to paragraphs of advice that does not apply here
             message = _CORRUPT.sub(r"\1 (torch.load cannot read it)", str(exc))

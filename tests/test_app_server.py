@@ -26,9 +26,10 @@ from websockets.sync.client import connect
 
 from app.auth import setup_password, verify_password
 from app.server import DiscoServer, ServerSettings, build_server, create_app
+from policies.checkpoint_paths import SHIPPED_DIR
 from study.config import StudyConfig
 from study.db import transaction
-from study.models import DemographicAnswer, Response, Study, Trial
+from study.models import Condition, DemographicAnswer, Response, Study, Trial
 from study.runner import ScriptedInput
 from study.session.trials import run_next_trial
 from study.store import add_participant, create_study
@@ -231,6 +232,43 @@ def test_the_admin_csv_export_neutralises_formula_like_text(
 
 def _line(task: str) -> LineWorld:
     return LineWorld()
+
+
+def test_checkpoints_outside_the_checkpoint_folders_are_refused_and_never_shown_ready(
+    client: TestClient, server: DiscoServer
+) -> None:
+    csrf = _login(client)
+    toml = (
+        'task = "drawers"\n[[conditions]]\nlabel = "N"\n'
+        '[[conditions]]\nlabel = "D"\ncopilot = "disco"\ncheckpoint = "{}"\n'
+    )
+    for bad in ("/etc/passwd", "../../../../../../etc/passwd"):
+        r = client.post("/admin/studies", data={"csrf": csrf, "toml": toml.format(bad)})
+        assert r.status_code == 400, r.text[:300]
+        assert f"conditions[1].checkpoint: checkpoint &#39;{bad}&#39;" in r.text
+        assert "is outside the checkpoint folders" in r.text
+    # a study stored before the rule (its condition rewritten here) is shown as refused, and the
+    # same way whether the file exists or not: no file-existence oracle
+    shipped = str(SHIPPED_DIR / "epsilon" / "drawers-diffusion.pt")
+    problems = {}
+    for bad in ("/etc/passwd", "/etc/no-such-file"):
+        study_id = create_study(server.engine, StudyConfig.parse(_drawers_with(shipped)))
+        with transaction(server.engine) as db:
+            cond = db.scalars(
+                select(Condition).where(Condition.study_id == study_id, Condition.label == "D")
+            ).one()
+            cond.params = {**cond.params, "checkpoint": bad}
+        page = client.get(f"/admin/studies/{study_id}").text
+        row = re.search(r"<tr><td>D</td>.*?</tr>", page, re.DOTALL).group(0)
+        assert "ready" not in row and "missing" not in row, row
+        problems[bad] = row.replace(bad, "X")
+        assert "is outside the checkpoint folders" in row
+    assert problems["/etc/passwd"] == problems["/etc/no-such-file"]
+
+
+def _drawers_with(checkpoint: str) -> dict[str, Any]:
+    conditions = [{"label": "N"}, {"label": "D", "copilot": "disco", "checkpoint": checkpoint}]
+    return {"task": "drawers", "conditions": conditions, "practice": {"duration_s": 0}}
 
 
 def test_login_sets_a_strict_http_only_cookie_and_rejects_bad_passwords(

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from policies.checkpoint_paths import CheckpointError, confine_checkpoint
 from study.config import StudyConfig, load_study_config
 from study.errors import StudyConfigError
 
@@ -111,3 +112,61 @@ def test_unreadable_and_unparsable_files(tmp_path: Path) -> None:
     other.write_text("task: drawers")
     with pytest.raises(StudyConfigError, match=".toml or .json"):
         load_study_config(other)
+
+
+# ----------------------------------------------------------------------------- checkpoints
+CKPT = Path(__file__).resolve().parents[1] / "policies" / "checkpoints"
+
+
+def _with_checkpoint(checkpoint: str) -> StudyConfig:
+    return StudyConfig.parse(
+        {
+            "task": "drawers",
+            "conditions": [
+                {"label": "N"},
+                {"label": "D", "copilot": "disco", "checkpoint": checkpoint},
+            ],
+        }
+    )
+
+
+def test_checkpoints_are_confined_to_the_given_folders(tmp_path: Path) -> None:
+    """The one check, over any list of folders (the shipped one, $DISCO_CHECKPOINT_DIR, more
+    to come), after symbolic links and ``..`` are resolved."""
+    a, b, out = tmp_path / "a", tmp_path / "b", tmp_path / "out"
+    for d in (a, b, out):
+        d.mkdir()
+    (out / "x.pt").write_bytes(b"x")
+    (b / "link.pt").symlink_to(out / "x.pt")
+    (tmp_path / "a-link").symlink_to(a, target_is_directory=True)
+    roots = [tmp_path / "a-link", b]  # a folder given through a link counts as its target
+    assert confine_checkpoint(a / "p.pt", roots) == a / "p.pt"  # there or not: inside
+    assert confine_checkpoint(b / "sub" / ".." / "q.pt", roots) == b / "q.pt"
+    for outside in (out / "x.pt", a / ".." / "out" / "x.pt", b / "link.pt", "/etc/passwd", "\0"):
+        with pytest.raises(CheckpointError, match="is outside the checkpoint folders"):
+            confine_checkpoint(outside, roots)
+    with pytest.raises(CheckpointError, match=r"\(none\)"):
+        confine_checkpoint(a / "p.pt", [])
+
+
+def test_a_study_with_a_checkpoint_outside_the_folders_is_refused_when_resolved(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("DISCO_CHECKPOINT_DIR", raising=False)
+    for bad in ("/etc/passwd", "/etc/no-such-file", f"{CKPT}/../../../etc/passwd"):
+        cfg = _with_checkpoint(bad)  # a stored study with one still loads ...
+        with pytest.raises(StudyConfigError, match=r"conditions\[1\]\.checkpoint: checkpoint '"):
+            cfg.resolved()  # ... but no study is created or changed with one
+        assert cfg.checkpoint_problems() == [
+            f"conditions[1].checkpoint: checkpoint {bad!r} is outside the checkpoint folders "
+            f"({CKPT}): put the file in one of them, or point DISCO_CHECKPOINT_DIR at its folder"
+        ]
+    assert _with_checkpoint(str(CKPT / "epsilon" / "drawers-diffusion.pt")).resolved()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    monkeypatch.setenv("DISCO_CHECKPOINT_DIR", str(mine))
+    assert _with_checkpoint(str(mine / "d.pt")).checkpoint_problems() == []
+    monkeypatch.chdir(tmp_path)
+    assert _with_checkpoint("mine/d.pt").checkpoint_problems() == []  # relative: from the cwd
+    (problem,) = _with_checkpoint("../x.pt").checkpoint_problems()
+    assert f"from the working directory {tmp_path}" in problem

@@ -162,20 +162,59 @@ def test_several_files_each_get_their_lines_and_one_bad_file_fails_all(
 
 
 def test_missing_checkpoint_names_the_condition_and_the_working_directory(
-    run_cli: Run, tmp_path: Path
+    run_cli: Run, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    (tmp_path / "ckpts").mkdir()
+    monkeypatch.setenv("DISCO_CHECKPOINT_DIR", str(tmp_path / "ckpts"))
     path = _write(
         tmp_path,
         'task = "drawers"\n[[conditions]]\nlabel = "d"\ncopilot = "disco"\n'
-        'checkpoint = "policies/checkpoints/epsilon/drawers-diffusion.pt"\n',
+        'checkpoint = "ckpts/drawers-diffusion.pt"\n',
     )
     code, out, _ = run_cli("study", "validate", str(path))
     assert code == 2
     (line,) = _problems(out, path)
-    assert line.startswith("conditions[0].checkpoint: checkpoint not found: policies/")
+    missing = tmp_path.resolve() / "ckpts" / "drawers-diffusion.pt"
+    assert line.startswith(f"conditions[0].checkpoint: checkpoint not found: {missing}")
     assert f"resolved from the working directory {tmp_path}" in line
-    # the same file is fine with the checkpoints skipped, or run from the repository root
+    # the same file is fine with the checkpoints skipped
     assert run_cli("study", "validate", "--skip-checkpoints", str(path))[0] == 0
+
+
+def test_a_checkpoint_outside_the_checkpoint_folders_is_refused_unlooked_at(
+    run_cli: Run, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Whether the file exists or not, the message is the same (no file-existence oracle), and
+    ``..`` or a symbolic link out of a checkpoint folder counts as outside."""
+    folder = tmp_path / "ckpts"
+    folder.mkdir()
+    monkeypatch.setenv("DISCO_CHECKPOINT_DIR", str(folder))
+    (tmp_path / "real.pt").write_bytes(b"x")
+    (folder / "link.pt").symlink_to(tmp_path / "real.pt")  # in a checkpoint folder, pointing out
+    given = [
+        "/etc/passwd",
+        "/etc/no-such-file",
+        str(tmp_path / "real.pt"),
+        f"{CKPT}/../../../etc/passwd",
+        f"{folder}/../real.pt",
+        "policies/checkpoints/epsilon/drawers-diffusion.pt",  # from this cwd: not the repository
+        str(folder / "link.pt"),
+    ]
+    for skip in ((), ("--skip-checkpoints",)):
+        messages = []
+        for checkpoint in given:
+            path = _write(
+                tmp_path,
+                'task = "drawers"\n[[conditions]]\nlabel = "d"\ncopilot = "disco"\n'
+                f'checkpoint = "{checkpoint}"\n',
+            )
+            code, out, _ = run_cli("study", "validate", *skip, str(path))
+            assert code == 2, out
+            (line,) = _problems(out, path)
+            assert line.startswith(f"conditions[0].checkpoint: checkpoint {checkpoint!r}"), line
+            assert f"is outside the checkpoint folders ({CKPT}, {folder})" in line, line
+            messages.append(line.replace(repr(checkpoint), "X"))
+        assert len(set(messages[:5])) == 1, messages  # there or not: the same message
 
 
 def test_a_missing_default_checkpoint_says_it_was_the_default(
@@ -216,12 +255,16 @@ def test_a_checkpoint_that_does_not_fit(
     assert line.startswith("conditions[0].checkpoint: ") and expected in line, line
 
 
-def test_a_not_a_checkpoint_file_and_the_practice_condition(run_cli: Run, tmp_path: Path) -> None:
+def test_a_not_a_checkpoint_file_and_the_practice_condition(
+    run_cli: Run, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("DISCO_CHECKPOINT_DIR", str(tmp_path))  # a checkpoint folder
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
     path = _write(
         tmp_path,
-        'task = "drawers"\n[practice.condition]\nlabel = "P"\ncopilot = "state-based"\n'
+        'task = "drawers"\n[[conditions]]\nlabel = "N"\n'
+        '[practice.condition]\nlabel = "P"\ncopilot = "state-based"\n'
         f'checkpoint = "{junk}"\n',
     )
     code, out, _ = run_cli("study", "validate", str(path))
@@ -276,3 +319,20 @@ def test_no_traceback_from_the_installed_command(tmp_path: Path) -> None:
     assert lines[1].startswith(f"{bad_bytes}: cannot read: not UTF-8 text")
     assert lines[2].startswith(f"{good}: OK: intersection")
     assert lines[3] == f"{tmp_path / 'missing.json'}: cannot read: No such file or directory"
+
+
+def test_disco_study_create_refuses_a_checkpoint_outside_the_folders(
+    run_cli: Run, tmp_path: Path
+) -> None:
+    path = _write(
+        tmp_path,
+        'task = "drawers"\n[[conditions]]\nlabel = "d"\ncopilot = "disco"\n'
+        'checkpoint = "/etc/passwd"\n',
+    )
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    code, out, err = run_cli("study", "create", "--config", str(path), "--db", url)
+    assert code == 2 and out == "" and "Traceback" not in err
+    assert err.startswith("error: ") and "conditions[0].checkpoint: checkpoint '/etc/passwd'" in err
+    assert "is outside the checkpoint folders" in err
+    code, _, err = run_cli("study", "show", "--study", "1", "--db", url)
+    assert code == 2 and "no study" in err  # nothing was created

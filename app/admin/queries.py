@@ -47,6 +47,7 @@ def studies_overview(engine: Engine) -> list[dict[str, Any]]:
 
 
 def _condition_rows(study: Study) -> list[dict[str, Any]]:
+    from policies.checkpoint_paths import CheckpointError
     from study.config import ConditionConfig
     from study.runner import checkpoint_path
 
@@ -55,9 +56,13 @@ def _condition_rows(study: Study) -> list[dict[str, Any]]:
         cond = ConditionConfig.model_validate(c.params)
         problem = ""
         if cond.copilot != "none":
-            path = checkpoint_path(cond, study.task)
-            if not path.is_file():
-                problem = f"checkpoint {path} is missing: trials of this condition cannot run"
+            try:  # a file outside the checkpoint folders is refused unlooked-at
+                path = checkpoint_path(cond, study.task)
+            except CheckpointError as exc:
+                problem = f"{exc}: trials of this condition cannot run"
+            else:
+                if not path.is_file():
+                    problem = f"checkpoint {path} is missing: trials of this condition cannot run"
         rows.append(
             {
                 "label": c.label,

@@ -497,7 +497,8 @@ def test_participant_pages_follow_the_session_through_a_trial(
         assert t.status == "completed" and t.n_frames and t.n_frames >= 10
         n = db.scalar(select(func.count()).select_from(Response).where(Response.trial_id == t.id))
         assert n == len(ANSWERS)
-        age = db.scalar(select(DemographicAnswer.value).where(DemographicAnswer.item == "age"))
+        mine = (DemographicAnswer.session_id == t.session_id, DemographicAnswer.item == "age")
+        age = db.scalar(select(DemographicAnswer.value).where(*mine))  # the module shares a db
         assert age == "31"
 
 

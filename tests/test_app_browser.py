@@ -144,7 +144,7 @@ def _wait(page: Any, selector: str, app: App | None = None) -> None:
 
 def _run_trial(page: Any, app: App, keys: str | None = None, measure: bool = False) -> None:
     """On a trial page: Start, see the countdown and the HUD, wait for the next step.
-    ``measure``: also check that the page's input reached the server at >= 60 Hz."""
+    ``measure``: also check that the page's gamepad input streams to the trial."""
     _wait(page, "#start:not([hidden])", app)
     page.click("#start")
     _wait(page, "#countdown:not([hidden])", app)
@@ -152,7 +152,7 @@ def _run_trial(page: Any, app: App, keys: str | None = None, measure: bool = Fal
     if keys:
         page.keyboard.down(keys)
     if measure:
-        _check_input_rate(app)
+        _check_input_streams(app)
     try:
         page.wait_for_selector("#questionnaire, #done, #goal", state="attached", timeout=WAIT_MS)
         page.wait_for_load_state("domcontentloaded")
@@ -165,18 +165,16 @@ def _run_trial(page: Any, app: App, keys: str | None = None, measure: bool = Fal
             page.keyboard.up(keys)
 
 
-def _check_input_rate(app: App) -> None:
-    """Messages the server received that the page stamped within one second of its own clock
-    (a second before the newest, so all have arrived): a server hiccup delays them, it does
-    not change the count."""
+def _check_input_streams(app: App) -> None:
+    """The trial's channel receives the page's gamepad frames, in order, none dropped. The rate
+    the page reaches is a property of the machine, measured by `disco bench web` (input_hz)."""
     (live,) = [x for x in app.server.manager.sessions() if x.busy]
+    before = live.channel.stats().received
     time.sleep(1.5)
-    samples = [s for s in live.channel.recent() if s.device == "gamepad"]
-    t_end = samples[-1].t - 250.0
-    in_second = [s for s in samples if t_end - 1000.0 < s.t <= t_end]
-    assert samples[0].t <= t_end - 1000.0, "history too short for the window"
-    print(f"input messages per second of page time during a trial: {len(in_second)}")
-    assert len(in_second) >= 60, f"only {len(in_second)} input messages/s reached the server"
+    st = live.channel.stats()
+    assert st.received - before > 10, f"only {st.received - before} input messages in 1.5 s"
+    assert any(s.device == "gamepad" for s in live.channel.recent())
+    assert sum(st.dropped.values()) == 0 and st.gaps == 0, st
 
 
 def _session(app: App, study_id: int) -> StudySession:

@@ -397,7 +397,7 @@ def create_link(
 
 def live_row(client: Any, study_id: int) -> dict[str, Any] | None:
     """The study's row of ``/api/admin/live`` (None before the page attached)."""
-    rows = client.get("/api/admin/live").json()
+    rows = client.get("/api/admin/live").json()["sessions"]
     return next((r for r in rows if r["study_id"] == study_id), None)
 
 

@@ -14,6 +14,7 @@ from typing import Annotated, Any
 
 import typer
 
+from app.admission import IDLE_RELEASE_S
 from core.kinds import COPILOT_KINDS, PILOT_KINDS, SEEDINGS, choices
 
 app = typer.Typer(
@@ -509,6 +510,23 @@ def serve(
             "rtprio limit, else it runs at normal priority; 0 = normal scheduling)",
         ),
     ] = None,
+    max_live: Annotated[
+        int | None,
+        typer.Option(
+            min=0,
+            help="participants whose trials run at once; who presses Start beyond that waits in "
+            "a queue and starts by itself (default: derived from this machine's cores and "
+            "memory, see docs/experimenter.md; 0 = no limit)",
+        ),
+    ] = None,
+    slot_idle: Annotated[
+        float | None,
+        typer.Option(
+            min=0.001,
+            help="seconds a participant between trials (on a questionnaire, away) keeps their "
+            f"slot while others wait (default {IDLE_RELEASE_S:g})",
+        ),
+    ] = None,
 ) -> None:
     """Run the study web app: participant pages, admin pages, API, 3-D views (one server
     process; each live trial's control loop in a child process of it)."""
@@ -527,7 +545,9 @@ def serve(
         database_url=db,
         demo_studies=demo,
         loop_process=loop_process,
+        max_live=max_live,
         **({} if loop_priority is None else {"loop_priority": loop_priority}),
+        **({} if slot_idle is None else {"slot_idle_s": slot_idle}),
     )
     run_server(settings, echo=typer.echo)
 

@@ -23,6 +23,12 @@ frames are validated on the server's event loop and only replace the channel's n
 and status requests read counters. Practice trials chain on their own until the practice time is
 used, then practice ends.
 
+Admission (:mod:`app.admission`): a trial starts only with a live slot. :meth:`LiveManager.begin`
+asks for one; without a free slot the session joins the queue and ``begin`` returns ``None``
+(the status then carries the session's place). A thread here (started when someone first waits)
+ticks the queue a few times a second: waiters with an open input socket count as seen, and each
+waiter given a slot has its trial started (the page only follows the status).
+
 The state that matters (the step, the trial's status, answers) lives in the database through
 :class:`~study.session.flow.Flow`; what is here is only the in-flight view of it, rebuilt from the
 database after a restart.
@@ -41,6 +47,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import select
 
+from app.admission import Admission
 from app.input.channel import InputChannel
 from app.input.mapping import BrowserInput
 from app.viewer.server import LiveViewer
@@ -68,6 +75,7 @@ log = logging.getLogger(__name__)
 
 MAX_INPUT_CONNECTIONS = 4  # per session: a second tab is fine, a socket flood is not
 VIEW_CACHE_S = 0.2  # status polls within this reuse the last database read
+ADMIT_PERIOD_S = 0.25  # how often waiters are checked and free slots given
 
 
 class CopilotStats:
@@ -237,6 +245,7 @@ class LiveManager:
         loop_process: run each trial's control loop in its own process at real-time priority
             where allowed (:mod:`study.trial_process`); off, it runs on a thread of this one.
         loop_priority: the ``SCHED_FIFO`` priority that process's loop asks for (0: normal).
+        admission: the live slots and their queue (default: no limit).
     """
 
     def __init__(
@@ -248,8 +257,11 @@ class LiveManager:
         viewer_options: dict[str, Any] | None = None,
         loop_process: bool = True,
         loop_priority: int = REALTIME_PRIORITY,
+        admission: Admission | None = None,
     ) -> None:
         self.flow = flow
+        self.admission = admission if admission is not None else Admission(0)
+        self._pump: threading.Thread | None = None
         self.loop_process = bool(loop_process) and trial_process_available()
         if loop_process and not self.loop_process:
             log.warning("no forkserver on this platform: trial loops run on server threads")
@@ -332,11 +344,15 @@ class LiveManager:
         return live.viewer.port
 
     def view(self, live: LiveSession, fresh: bool = False) -> SessionView:
-        """The session's step from the database (cached for a fraction of a second)."""
+        """The session's step from the database (cached for a fraction of a second). A session
+        seen at its end gives up its live slot (every way there — the last answers, the
+        experimenter ending it, declining consent — is followed by a read of its step)."""
         now = time.monotonic()
         if fresh or live._view is None or now - live._view_at > VIEW_CACHE_S:
             live._view = self.flow.view(live.session_id)
             live._view_at = now
+            if live._view.state == DONE:
+                self.admission.release(live.session_id)
         return live._view
 
     def forget_view(self, live: LiveSession) -> None:
@@ -395,41 +411,57 @@ class LiveManager:
                 env.close()
 
     # --- trials
-    def begin(self, live: LiveSession) -> TrialRun:
+    def begin(self, live: LiveSession) -> TrialRun | None:
         """Start the session's next trial after the countdown (idempotent while one is in
-        flight). Raises :class:`StateError` when the session has no trial to start now."""
+        flight), or, when every live slot is taken, put the session in the queue and return
+        ``None`` (its trial then starts by itself when a slot is given to it). Raises
+        :class:`StateError` when the session has no trial to start now."""
         with live.lock:
             if live.busy:
                 assert live.run is not None
                 return live.run
-            if self._closing:
-                raise StateError("the server is shutting down")
-            view = self.view(live, fresh=True)
-            if view.paused:
-                raise StateError("the session is paused by the experimenter; please wait")
-            if view.state not in (PRACTICE, TRIAL):
-                raise StateError(f"the session is at step {view.state!r}; no trial to start")
-            plan = self.flow.prepare(live.session_id)
-            run = TrialRun(
-                trial_id=plan.trial_id,
-                is_practice=plan.is_practice,
-                goal=plan.goal,
-                condition=plan.condition.label,
-                copilot=plan.condition.copilot,
-                time_limit_s=plan.time_limit_s,
-                control_dt=plan.control_dt,
-                countdown_until=time.monotonic() + self.countdown_s,
-            )
-            control = TrialControl()
-            live.run, live.control = run, control
-            live.thread = threading.Thread(
-                target=self._trial_thread,
-                args=(live, run, control, plan),
-                name=f"trial-session-{live.session_id}",
-                daemon=True,
-            )
-            live.thread.start()
-            return run
+            self._check_startable(live)
+            if self.admission.start(live.session_id):
+                self._ensure_pump()
+                return None
+            try:
+                return self._launch(live)
+            except BaseException:
+                self.admission.finished(live.session_id)
+                raise
+
+    def _check_startable(self, live: LiveSession) -> None:
+        if self._closing:
+            raise StateError("the server is shutting down")
+        view = self.view(live, fresh=True)
+        if view.paused:
+            raise StateError("the session is paused by the experimenter; please wait")
+        if view.state not in (PRACTICE, TRIAL):
+            raise StateError(f"the session is at step {view.state!r}; no trial to start")
+
+    def _launch(self, live: LiveSession) -> TrialRun:
+        """Prepare the next trial and start its thread (``live.lock`` held, a slot held)."""
+        plan = self.flow.prepare(live.session_id)
+        run = TrialRun(
+            trial_id=plan.trial_id,
+            is_practice=plan.is_practice,
+            goal=plan.goal,
+            condition=plan.condition.label,
+            copilot=plan.condition.copilot,
+            time_limit_s=plan.time_limit_s,
+            control_dt=plan.control_dt,
+            countdown_until=time.monotonic() + self.countdown_s,
+        )
+        control = TrialControl()
+        live.run, live.control = run, control
+        live.thread = threading.Thread(
+            target=self._trial_thread,
+            args=(live, run, control, plan),
+            name=f"trial-session-{live.session_id}",
+            daemon=True,
+        )
+        live.thread.start()
+        return run
 
     def _trial_thread(
         self, live: LiveSession, run: TrialRun, control: TrialControl, plan: TrialPlan
@@ -463,6 +495,7 @@ class LiveManager:
             if run.phase != "error":
                 run.phase = "finished"
             self.forget_view(live)
+            self.admission.finished(live.session_id)
             self._after_trial(live, run)
 
     def _run_trial(
@@ -544,11 +577,95 @@ class LiveManager:
                 elif live.channel.connections > 0 and not view.paused:
                     self.begin(live)
             elif view.state == DONE:
+                self.admission.release(live.session_id)
                 self.stop_viewer(live)
         except StudyError as exc:
             log.info("after trial (session %s): %s", live.session_id, exc)
         except Exception:
             log.exception("after trial (session %s) failed", live.session_id)
+
+    # --- admission
+    def _ensure_pump(self) -> None:
+        with self._lock:
+            if self._pump is None and not self._closing:
+                self._pump = threading.Thread(
+                    target=self._admit_loop, name="admission", daemon=True
+                )
+                self._pump.start()
+
+    def _admit_loop(self) -> None:
+        """Tick the queue until shutdown (see the module docstring); never raises."""
+        while not self._closing:
+            time.sleep(ADMIT_PERIOD_S)
+            try:
+                self.admit_waiting()
+            except Exception:
+                log.exception("admission tick failed")
+
+    def admit_waiting(self) -> list[int]:
+        """One tick of the queue: waiters with an open input socket count as seen; each waiter
+        given a slot has its trial started. Returns the sessions admitted."""
+        for key in self.admission.waiting():
+            live = self.by_session(key)
+            if live is None:
+                self.admission.release(key)
+            elif live.channel.connections > 0:
+                self.admission.seen(key)
+        admitted = self.admission.tick(self._may_admit)
+        for key in admitted:
+            self._start_admitted(key)
+        return admitted
+
+    def _may_admit(self, key: int) -> bool:
+        """A waiter passes its turn while the experimenter has its session paused."""
+        live = self.by_session(key)
+        if live is None:
+            return False
+        try:
+            return not self.view(live).paused
+        except StudyError:
+            return False
+
+    def _start_admitted(self, key: int) -> None:
+        """Start the trial of a waiter just given a slot; one that cannot start now (moved on,
+        ended meanwhile) gives the slot back and leaves the queue."""
+        live = self.by_session(key)
+        try:
+            if live is None:
+                raise StateError(f"session {key} is not attached")
+            with live.lock:
+                if not live.busy:
+                    self._check_startable(live)
+                    self._launch(live)
+        except Exception as exc:
+            if not isinstance(exc, StudyError):
+                log.exception("admitted session %s could not start", key)
+            self.admission.finished(key)
+            self.admission.release(key)
+
+    def admission_view(self) -> dict[str, Any]:
+        """The slots and the queue for the experimenter and the benchmark:
+        :meth:`app.admission.AdmissionSnapshot.as_dict` plus ``queue``, one entry per waiter
+        (``session_id``, ``participant``, ``study_id``, ``task``, ``position``, ``since`` (Unix
+        time), ``waiting_s``), first first."""
+        snap = self.admission.snapshot()
+        out = snap.as_dict()
+        queue = []
+        for e in snap.queue:
+            live = self.by_session(e.key)
+            queue.append(
+                {
+                    "session_id": e.key,
+                    "participant": live.participant if live else None,
+                    "study_id": live.study_id if live else None,
+                    "task": live.task if live else None,
+                    "position": e.position,
+                    "since": round(e.since, 3),
+                    "waiting_s": round(e.waiting_s, 1),
+                }
+            )
+        out["queue"] = queue
+        return out
 
     def stop_viewer(self, live: LiveSession) -> None:
         """Stop the session's viewer (a later trial starts a new one)."""
@@ -581,6 +698,7 @@ class LiveManager:
     def end_session(self, session_id: int, reason: str, actor: str = "admin") -> None:
         """End the session early; a trial in flight is stopped and recorded as aborted."""
         self.flow.end_session(session_id, reason, actor=actor)
+        self.admission.release(session_id)  # a trial in flight keeps its slot until it ends
         live = self.by_session(session_id)
         if live is not None:
             if live.control is not None and live.busy:
@@ -611,8 +729,17 @@ class LiveManager:
             "practice_left_s": round(max(0.0, view.practice_remaining_s), 1),
             "viewer": live.viewer is not None and live.viewer.running,
             "input_connections": live.channel.connections,
+            "queue": None,
             "run": None,
         }
+        entry = self.admission.entry(live.session_id)
+        if entry is not None:
+            self.admission.seen(live.session_id)  # the waiting page's poll keeps its place
+            out["queue"] = {
+                "position": entry.position,
+                "waiting_s": round(entry.waiting_s, 1),
+                "max_live": self.admission.max_live,
+            }
         if run is not None:
             elapsed = (now - run.started) if run.started is not None else 0.0
             out["run"] = {
@@ -660,6 +787,8 @@ class LiveManager:
             "viewer_clients": len(live.viewer.server.get_clients()) if live.viewer else 0,
             "viewer_updates": live.viewer.view.updates if live.viewer else 0,
             "trials_run": live.trials_run,
+            "slot": self.admission.holds(live.session_id),
+            "queue_position": self.admission.position(live.session_id),
             "run": None,
         }
         if run is not None:
@@ -686,6 +815,7 @@ class LiveManager:
     def shutdown(self, timeout_s: float = 5.0) -> None:
         """Stop every trial in flight (recorded as aborted, re-run later) and every viewer."""
         self._closing = True
+        pump = self._pump
         lives = self.sessions()
         for live in lives:
             if live.control is not None and live.busy:
@@ -697,6 +827,8 @@ class LiveManager:
                 t.join(max(0.0, deadline - time.monotonic()))
             if live.viewer is not None:
                 live.viewer.stop()
+        if pump is not None:
+            pump.join(max(0.0, deadline - time.monotonic()))
 
 
 def _round(x: float | None, nd: int = 2) -> float | None:

@@ -8,7 +8,8 @@ so a refresh or a reconnect lands on the right page. Every route checks the toke
 against the stored hash); an unknown token gets 404 and nothing else.
 
 JSON: ``GET /p/{token}/api/status`` (what the page polls) and ``POST /p/{token}/api/begin``
-(start the next trial after the countdown).
+(start the next trial after the countdown, or, when every live slot is taken, wait in the queue:
+the status's ``queue`` then gives the place, and the trial starts by itself when a slot frees).
 """
 
 from __future__ import annotations
@@ -60,6 +61,14 @@ class RunStatus(BaseModel):
     message: str
 
 
+class QueueStatus(BaseModel):
+    """The session waits for a live slot (see :mod:`app.admission`)."""
+
+    position: int  # 1: next
+    waiting_s: float
+    max_live: int
+
+
 class Status(BaseModel):
     """Where the session stands (polled by the page a few times a second)."""
 
@@ -71,6 +80,7 @@ class Status(BaseModel):
     practice_left_s: float
     viewer: bool
     input_connections: int
+    queue: QueueStatus | None
     run: RunStatus | None
 
 
@@ -258,7 +268,9 @@ def participant_router() -> APIRouter:
     @router.post("/p/{token}/api/begin", response_model=Status)
     def begin(request: Request, token: str) -> dict[str, Any]:
         """Start the next trial (practice or main) after the countdown; idempotent while one
-        is in flight. 409 with the reason when the session has no trial to start now."""
+        is in flight. With every live slot taken the session joins the queue instead (``queue``
+        in the answer) and its trial starts by itself when a slot frees. 409 with the reason
+        when the session has no trial to start now."""
         check_same_origin(request)
         live = _live(request, token)
         manager = _manager(request)

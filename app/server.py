@@ -37,6 +37,7 @@ from sqlalchemy import Engine, func, select
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.admission import DROP_AFTER_S, IDLE_RELEASE_S, Admission
 from app.auth import AdminAuth, NeedLogin, PasswordSetup, admin_file_for, setup_password
 from app.input.websocket import input_router
 from app.live import LiveManager
@@ -82,6 +83,9 @@ class ServerSettings:
     demo_studies: bool = True
     loop_process: bool = True  # each trial's control loop in its own process (study.trial_process)
     loop_priority: int = REALTIME_PRIORITY  # its SCHED_FIFO priority where allowed (0: normal)
+    max_live: int | None = None  # live slots (app.admission); None: app.capacity's; 0: no limit
+    slot_idle_s: float = IDLE_RELEASE_S  # a holder with no trial this long gives way to a waiter
+    queue_drop_s: float = DROP_AFTER_S  # a waiter not seen this long leaves the queue
 
     @property
     def split_origins(self) -> bool:
@@ -147,6 +151,11 @@ def build_server(settings: ServerSettings) -> DiscoServer:
         grace_s=settings.input_grace_s,
         loop_process=settings.loop_process,
         loop_priority=settings.loop_priority,
+        admission=Admission(
+            resolve_max_live(settings),
+            idle_release_s=settings.slot_idle_s,
+            drop_after_s=settings.queue_drop_s,
+        ),
     )
     server = DiscoServer(
         settings=settings,
@@ -164,6 +173,32 @@ def build_server(settings: ServerSettings) -> DiscoServer:
     server.jobs = BotJobs(url)
     server.replays = ReplayManager(engine)
     return server
+
+
+def resolve_max_live(settings: ServerSettings) -> int:
+    """``settings.max_live``, or (``None``) the machine's default (:mod:`app.capacity`)."""
+    if settings.max_live is not None:
+        if settings.max_live < 0:
+            raise ServeError(f"--max-live must be >= 0 (0: no limit), got {settings.max_live}")
+        return settings.max_live
+    from app.capacity import machine_max_live
+
+    return machine_max_live()
+
+
+def describe_admission(settings: ServerSettings, max_live: int) -> str:
+    """The banner's line on live slots: how many and where the number came from."""
+    if max_live == 0:
+        return "live participants: no limit (--max-live 0)"
+    many = "participant" if max_live == 1 else "participants"
+    if settings.max_live is not None:
+        return f"live participants: at most {max_live} {many} at once (--max-live); others queue"
+    from app.capacity import machine_resources
+
+    return (
+        f"live participants: at most {max_live} {many} at once, derived from this machine "
+        f"({machine_resources().describe()}); others queue (set with --max-live)"
+    )
 
 
 # ----------------------------------------------------------------------------- the app
@@ -210,7 +245,9 @@ def create_app(server: DiscoServer) -> FastAPI:
 
     @app.get("/healthz", include_in_schema=False)
     def healthz() -> dict[str, Any]:
-        return {"ok": True, "live_sessions": len(server.manager.sessions())}
+        """Liveness for load balancers and benchmarks: counts only, no participant codes."""
+        snap = server.manager.admission.snapshot().as_dict()
+        return {"ok": True, "live_sessions": len(server.manager.sessions()), "admission": snap}
 
     _install_error_handlers(app, server)
     app.add_middleware(SecurityHeaders, server=server)
@@ -511,6 +548,7 @@ def serve(settings: ServerSettings, echo: Callable[[str], None] = print) -> None
         echo(f"database: {server.url}")
         echo(f"admin: {base}/admin")
         echo(server.password.describe())
+        echo(describe_admission(settings, server.manager.admission.max_live))
         if settings.split_origins:
             echo(f"3-D views are served from port {settings.view_port}")
         for d in demos:

@@ -8,7 +8,11 @@ views on the other), live trials at 10 Hz in their own threads.
   and the gamepad's throttle is in the recorded trajectories;
 * one trial driven with the keyboard (W held) records full throttle;
 * during a Block Choice trial the viser view in the iframe is not blank and shows the robot (the
-  picture changes where the robot is when the server hides the robot's bodies).
+  picture changes where the robot is when the server hides the robot's bodies);
+* admission, on a server with one live slot: the second participant to press Start sees their
+  place in the queue, keeps waiting while the first answers the questionnaire (the slot is held
+  through it), and their trial starts by itself when the first's session ends; a third who
+  closes the tab leaves the queue; the admin live page lists the queue.
 
 Without /usr/bin/chromium (or the playwright package) these tests skip, except under CI=true,
 where they fail and say how to fix it. Bounds below are generous waits, never speed checks.
@@ -32,7 +36,7 @@ from sqlalchemy import func, select
 from app.server import DiscoServer, ServerSettings, build_server, create_app
 from study.config import StudyConfig
 from study.db import transaction
-from study.models import Response, StudySession, Trajectory, Trial
+from study.models import Participant, Response, StudySession, Trajectory, Trial
 from study.store import add_participant, create_study
 from study.trajectory import Frames
 
@@ -53,7 +57,7 @@ FAKE_GAMEPAD = """
 class App:
     """The app on two loopback ports of one uvicorn server, in a thread."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, **settings_kw: Any) -> None:
         self.sockets = []
         for _ in range(2):
             s = socket.socket()
@@ -70,6 +74,7 @@ class App:
             admin_file=tmp / "admin.json",
             countdown_s=1.0,
             demo_studies=False,
+            **settings_kw,
         )
         self.server: DiscoServer = build_server(settings)
         self.http = uvicorn.Server(uvicorn.Config(create_app(self.server), log_level="warning"))
@@ -93,8 +98,9 @@ class App:
         }
         return create_study(self.server.engine, StudyConfig.parse(data))
 
-    def link(self, study_id: int) -> str:
-        return f"{self.base}/p/{add_participant(self.server.engine, study_id).token}"
+    def link(self, study_id: int, code: str | None = None) -> str:
+        cred = add_participant(self.server.engine, study_id, code=code)
+        return f"{self.base}/p/{cred.token}"
 
     def stop(self) -> None:
         self.http.should_exit = True
@@ -105,7 +111,7 @@ class App:
 
 @pytest.fixture(scope="module")
 def app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[App]:
-    a = App(tmp_path_factory.mktemp("browser-app"))
+    a = App(tmp_path_factory.mktemp("browser-app"), max_live=0)  # one participant at a time
     yield a
     a.stop()
 
@@ -340,3 +346,126 @@ def test_block_choice_view_shows_the_robot(app: App, browser: Any, tmp_path: Pat
         page.close()
         sid = _session(app, study_id).id
         app.server.manager.end_session(sid, "test over")
+
+
+# ----------------------------------------------------------------------------- admission
+@pytest.fixture(scope="module")
+def one_slot(tmp_path_factory: pytest.TempPathFactory) -> Iterator[App]:
+    """A server with ``--max-live 1``; a closed waiting tab leaves the queue after 2 s."""
+    a = App(tmp_path_factory.mktemp("browser-one-slot"), max_live=1, queue_drop_s=2.0)
+    yield a
+    a.stop()
+
+
+def _to_first_trial(page: Any, link: str) -> None:
+    page.goto(link)
+    page.click("#agree")
+    page.wait_for_selector("form[action$='/instructions']", timeout=WAIT_MS)
+    page.click("#continue")
+    page.wait_for_selector("#goal", timeout=WAIT_MS)
+    _wait(page, "#start:not([hidden])")
+
+
+def _admission(app: App, page: Any) -> dict[str, Any]:
+    """``/api/admin/live``'s admission part, read by the logged-in admin page."""
+    live = page.request.get(f"{app.base}/api/admin/live").json()
+    assert {"sessions", "admission"} <= set(live)
+    return live["admission"]
+
+
+def test_with_one_slot_the_second_participant_waits_and_starts_by_itself(
+    one_slot: App, browser: Any, tmp_path: Path
+) -> None:
+    app = one_slot
+    assert app.server.manager.admission.max_live == 1
+    study_id = app.study(trials_per_condition=1, time_limit_s=3.0, demographics=[])
+    first, _ = _new_page(browser, gamepad=True)
+    second, errors = _new_page(browser, gamepad=True)
+    third, _ = _new_page(browser, gamepad=True)
+    admin, _ = _new_page(browser, gamepad=False)
+    try:
+        _to_first_trial(first, app.link(study_id, "FIRST"))
+        _to_first_trial(second, app.link(study_id, "SECOND"))
+        _to_first_trial(third, app.link(study_id, "THIRD"))
+        first.click("#start")
+        _wait(first, "#hud:not([hidden])", app)
+        second.click("#start")
+        _wait(second, "#queue:not([hidden])", app)
+        assert "You are number 1 in the queue" in second.locator("#queue").inner_text()
+        assert second.locator("#start").is_hidden()
+        third.click("#start")
+        _wait(third, "#queue:not([hidden])", app)
+        assert "You are number 2 in the queue" in third.locator("#queue").inner_text()
+        second.screenshot(path=str(tmp_path / "queue-waiting.png"))
+
+        admin.goto(f"{app.base}/admin/login")
+        admin.fill("#password", "browser-test-pw")
+        admin.click("#login button[type=submit]")
+        admin.wait_for_url("**/admin", timeout=WAIT_MS)
+        a = _admission(app, admin)
+        assert (a["max_live"], a["live"]) == (1, 1) and a["running"] <= 1  # trial or questionnaire
+        assert [(q["participant"], q["position"]) for q in a["queue"]] == [
+            ("SECOND", 1),
+            ("THIRD", 2),
+        ]
+        health = admin.request.get(f"{app.base}/healthz").json()["admission"]
+        assert health["waiting"] == 2 and "queue" not in health  # no codes for anonymous callers
+
+        third.close()  # its page stops polling and its input socket closes: it leaves the queue
+        deadline = time.monotonic() + WAIT_MS / 1000
+        while len(_admission(app, admin)["queue"]) != 1 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        a = _admission(app, admin)
+        assert [q["participant"] for q in a["queue"]] == ["SECOND"] and a["dropped"] >= 1
+
+        admin.goto(f"{app.base}/admin/live")
+        row = admin.locator("#queue-rows tr[data-queued]")
+        assert row.count() == 1
+        assert row.locator("td").nth(0).inner_text() == "1"
+        assert row.locator("td").nth(2).inner_text() == "SECOND"
+        assert "1 of 1 slots in use" in admin.locator("#admission-summary").inner_text()
+        admin.screenshot(path=str(tmp_path / "admin-queue.png"), full_page=True)
+
+        # the first's trial ends; on the questionnaire they keep the slot: the second still waits
+        first.wait_for_selector("#questionnaire", timeout=WAIT_MS)
+        sid2 = _session_of(app, "SECOND")
+        assert app.server.manager.admission.position(sid2) == 1
+        assert second.locator("#queue").is_visible()
+        assert second.locator("#countdown").is_hidden() and second.locator("#hud").is_hidden()
+        _answer_questionnaire(first)
+        first.wait_for_selector("#done", timeout=WAIT_MS)
+        # the first's session is over: the second's trial starts by itself, no click
+        _wait(second, "#countdown:not([hidden])", app)
+        assert second.locator("#queue").is_hidden()
+        _wait(second, "#hud:not([hidden])", app)
+        second.wait_for_selector("#questionnaire", timeout=WAIT_MS)
+        _answer_questionnaire(second)
+        second.wait_for_selector("#done", timeout=WAIT_MS)
+    finally:
+        for p in (first, second, third, admin):
+            if not p.is_closed():
+                p.close()
+    assert not [e for e in errors if "Content Security Policy" in e], errors
+    with transaction(app.server.engine) as db:
+        rows = db.execute(
+            select(Participant.code, Trial.status, Trial.started_at, Trial.ended_at)
+            .join(StudySession, StudySession.id == Trial.session_id)
+            .join(Participant, Participant.id == StudySession.participant_id)
+            .where(StudySession.study_id == study_id)
+        ).all()
+    by_code = {code: (status, start, end) for code, status, start, end in rows}
+    assert by_code["THIRD"][1] is None, by_code["THIRD"]  # the third's trial never started
+    assert by_code["FIRST"][0] == by_code["SECOND"][0] == "completed"
+    assert by_code["SECOND"][1] >= by_code["FIRST"][2]  # never two trials at once
+    snap = app.server.manager.admission.snapshot()
+    assert snap.live == 0 and snap.queue == ()  # both sessions over: both slots given back
+    assert snap.reclaimed == 0  # the second was let in by the first's end, not by a timeout
+
+
+def _session_of(app: App, code: str) -> int:
+    with transaction(app.server.engine) as db:
+        return db.scalar(
+            select(StudySession.id)
+            .join(Participant, Participant.id == StudySession.participant_id)
+            .where(Participant.code == code)
+        )

@@ -51,6 +51,7 @@ def _settings(tmp: Path, **kw: Any) -> ServerSettings:
         countdown_s=0.2,
         demo_studies=False,
         view_port=0,
+        max_live=0,  # many sessions share this server (admission: test_app_admission.py)
     )
     base.update(kw)
     return ServerSettings(**base)
@@ -386,7 +387,7 @@ def test_admin_sees_live_sessions_and_can_pause_abort_and_end(
             if live.run is not None and live.run.frames >= 3:
                 break
             time.sleep(0.02)
-        rows = client.get("/api/admin/live").json()
+        rows = client.get("/api/admin/live").json()["sessions"]
         row = next(r for r in rows if r["session_id"] == sid)
         assert row["run"]["condition"] == "No Copilot" and row["run"]["phase"] == "running"
         loop = row["run"]["loop"]  # the loop runs in its own process, and says how scheduled
@@ -443,7 +444,9 @@ def test_admin_live_shows_the_copilots_latency_and_stutters(
             seq += 1
             if live.run is not None and live.run.copilot_stats.plans >= 2:
                 row = next(
-                    r for r in client.get("/api/admin/live").json() if r["session_id"] == sid
+                    r
+                    for r in client.get("/api/admin/live").json()["sessions"]
+                    if r["session_id"] == sid
                 )
                 break
             time.sleep(0.05)

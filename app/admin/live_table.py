@@ -3,6 +3,7 @@ words, and the cells the page shows (copilot latency, stutters, where and how th
 
 from __future__ import annotations
 
+import time
 from typing import TYPE_CHECKING, Any
 
 from app.admin.queries import finished_stutters
@@ -27,6 +28,15 @@ def live_rows(manager: LiveManager) -> list[dict[str, Any]]:
         r["copilot_text"], r["stutters_text"] = _copilot_texts(r)
         r["loop_text"] = _loop_text(r)
     return rows
+
+
+def admission_table(manager: LiveManager) -> dict[str, Any]:
+    """The slots and the queue (:meth:`LiveManager.admission_view`), each waiter with the
+    clock time it joined (``since_text``, this server's local time)."""
+    out = manager.admission_view()
+    for q in out["queue"]:
+        q["since_text"] = time.strftime("%H:%M:%S", time.localtime(q["since"]))
+    return out
 
 
 def _copilot_texts(row: dict[str, Any]) -> tuple[str, str]:

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Body, Depends, Header, Query, Request
 
 from app.admin.actions import ActionName, SessionAction, session_action
 from app.admin.deps import Admin, check_csrf, require_admin, server_of
-from app.admin.live_table import live_rows
+from app.admin.live_table import admission_table, live_rows
 from app.admin.queries import studies_overview, study_detail
 
 
@@ -29,11 +29,16 @@ def admin_api_router() -> APIRouter:
         return study_detail(server_of(request).engine, study_id)
 
     @router.get("/live")
-    def api_live(request: Request) -> list[dict[str, Any]]:
-        """Live sessions: step, trial in flight, condition, input rate and count, viewer pose
-        updates, loop rate, tick jitter (``run.ticks``), copilot plan latency, stutters and
-        warm-up frames (``run.copilot_stats``), stutters of finished trials."""
-        return live_rows(server_of(request).manager)
+    def api_live(request: Request) -> dict[str, Any]:
+        """``sessions``: the live sessions — step, trial in flight, condition, input rate and
+        count, viewer pose updates, loop rate, tick jitter (``run.ticks``), copilot plan
+        latency, stutters and warm-up frames (``run.copilot_stats``), stutters of finished
+        trials, whether it holds a live slot (``slot``) or its place in the queue
+        (``queue_position``). ``admission``: the slots (``max_live``, 0 = no limit; ``live``
+        held, ``running`` trials) and the queue (``queue``: who, since when, position; see
+        :meth:`app.live.LiveManager.admission_view`)."""
+        manager = server_of(request).manager
+        return {"sessions": live_rows(manager), "admission": admission_table(manager)}
 
     @router.get("/trials/{trial_id}/replay")
     def api_replay(request: Request, trial_id: int) -> dict[str, Any]:

@@ -10,7 +10,7 @@ from fastapi.responses import Response
 
 from app.admin.actions import ActionName, session_action
 from app.admin.deps import Admin, check_csrf, safe_next, server_of
-from app.admin.live_table import live_rows
+from app.admin.live_table import admission_table, live_rows
 from app.web import Form, read_form, redirect, render
 
 
@@ -20,8 +20,13 @@ def live_router() -> APIRouter:
 
     @router.get("/live")
     def live(request: Request, admin: Admin) -> Response:
+        manager = server_of(request).manager
         return render(
-            request, "admin_live.html", admin=admin, rows=live_rows(server_of(request).manager)
+            request,
+            "admin_live.html",
+            admin=admin,
+            rows=live_rows(manager),
+            admission=admission_table(manager),
         )
 
     @router.post("/sessions/{session_id}/{action}")

@@ -34,6 +34,7 @@
     const a = document.activeElement;
     return a && a.tagName === "INPUT" && a.value;
   }
+  let limited = false; // live slots are limited (--max-live N > 0)
   function cellText(r) {
     const run = r.run;
     let trial = "", phase = "";
@@ -46,7 +47,7 @@
       if (run.detail) phase += " " + run.detail;
     }
     return {
-      3: r.state + (r.paused ? " (paused)" : ""),
+      3: r.state + (r.paused ? " paused" : "") + (r.slot && limited ? " slot" : "") + (r.queue_position ? " queued #" + r.queue_position : ""),
       4: trial,
       5: run ? run.condition : "",
       6: phase,
@@ -60,17 +61,28 @@
   function refresh() {
     fetch("/api/admin/live", { headers: { Accept: "application/json" }, cache: "no-store" })
       .then((r) => (r.ok ? r.json() : Promise.reject(r.status)))
-      .then(function (rows) {
+      .then(function (live) {
+        const rows = live.sessions;
+        limited = live.admission.max_live > 0;
         const shown = Array.from(tbody.querySelectorAll("tr[data-session]")).map((tr) => tr.dataset.session);
         const now = rows.map((r) => String(r.session_id));
+        const queued = Array.from(document.querySelectorAll("tr[data-queued]")).map((tr) => tr.dataset.queued);
+        const queueNow = live.admission.queue.map((q) => String(q.session_id));
         const pausedChanged = rows.some(function (r) {
           const tr = tbody.querySelector('tr[data-session="' + r.session_id + '"]');
           return tr && tr.cells[3] && /paused/.test(tr.cells[3].textContent) !== r.paused;
         });
-        if ((shown.join() !== now.join() || pausedChanged) && !typing()) {
+        const moved = shown.join() !== now.join() || queued.join() !== queueNow.join();
+        if ((moved || pausedChanged) && !typing()) {
           location.reload();
           return;
         }
+        const used = document.getElementById("slots-used");
+        if (used) used.textContent = String(live.admission.live);
+        live.admission.queue.forEach(function (q) {
+          const tr = document.querySelector('tr[data-queued="' + q.session_id + '"]');
+          if (tr && tr.cells[5]) tr.cells[5].textContent = Math.round(q.waiting_s) + " s";
+        });
         rows.forEach(function (r) {
           const tr = tbody.querySelector('tr[data-session="' + r.session_id + '"]');
           if (!tr) return;

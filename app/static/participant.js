@@ -6,6 +6,9 @@
  * origin), data-status / data-begin (the JSON API), data-state and data-trial (what the page
  * was rendered for). It polls the status a few times a second and reloads itself when the
  * session moved on (the server decides the step; a reload always lands on the right page).
+ * When every live slot is taken, Start puts the session in the queue: the status then has
+ * `queue.position`, the page shows it, and its polls keep the place; the server starts the
+ * trial when a slot frees and the page follows (countdown, HUD) without a click.
  */
 (function () {
   "use strict";
@@ -92,6 +95,8 @@
   }
 
   let lastRun = null;
+  let wasWaiting = false;
+  let lostPlace = false;
   let lastAt = 0;
   let finishedAt = null;
   let reloading = false;
@@ -114,11 +119,21 @@
     if (s.viewer) loadView();
     const run = s.run;
     const busy = run && (run.phase === "countdown" || run.phase === "starting" || run.phase === "running");
+    const waiting = !!s.queue && !busy && !s.paused;
+    if (waiting || busy) lostPlace = false;
+    else if (wasWaiting && !s.queue && !s.paused) lostPlace = true; // dropped: it was away too long
+    wasWaiting = waiting;
+    show($("queue"), waiting);
+    show($("queue-note"), waiting);
+    if (waiting) {
+      document.querySelectorAll(".queue-position").forEach((el) => (el.textContent = String(s.queue.position)));
+    }
     if (startBtn) {
-      startBtn.hidden = !!busy || s.paused;
-      startBtn.disabled = !!busy;
+      startBtn.hidden = !!busy || s.paused || waiting;
+      startBtn.disabled = !!busy || waiting;
     }
     if (s.paused && !busy) message("The experimenter has paused the session. Please wait.");
+    else if (lostPlace) message("This page was away too long and lost its place in the queue. Press Start to queue again.");
     else if (run && run.phase === "error") message(run.message);
     else if (!busy) message("");
     if (busy) {

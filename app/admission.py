@@ -208,19 +208,25 @@ class Admission:
             self._expire(now)
             if not self._queue:
                 return []
-        ready = [k for k in self.waiting() if eligible(k)]  # outside the lock: may read the DB
+            room = len(self._queue)
+            if self.limited:
+                room = self.max_live - len(self._holders) + len(self._idle(now))
+            candidates = list(self._queue)
+        ready: list[int] = []
+        for k in candidates:  # outside the lock (``eligible`` may read the database), and only
+            if len(ready) >= room:  # while a slot could be had: a full house reads nothing
+                break
+            if eligible(k):
+                ready.append(k)
+        if not ready:
+            return []
         admitted: list[int] = []
         with self._lock:
             now = self._clock()
             ready = [k for k in ready if k in self._queue]
             if self.limited:
                 need = len(ready) - (self.max_live - len(self._holders))
-                idle = sorted(
-                    (h.idle_since, k)
-                    for k, h in self._holders.items()
-                    if not h.running and now - h.idle_since >= self.idle_release_s
-                )
-                for _, k in idle[: max(0, need)]:
+                for k in self._idle(now)[: max(0, need)]:
                     del self._holders[k]
                     self.reclaimed += 1
             for k in ready:
@@ -256,6 +262,15 @@ class Admission:
     def _hold(self, key: int, now: float) -> None:
         self._holders[key] = _Holder(since=now, running=True, idle_since=now)
         self.admitted += 1
+
+    def _idle(self, now: float) -> list[int]:
+        """Holders without a trial for ``idle_release_s`` or longer, longest idle first."""
+        idle = [
+            (h.idle_since, k)
+            for k, h in self._holders.items()
+            if not h.running and now - h.idle_since >= self.idle_release_s
+        ]
+        return [k for _, k in sorted(idle)]
 
     def _position(self, key: int) -> int:
         for i, k in enumerate(self._queue):

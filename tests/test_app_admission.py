@@ -222,3 +222,17 @@ def test_serve_refuses_a_negative_max_live(run_cli) -> None:  # type: ignore[no-
     code, out, err = run_cli("serve", "--max-live", "-1", "--no-demo")
     assert code != 0 and "Traceback" not in out + err
     assert "max-live" in out + err
+
+
+def test_a_full_house_asks_about_no_waiter() -> None:
+    """``eligible`` may read the database: with every slot mid-trial the tick calls it never,
+    and with one slot free it stops at the first waiter who may have it."""
+    adm, _ = _admission(1)
+    adm.start(1)
+    for k in range(2, 30):
+        adm.start(k)
+    asked: list[int] = []
+    assert adm.tick(eligible=lambda k: asked.append(k) or True) == [] and asked == []
+    adm.finished(1)
+    adm.release(1)
+    assert adm.tick(eligible=lambda k: asked.append(k) or k != 2) == [3] and asked == [2, 3]

@@ -104,6 +104,7 @@ class DiscoServer:
     password: PasswordSetup
     url: str
     recovered: list[int] = field(default_factory=list)
+    admission_note: str = ""  # the banner's line on live slots (resolve_max_live)
     templates: Jinja2Templates = field(
         default_factory=lambda: Jinja2Templates(directory=str(TEMPLATES_DIR))
     )
@@ -145,6 +146,7 @@ def build_server(settings: ServerSettings) -> DiscoServer:
     warm_up(settings.loop_process and trial_process_available())
     admin_file = settings.admin_file or admin_file_for(url)
     password = setup_password(admin_file, settings.admin_password)
+    max_live, admission_note = resolve_max_live(settings)
     manager = LiveManager(
         flow,
         countdown_s=settings.countdown_s,
@@ -152,7 +154,7 @@ def build_server(settings: ServerSettings) -> DiscoServer:
         loop_process=settings.loop_process,
         loop_priority=settings.loop_priority,
         admission=Admission(
-            resolve_max_live(settings),
+            max_live,
             idle_release_s=settings.slot_idle_s,
             drop_after_s=settings.queue_drop_s,
         ),
@@ -166,6 +168,7 @@ def build_server(settings: ServerSettings) -> DiscoServer:
         password=password,
         url=url,
         recovered=recovered,
+        admission_note=admission_note,
     )
     from app.admin.bot_jobs import BotJobs
     from app.replay import ReplayManager
@@ -175,29 +178,25 @@ def build_server(settings: ServerSettings) -> DiscoServer:
     return server
 
 
-def resolve_max_live(settings: ServerSettings) -> int:
-    """``settings.max_live``, or (``None``) the machine's default (:mod:`app.capacity`)."""
-    if settings.max_live is not None:
-        if settings.max_live < 0:
-            raise ServeError(f"--max-live must be >= 0 (0: no limit), got {settings.max_live}")
-        return settings.max_live
-    from app.capacity import machine_max_live
+def resolve_max_live(settings: ServerSettings) -> tuple[int, str]:
+    """The live slots: ``settings.max_live``, or (``None``) the machine's default
+    (:mod:`app.capacity`); with the banner's line saying how many and where that came from."""
+    n = settings.max_live
+    if n is not None:
+        if n < 0:
+            raise ServeError(f"--max-live must be >= 0 (0: no limit), got {n}")
+        if n == 0:
+            return 0, "live participants: no limit (--max-live 0)"
+        many = "participant" if n == 1 else "participants"
+        return n, f"live participants: at most {n} {many} at once (--max-live); others queue"
+    from app.capacity import machine_max_live, machine_resources
 
-    return machine_max_live()
-
-
-def describe_admission(settings: ServerSettings, max_live: int) -> str:
-    """The banner's line on live slots: how many and where the number came from."""
-    if max_live == 0:
-        return "live participants: no limit (--max-live 0)"
-    many = "participant" if max_live == 1 else "participants"
-    if settings.max_live is not None:
-        return f"live participants: at most {max_live} {many} at once (--max-live); others queue"
-    from app.capacity import machine_resources
-
-    return (
-        f"live participants: at most {max_live} {many} at once, derived from this machine "
-        f"({machine_resources().describe()}); others queue (set with --max-live)"
+    seen = machine_resources()
+    n = machine_max_live(seen)
+    many = "participant" if n == 1 else "participants"
+    return n, (
+        f"live participants: at most {n} {many} at once, derived from this machine "
+        f"({seen.describe()}); others queue (set with --max-live)"
     )
 
 
@@ -548,7 +547,7 @@ def serve(settings: ServerSettings, echo: Callable[[str], None] = print) -> None
         echo(f"database: {server.url}")
         echo(f"admin: {base}/admin")
         echo(server.password.describe())
-        echo(describe_admission(settings, server.manager.admission.max_live))
+        echo(server.admission_note)
         if settings.split_origins:
             echo(f"3-D views are served from port {settings.view_port}")
         for d in demos:

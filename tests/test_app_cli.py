@@ -35,12 +35,12 @@ def _free_ports(n: int) -> list[int]:
 class Serve:
     """``python -m app.cli serve`` in ``cwd``; collects what it prints."""
 
-    def __init__(self, cwd: Path, port: int, view_port: int) -> None:
+    def __init__(self, cwd: Path, port: int, view_port: int, *args: str) -> None:
         env = {k: v for k, v in os.environ.items() if not k.startswith("DISCO_")}
         env["DISCO_DATABASE_URL"] = f"sqlite:///{cwd}/serve.db"
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "app.cli", "serve", "--port", str(port)]
-            + ["--view-port", str(view_port)],
+            + ["--view-port", str(view_port), *args],
             cwd=cwd,
             env=env,
             stdout=subprocess.PIPE,
@@ -101,6 +101,13 @@ def test_serve_first_and_second_start(tmp_path: Path) -> None:
         links = re.findall(r"participant link, demo study \d+ \((\S+)\): (\S+)", out)
         assert [task for task, _ in links] == ["intersection", "block-choice", "drawers"]
         assert f"admin: {base}/admin" in out
+        # live slots: derived from the machine by default, said in the banner and in /healthz
+        from app.capacity import machine_max_live
+
+        n = machine_max_live()
+        line = first.wait_for(r"^live participants: ")
+        assert f"at most {n} participant" in line and "derived from this machine" in line
+        assert httpx.get(f"{base}/healthz").json()["admission"]["max_live"] == n
         stored = (tmp_path / "disco-admin.json").read_text()
         assert password not in stored and "$argon2id$" in stored
         for _, link in links:
@@ -133,10 +140,12 @@ def test_serve_first_and_second_start(tmp_path: Path) -> None:
         assert busy.stderr.startswith("error: cannot listen on") and "Traceback" not in busy.stderr
     finally:
         assert first.stop() == 0, "\n".join(first.lines)
-    second = Serve(tmp_path, port, view_port)
+    second = Serve(tmp_path, port, view_port, "--max-live", "0")
     try:
         second.wait_for(r"admin password: the one printed at first start")
+        assert "no limit" in second.wait_for(r"^live participants: ")
         _ready(f"{base}/healthz")
+        assert httpx.get(f"{base}/healthz").json()["admission"]["max_live"] == 0
         assert not [line for line in second.lines if "participant link" in line]
     finally:
         assert second.stop() == 0, "\n".join(second.lines)

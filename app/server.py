@@ -39,6 +39,7 @@ from sqlalchemy import Engine, func, select
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.admission import DROP_AFTER_S, IDLE_RELEASE_S, Admission
 from app.auth import AdminAuth, NeedLogin, PasswordSetup, admin_file_for, setup_password
 from app.http_limits import (
     HEAD_TIMEOUT_S,
@@ -94,6 +95,9 @@ class ServerSettings:
     loop_priority: int = REALTIME_PRIORITY  # its SCHED_FIFO priority where allowed (0: normal)
     forwarded_allow_ips: str | None = None  # proxies whose X-Forwarded-* count (None: none)
     head_timeout_s: float = HEAD_TIMEOUT_S  # to send a request head before the server closes
+    max_live: int | None = None  # live slots (app.admission); None: app.capacity's; 0: no limit
+    slot_idle_s: float = IDLE_RELEASE_S  # a holder with no trial this long gives way to a waiter
+    queue_drop_s: float = DROP_AFTER_S  # a waiter not seen this long leaves the queue
 
     @property
     def split_origins(self) -> bool:
@@ -112,6 +116,7 @@ class DiscoServer:
     password: PasswordSetup
     url: str
     recovered: list[int] = field(default_factory=list)
+    admission_note: str = ""  # the banner's line on live slots (resolve_max_live)
     templates: Jinja2Templates = field(
         default_factory=lambda: Jinja2Templates(directory=str(TEMPLATES_DIR))
     )
@@ -153,12 +158,18 @@ def build_server(settings: ServerSettings) -> DiscoServer:
     warm_up(settings.loop_process and trial_process_available())
     admin_file = settings.admin_file or admin_file_for(url)
     password = setup_password(admin_file, settings.admin_password)
+    max_live, admission_note = resolve_max_live(settings)
     manager = LiveManager(
         flow,
         countdown_s=settings.countdown_s,
         grace_s=settings.input_grace_s,
         loop_process=settings.loop_process,
         loop_priority=settings.loop_priority,
+        admission=Admission(
+            max_live,
+            idle_release_s=settings.slot_idle_s,
+            drop_after_s=settings.queue_drop_s,
+        ),
     )
     server = DiscoServer(
         settings=settings,
@@ -169,6 +180,7 @@ def build_server(settings: ServerSettings) -> DiscoServer:
         password=password,
         url=url,
         recovered=recovered,
+        admission_note=admission_note,
     )
     from app.admin.bot_jobs import BotJobs
     from app.replay import ReplayManager
@@ -176,6 +188,28 @@ def build_server(settings: ServerSettings) -> DiscoServer:
     server.jobs = BotJobs(url)
     server.replays = ReplayManager(engine)
     return server
+
+
+def resolve_max_live(settings: ServerSettings) -> tuple[int, str]:
+    """The live slots: ``settings.max_live``, or (``None``) the machine's default
+    (:mod:`app.capacity`); with the banner's line saying how many and where that came from."""
+    n = settings.max_live
+    if n is not None:
+        if n < 0:
+            raise ServeError(f"--max-live must be >= 0 (0: no limit), got {n}")
+        if n == 0:
+            return 0, "live participants: no limit (--max-live 0)"
+        many = "participant" if n == 1 else "participants"
+        return n, f"live participants: at most {n} {many} at once (--max-live); others queue"
+    from app.capacity import machine_max_live, machine_resources
+
+    seen = machine_resources()
+    n = machine_max_live(seen)
+    many = "participant" if n == 1 else "participants"
+    return n, (
+        f"live participants: at most {n} {many} at once, derived from this machine "
+        f"({seen.describe()}); others queue (set with --max-live)"
+    )
 
 
 # ----------------------------------------------------------------------------- the app
@@ -222,7 +256,9 @@ def create_app(server: DiscoServer) -> FastAPI:
 
     @app.get("/healthz", include_in_schema=False)
     def healthz() -> dict[str, Any]:
-        return {"ok": True, "live_sessions": len(server.manager.sessions())}
+        """Liveness for load balancers and benchmarks: counts only, no participant codes."""
+        snap = server.manager.admission.snapshot().as_dict()
+        return {"ok": True, "live_sessions": len(server.manager.sessions()), "admission": snap}
 
     _install_error_handlers(app, server)
     app.add_middleware(BodyLimit)  # an oversized body is refused before any route runs
@@ -554,6 +590,7 @@ def serve(settings: ServerSettings, echo: Callable[[str], None] = print) -> None
         echo(f"database: {server.url}")
         echo(f"admin: {base}/admin")
         echo(server.password.describe())
+        echo(server.admission_note)
         if settings.split_origins:
             echo(f"3-D views are served from port {settings.view_port}")
         for d in demos:

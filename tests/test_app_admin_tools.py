@@ -20,6 +20,7 @@ from app.replay import Replay, ReplayData, load_replay
 from app.server import DiscoServer, ServerSettings, build_server, create_app
 from app.study_forms import config_toml, edit_form_values
 from app.viewer.markdown import md_text
+from app.viewer.server import VIEWER_SECRET_HEADER, viewer_secret
 from study.bots import run_bots
 from study.config import StudyConfig
 from study.db import transaction
@@ -418,7 +419,8 @@ def test_study_text_in_viser_markdown_is_shown_literally() -> None:
 
 def test_a_hostile_condition_label_runs_no_script_in_the_replay_view(browser: Any) -> None:
     replay = _hostile_replay()
-    page = browser.new_page()
+    # straight to the viewer's port, with the secret the app's proxy adds after its token check
+    page = browser.new_page(extra_http_headers={VIEWER_SECRET_HEADER: viewer_secret()})
     try:
         page.goto(f"http://127.0.0.1:{replay.port}/")
         # the label is shown as the characters it holds ...

@@ -285,6 +285,11 @@ class LiveManager:
             assert study is not None
             pid, code, pilot, study_id, task = p.id, p.code, p.is_pilot, study.id, study.task
         view = self.flow.open_session(pid)
+        if view.trial is not None and view.trial.status == "running":
+            # Its trial is running, but not here: if its server died (the participant was sent
+            # here instead), record it as aborted now rather than at the next lease renewal.
+            if self.flow.recover_interrupted(session_ids=[view.session_id]):
+                view = self.flow.view(view.session_id)
         with self._lock:
             live = self._by_token.get(key)
             if live is None:
@@ -588,6 +593,26 @@ class LiveManager:
             self.forget_view(live)
             if not live.busy:
                 self.stop_viewer(live)
+
+    def reconcile(self) -> None:
+        """Stop the trials in flight here that the database says were aborted meanwhile: by
+        the experimenter on another server's admin page, or recovered by another server after
+        this one's lease lapsed. Their results are then discarded, never stored twice."""
+        busy = {
+            live.run.trial_id: live
+            for live in self.sessions()
+            if live.busy and live.run is not None and live.run.trial_id is not None
+        }
+        if not busy:
+            return
+        with transaction(self.engine) as db:
+            rows = db.execute(select(Trial.id, Trial.status).where(Trial.id.in_(busy)))
+            aborted = [trial_id for trial_id, status in rows if status == "aborted"]
+        for trial_id in aborted:
+            live = busy[trial_id]
+            if live.control is not None:
+                live.control.abort("aborted elsewhere")
+            self.forget_view(live)
 
     def changed(self, session_id: int) -> None:
         """Something outside changed the session (pause / resume): drop cached steps."""

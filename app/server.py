@@ -8,8 +8,10 @@
   renders the 3-D view in its own process and it cannot starve the page's input loop (see
   :mod:`app.proxy`). ``--view-port 0`` serves the view from the page origin instead.
 
-:func:`build_server` opens (and upgrades) the database, records trials a crashed process left
-``running`` as aborted (they are re-run), and resolves the admin password;
+:func:`build_server` opens (and upgrades) the database, registers the server's lease (renewed
+while the app runs; see :mod:`study.session.owners`: several servers may share one database),
+records trials a crashed process left ``running`` as aborted (they are re-run), and resolves the
+admin password;
 :func:`create_demo_studies` makes one demo study per task on a first start; :func:`serve` binds
 both ports and runs until interrupted, stopping live trials cleanly (recorded as aborted).
 """
@@ -106,6 +108,17 @@ class DiscoServer:
     jobs: Any = None  # app.admin.bot_jobs.BotJobs
     replays: Any = None  # app.replay.ReplayManager
 
+    def after_renewal(self) -> None:
+        """Each renewal of this server's lease (a few times per lease length): record as aborted
+        (and re-run) the trials of runners that are gone — another server that died, on any
+        host — and stop the trials in flight here that were aborted from elsewhere."""
+        recovered = self.flow.recover_interrupted()
+        if recovered:
+            log.warning(
+                "recovered %d trial(s) of a runner that is gone: %s", len(recovered), recovered
+            )
+        self.manager.reconcile()
+
     @property
     def admin_cookie(self) -> str:
         """Cookies are per host, not per port: name them after the port so two servers on one
@@ -174,12 +187,20 @@ def create_app(server: DiscoServer) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):  # type: ignore[no-untyped-def]
+        lease = server.flow.lease
+        if lease is not None:
+            lease.start(on_renew=server.after_renewal)
         yield
         server.manager.shutdown()
         if server.jobs is not None:
             server.jobs.shutdown()
         if server.replays is not None:
             server.replays.shutdown()
+        if lease is not None:
+            try:
+                lease.release()
+            except Exception:  # the database is gone: the lease lapses by itself
+                log.exception("releasing the server's lease failed")
 
     app = FastAPI(
         title="disco-study",

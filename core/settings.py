@@ -88,6 +88,14 @@ class Settings(BaseSettings):
             "results, slower)."
         ),
     )
+    runner_lease_s: float = Field(
+        default=15.0,
+        ge=1.0,
+        description=(
+            "Seconds a server's (or bot run's) lease on its running trials lasts unless renewed "
+            "(renewed every fifth of it); another server recovers a dead one's trials after it."
+        ),
+    )
     test_chromium: str = Field(
         default=DEFAULT_CHROMIUM,
         description="The Chromium the browser tests and `disco bench web` drive.",

@@ -30,6 +30,7 @@ from study.pilots import HumanModel
 from study.questionnaires import FormField, instrument_items
 from study.runner import Clock, SurrogateInput, VirtualClock, WallClock
 from study.session.flow import Flow
+from study.session.owners import held_lease
 from study.session.steps import (
     CONSENT,
     DEMOGRAPHICS,
@@ -208,10 +209,25 @@ def run_bots(
     if participants < 0:
         raise StateError(f"participants must be >= 0, got {participants}")
     config = config or BotConfig()
-    flow = Flow(engine)
-    report = BotReport()
     with transaction(engine) as db:
         get_study(db, study_id)
+    with held_lease(engine, "bots") as lease:  # the trials it runs are this run's
+        return _run_bots(
+            Flow(engine, lease=lease), study_id, participants, config, resume, on_trial, on_session
+        )
+
+
+def _run_bots(
+    flow: Flow,
+    study_id: int,
+    participants: int,
+    config: BotConfig,
+    resume: bool,
+    on_trial: Callable[[int, str], None] | None,
+    on_session: Callable[[int], None] | None,
+) -> BotReport:
+    engine = flow.engine
+    report = BotReport()
     todo: list[int] = []
     if resume:
         todo = unfinished_bot_sessions(engine, study_id)

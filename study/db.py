@@ -3,9 +3,13 @@
 The URL is the argument, else ``$DISCO_DATABASE_URL``, else ``sqlite:///./disco.db``. SQLite
 connections get ``foreign_keys=ON``, WAL journaling, a busy timeout and ``BEGIN IMMEDIATE``
 transactions (a writer takes the lock up front, so two processes never dead-lock upgrading a
-read lock). :func:`open_database` is what the server and the CLI call: it upgrades the schema to
-the code's head revision (``upgrade=True``) and refuses, naming the revision, a database that is
-corrupt, not a database, or at a revision this code does not know (written by newer code).
+read lock). PostgreSQL (``postgresql+psycopg://…``, the ``postgres`` extra) runs at its default
+READ COMMITTED; the study code locks the rows it changes (:mod:`study.session.flow`), and a
+migration holds a transaction-level advisory lock, so servers starting together on one database
+migrate it once. :func:`open_database` is what the server and the CLI call: it upgrades the
+schema to the code's head revision (``upgrade=True``) and refuses, naming the revision, a
+database that is corrupt, not a database, unreachable, or at a revision this code does not know
+(written by newer code).
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Engine, create_engine, event, inspect
+from sqlalchemy import Engine, create_engine, event, inspect, make_url, text
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -43,12 +47,22 @@ def database_url(url: str | None = None) -> str:
 
 
 def make_engine(url: str | None = None) -> Engine:
-    """An engine for ``url`` with the study's SQLite settings (no schema check)."""
+    """An engine for ``url`` with the study's SQLite settings (no schema check).
+
+    A bad URL, or one whose driver is not installed (PostgreSQL: ``pip install
+    'disco-study[postgres]'``), is a :class:`DatabaseError` saying so."""
     resolved = database_url(url)
     try:
-        engine = create_engine(resolved)
+        # Elsewhere than SQLite a server restart or a dropped connection costs one ping on the
+        # next checkout, not a failed request.
+        ping = make_url(resolved).get_backend_name() != "sqlite"
+        engine = create_engine(resolved, pool_pre_ping=ping)
     except (sa_exc.ArgumentError, sa_exc.NoSuchModuleError) as exc:
         raise DatabaseError(f"bad database URL {resolved!r}: {exc}") from None
+    except ImportError as exc:  # the dialect is known, its driver is not installed
+        shown = make_url(resolved).render_as_string(hide_password=True)
+        hint = " (pip install 'disco-study[postgres]')" if shown.startswith("postgres") else ""
+        raise DatabaseError(f"database URL {shown!r} needs a driver: {exc}{hint}") from None
     if engine.dialect.name == "sqlite":
         memory = engine.url.database in (None, "", ":memory:")
 
@@ -115,6 +129,12 @@ def current_revision(engine: Engine) -> str | None:
         with engine.connect() as conn:
             tables = inspect(conn).get_table_names()
             rev = MigrationContext.configure(conn).get_current_revision()
+    except sa_exc.OperationalError as exc:
+        if engine.dialect.name == "sqlite":
+            raise DatabaseError(
+                f"database {_where(engine)} is corrupt or not a database: {exc.orig}"
+            ) from None
+        raise DatabaseError(f"cannot open database {_where(engine)}: {exc.orig}") from None
     except sa_exc.DatabaseError as exc:
         raise DatabaseError(
             f"database {_where(engine)} is corrupt or not a database: {exc.orig}"
@@ -149,9 +169,16 @@ def downgrade(engine: Engine, revision: str) -> str:
     return current_revision(engine) or "base"
 
 
+MIGRATION_LOCK = 0x0D15C0  # the advisory lock key a PostgreSQL migration holds
+
+
 def _run(engine: Engine, fn: Any, revision: str) -> None:
     cfg = alembic_config(engine)
     with engine.begin() as conn:
+        if engine.dialect.name == "postgresql":
+            # One migration at a time: a second server starting meanwhile waits here, then finds
+            # the schema at head (READ COMMITTED: Alembic's next query sees the first's commit).
+            conn.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": MIGRATION_LOCK})
         cfg.attributes["connection"] = conn
         try:
             fn(cfg, revision)

@@ -5,7 +5,8 @@ Entities: a *study* (snapshot of its resolved config and the task facts), its *c
 (main ones and the practice condition), *participants* (code, hashed access token, pilot / bot
 flags), one *session* per participant (order seed, state, position), its *trials* (the planned
 sequence, created with the session, plus practice trials and re-runs), one *trajectory* blob per
-run trial, questionnaire *responses*, *demographic answers*, and an *event* log.
+run trial, questionnaire *responses*, *demographic answers*, an *event* log, and one *runner
+lease* per process that runs trials (a ``disco serve`` or a bot run: who owns a running trial).
 
 Trajectories are one compressed blob per trial (see :mod:`study.trajectory` for the format):
 a trial's frames are always read and written whole, and rows per frame would be ~1000 rows per
@@ -185,6 +186,7 @@ class Trial(Base):
     __table_args__ = (
         UniqueConstraint("session_id", "planned_index", "attempt"),
         Index("ix_trial_session_position", "session_id", "position"),
+        Index("ix_trial_status", "status"),  # the running trials, looked up every lease renewal
         CheckConstraint(_in("status", TRIAL_STATUSES), name="status"),
     )
 
@@ -207,7 +209,8 @@ class Trial(Base):
     seed: Mapped[int] = mapped_column(BigInteger)
     status: Mapped[str] = mapped_column(String(20), default="pending")
     abort_reason: Mapped[str | None] = mapped_column(Text)
-    runner: Mapped[str | None] = mapped_column(String(120))  # host:pid of the running process
+    # Who runs it: a RunnerLease id (or host:pid, written before revision 0002 / without a lease)
+    runner: Mapped[str | None] = mapped_column(String(120))
     questionnaires: Mapped[list[str]] = mapped_column(JSON, default=list)  # instruments due
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
@@ -295,3 +298,28 @@ class Event(Base):
     actor: Mapped[str] = mapped_column(String(20))  # admin | participant | bot | system
     kind: Mapped[str] = mapped_column(String(40))
     detail: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+
+
+class RunnerLease(Base):
+    """A process that runs trials (``kind``: ``server`` or ``bots``) and its lease.
+
+    The process renews ``expires_at`` (on the database's clock) while it lives and sets
+    ``stopped_at`` when it stops cleanly. A ``running`` trial whose runner's lease expired or was
+    released, or whose process is gone (checked directly where the process is visible: the same
+    ``machine``, i.e. boot and PID namespace), is recovered by any other process
+    (:mod:`study.session.owners`). ``pid_start`` is the process's start time (Linux clock ticks
+    since boot), so a reused PID is not mistaken for the runner.
+    """
+
+    __tablename__ = "runner_lease"
+
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(20))
+    host: Mapped[str] = mapped_column(String(255))
+    machine: Mapped[str] = mapped_column(String(120))
+    pid: Mapped[int] = mapped_column(Integer)
+    pid_start: Mapped[int | None] = mapped_column(BigInteger)
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    renewed_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    expires_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    stopped_at: Mapped[datetime | None] = mapped_column(UTCDateTime)

@@ -78,7 +78,7 @@ def update_study(
     :class:`StateError` naming the fields and nothing is written.
     """
     with transaction(engine) as db:
-        study = get_study(db, study_id)
+        study = get_study(db, study_id, lock=True)
         if config.seed is None:
             config = config.model_copy(update={"seed": int(study.seed)})
         resolved = config.resolved()
@@ -112,9 +112,15 @@ def update_study(
         return changed
 
 
-def get_study(db: Session, study_id: int) -> Study:
-    """The study row; :class:`NotFoundError` if there is none."""
-    study = db.get(Study, study_id)
+STUDY_LOCK = {"key_share": True}  # FOR NO KEY UPDATE
+
+
+def get_study(db: Session, study_id: int, lock: bool = False) -> Study:
+    """The study row; :class:`NotFoundError` if there is none. ``lock``: lock it for the
+    transaction (PostgreSQL: ``SELECT ... FOR NO KEY UPDATE``, which still lets other
+    transactions insert rows that refer to the study), so writers of the study's participants,
+    sessions and config go one at a time, on PostgreSQL as on SQLite."""
+    study = db.get(Study, study_id, with_for_update=STUDY_LOCK if lock else None)
     if study is None:
         raise NotFoundError(f"no study with id {study_id}")
     return study
@@ -149,7 +155,7 @@ def add_participant(
         raise StudyError(f"participant code must be 1-40 printable characters, got {code!r}")
     token = secrets.token_urlsafe(24)
     with transaction(engine) as db:
-        get_study(db, study_id)
+        get_study(db, study_id, lock=True)  # codes are numbered one participant at a time
         if code is None:
             n = db.scalar(select(func.count()).where(Participant.study_id == study_id)) or 0
             prefix = "B" if is_bot else ("X" if is_pilot else "P")

@@ -72,3 +72,167 @@ def browser(needs_browser: None) -> Iterator[Any]:
             yield b
         finally:
             b.close()
+
+
+# ----------------------------------------------------------------------------- databases
+# Every database test runs on SQLite and on a real PostgreSQL server: a throwaway cluster that
+# the test session starts itself (initdb into a temporary folder, the server on a Unix socket
+# only, durability off: nothing here must survive a crash), one fresh database per test.
+BACKENDS = ("sqlite", "postgresql")
+
+
+def _postgres_bindir() -> Path | None:
+    """Where initdb / pg_ctl are: on the PATH, else Debian's /usr/lib/postgresql/N/bin."""
+    import shutil
+
+    found = shutil.which("initdb")
+    if found:
+        return Path(found).resolve().parent  # pg_ctl is beside the real initdb
+    versions = sorted(
+        Path("/usr/lib/postgresql").glob("*/bin/initdb"),
+        key=lambda p: int(p.parts[-3]) if p.parts[-3].isdigit() else 0,
+    )
+    return versions[-1].parent if versions else None
+
+
+class PostgresCluster:
+    """A PostgreSQL cluster in a temporary folder, reached on a Unix socket in that folder.
+
+    initdb refuses to run as root: as root, the folder belongs to the ``postgres`` system user
+    and the server runs as that user (``runuser``); root still connects through the socket
+    (trust authentication: the socket is in a private folder).
+    """
+
+    def __init__(self, bindir: Path) -> None:
+        import pwd
+        import tempfile
+
+        self.bindir = bindir
+        self.root = Path(tempfile.mkdtemp(prefix="disco-pg-"))
+        self.data = self.root / "data"
+        self.log = self.root / "server.log"
+        self.as_user: list[str] = []
+        if os.geteuid() == 0:
+            pg = pwd.getpwnam("postgres")
+            os.chown(self.root, pg.pw_uid, pg.pw_gid)
+            self.as_user = ["runuser", "-u", "postgres", "--"]
+        self._count = 0
+
+    def _run(self, *args: str) -> None:
+        import subprocess
+
+        cmd = [*self.as_user, *args]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        if done.returncode != 0:
+            log = self.log.read_text() if self.log.exists() else ""
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stdout}{done.stderr}{log}")
+
+    def start(self) -> None:
+        self._run(
+            str(self.bindir / "initdb"), "-D", str(self.data), "-U", "postgres",
+            "--auth=trust", "--encoding=UTF8", "--locale=C", "--no-sync",
+        )  # fmt: skip
+        options = (
+            f"-k {self.root} -c listen_addresses='' -c fsync=off -c synchronous_commit=off "
+            "-c full_page_writes=off -c max_connections=300"
+        )
+        self._run(
+            str(self.bindir / "pg_ctl"), "-D", str(self.data), "-l", str(self.log),
+            "-o", options, "-w", "-t", "60", "start",
+        )  # fmt: skip
+
+    def stop(self) -> None:
+        import shutil
+
+        try:
+            self._run(str(self.bindir / "pg_ctl"), "-D", str(self.data), "-m", "immediate", "stop")
+        finally:
+            shutil.rmtree(self.root, ignore_errors=True)
+
+    def _admin(self, sql: str) -> None:
+        import psycopg
+
+        with psycopg.connect(host=str(self.root), user="postgres", dbname="postgres") as conn:
+            conn.autocommit = True
+            conn.execute(sql)
+
+    def url(self, database: str) -> str:
+        """The SQLAlchemy URL of ``database`` on this cluster."""
+        return f"postgresql+psycopg://postgres@/{database}?host={self.root}"
+
+    def new_database(self) -> tuple[str, str]:
+        """A new empty database: (its name, its URL)."""
+        self._count += 1
+        name = f"t{os.getpid()}_{self._count}"
+        self._admin(f'CREATE DATABASE "{name}"')
+        return name, self.url(name)
+
+    def drop_database(self, name: str) -> None:
+        """Drop ``name``, closing whatever connections a test left open on it."""
+        self._admin(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@pytest.fixture(scope="session")
+def pg_cluster() -> Iterator[PostgresCluster]:
+    """The session's throwaway PostgreSQL cluster; skips — fails under CI=true — naming what is
+    missing when PostgreSQL or the psycopg driver is not installed (``make postgresql``)."""
+    problems = []
+    bindir = _postgres_bindir()
+    if bindir is None:
+        problems.append("PostgreSQL is not installed (initdb not found): run `make postgresql`")
+    try:
+        import psycopg  # noqa: F401
+    except ImportError:
+        problems.append("the psycopg driver is missing: pip install -e '.[test,postgres]'")
+    if problems:
+        why = "; ".join(problems)
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"PostgreSQL tests cannot run under CI=true: {why}", pytrace=False)
+        pytest.skip(why)
+    assert bindir is not None
+    cluster = PostgresCluster(bindir)
+    try:
+        cluster.start()
+    except BaseException:
+        cluster.stop()
+        raise
+    try:
+        yield cluster
+    finally:
+        cluster.stop()
+
+
+@pytest.fixture(params=BACKENDS)
+def db_backend(request: pytest.FixtureRequest) -> str:
+    """``sqlite`` or ``postgresql``: a test that takes it runs once on each."""
+    return str(request.param)
+
+
+@pytest.fixture
+def new_db_url(
+    db_backend: str, request: pytest.FixtureRequest, tmp_path: Path
+) -> Iterator[Callable[[], str]]:
+    """Make a new, empty database on the test's backend; returns its URL (dropped after)."""
+    made: list[str] = []
+    cluster: PostgresCluster | None = None
+    if db_backend == "postgresql":
+        cluster = request.getfixturevalue("pg_cluster")
+
+    def make() -> str:
+        if cluster is None:
+            made.append(f"study{len(made)}.db")
+            return f"sqlite:///{tmp_path / made[-1]}"
+        name, url = cluster.new_database()
+        made.append(name)
+        return url
+
+    yield make
+    if cluster is not None:
+        for name in made:  # SQLite files go with tmp_path
+            cluster.drop_database(name)
+
+
+@pytest.fixture
+def db_url(new_db_url: Callable[[], str]) -> str:
+    """The URL of a new, empty database on the test's backend (SQLite file or PostgreSQL)."""
+    return new_db_url()

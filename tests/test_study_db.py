@@ -1,9 +1,16 @@
-"""The database: Alembic migrations up and down (empty and with data), the schema matching the
-models, SQLite settings, and clear errors for corrupt or newer-than-code databases."""
+"""The database, on SQLite and on a real PostgreSQL server: Alembic migrations up and down (empty,
+step by step and with data), the schema matching the models, constraints enforced, servers
+migrating one database at once, SQLite settings, and clear errors for corrupt, foreign,
+unreachable or newer-than-code databases."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import threading
+import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 from alembic.autogenerate import compare_metadata
@@ -11,6 +18,7 @@ from alembic.runtime.migration import MigrationContext
 from sqlalchemy import func, inspect, select, text
 
 from study.db import (
+    MIGRATION_LOCK,
     check_database,
     current_revision,
     database_url,
@@ -27,6 +35,7 @@ from study.session.flow import Flow
 from study.store import add_participant, create_study
 from study.testing import quick_study
 
+REPO = Path(__file__).resolve().parents[1]
 TABLES = {
     "study",
     "condition",
@@ -37,6 +46,7 @@ TABLES = {
     "response",
     "demographic_answer",
     "event",
+    "runner_lease",
 }
 
 
@@ -44,8 +54,8 @@ def _url(tmp_path: Path, name: str = "study.db") -> str:
     return f"sqlite:///{tmp_path / name}"
 
 
-def test_upgrade_and_downgrade_an_empty_database(tmp_path: Path) -> None:
-    engine = make_engine(_url(tmp_path))
+def test_upgrade_and_downgrade_an_empty_database(db_url: str) -> None:
+    engine = make_engine(db_url)
     assert current_revision(engine) is None
     with pytest.raises(DatabaseError, match="run `disco db upgrade`"):
         check_database(engine)
@@ -57,15 +67,33 @@ def test_upgrade_and_downgrade_an_empty_database(tmp_path: Path) -> None:
     assert upgrade(engine) == head_revision()
 
 
-def test_migrated_schema_matches_the_models(tmp_path: Path) -> None:
-    engine = open_database(_url(tmp_path))
+def test_each_migration_goes_up_and_down_and_keeps_the_data(db_url: str) -> None:
+    engine = make_engine(db_url)
+    assert upgrade(engine, "0001") == "0001"
+    assert "runner_lease" not in inspect(engine).get_table_names()
+    study_id = create_study(engine, quick_study())
+    assert upgrade(engine) == head_revision() == "0002"
+    assert "runner_lease" in inspect(engine).get_table_names()
+    assert "ix_trial_status" in {ix["name"] for ix in inspect(engine).get_indexes("trial")}
+    assert downgrade(engine, "0001") == "0001"
+    assert "runner_lease" not in inspect(engine).get_table_names()
+    assert "ix_trial_status" not in {ix["name"] for ix in inspect(engine).get_indexes("trial")}
+    with transaction(engine) as db:
+        assert db.get(Study, study_id) is not None  # 0002 down kept the 0001 data
+    assert downgrade(engine, "base") == "base"
+    assert upgrade(engine) == head_revision()
+    check_database(engine)
+
+
+def test_migrated_schema_matches_the_models(db_url: str) -> None:
+    engine = open_database(db_url)
     with engine.connect() as conn:
         ctx = MigrationContext.configure(conn, opts={"compare_type": True})
         assert compare_metadata(ctx, Base.metadata) == []
 
 
-def test_migrations_with_data(tmp_path: Path) -> None:
-    engine = open_database(_url(tmp_path))
+def test_migrations_with_data(db_url: str) -> None:
+    engine = open_database(db_url)
     study_id = create_study(engine, quick_study())
     cred = add_participant(engine, study_id)
     view = Flow(engine).open_session(cred.participant_id)
@@ -81,17 +109,75 @@ def test_migrations_with_data(tmp_path: Path) -> None:
         assert db.scalar(select(func.count()).select_from(Study)) == 0
 
 
-def test_sqlite_settings_and_foreign_keys(tmp_path: Path) -> None:
+START_TOGETHER = """
+import sys
+from study.db import current_revision, open_database
+print("ready", flush=True)
+sys.stdin.readline()  # every process migrates at the same moment
+print(current_revision(open_database(sys.argv[1])))
+"""
+
+
+def test_servers_starting_together_migrate_the_database_once(db_url: str) -> None:
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", START_TOGETHER, db_url],
+            cwd=REPO,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(3)
+    ]
+    for p in procs:  # once all have imported the code
+        assert p.stdout is not None and p.stdout.readline() == "ready\n"
+    outs = [p.communicate("go\n", timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], [err for _, err in outs]
+    assert [out.strip() for out, _ in outs] == [head_revision()] * 3
+
+
+def test_a_postgresql_migration_waits_for_the_one_in_progress(pg_cluster: Any) -> None:
+    name, url = pg_cluster.new_database()
+    try:
+        engine = make_engine(url)
+        done: list[object] = []
+        with engine.connect() as holder:  # stands for a server migrating right now
+            holder.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": MIGRATION_LOCK})
+            second = threading.Thread(target=lambda: done.append(upgrade(make_engine(url))))
+            second.start()
+            waiting = text(
+                "SELECT count(*) FROM pg_locks WHERE locktype = 'advisory' AND NOT granted"
+            )
+            deadline = time.monotonic() + 60
+            while holder.execute(waiting).scalar() == 0:
+                assert time.monotonic() < deadline, "the second migration never waited"
+                assert second.is_alive(), f"the second migration did not wait: {done}"
+                time.sleep(0.05)
+            assert done == []
+            holder.rollback()  # the first is done: the second goes on
+        second.join(60)
+        assert done == [head_revision()]
+        engine.dispose()
+    finally:
+        pg_cluster.drop_database(name)
+
+
+def test_sqlite_settings(tmp_path: Path) -> None:
     engine = open_database(_url(tmp_path))
     with engine.connect() as conn:
         assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
-    with pytest.raises(Exception, match="FOREIGN KEY"):
+
+
+def test_foreign_keys_and_checks_are_enforced(db_url: str) -> None:
+    engine = open_database(db_url)
+    with pytest.raises(Exception, match="(?i)foreign key"):
         with transaction(engine) as db:
             db.add(Participant(study_id=999, code="P1", token_hash="x" * 64))
     sid = create_study(engine, quick_study())
     pid = add_participant(engine, sid).participant_id
-    with pytest.raises(Exception, match="CHECK constraint"):
+    with pytest.raises(Exception, match="(?i)check constraint"):
         with transaction(engine) as db:
             db.add(
                 StudySession(
@@ -111,38 +197,52 @@ def test_url_comes_from_the_environment(tmp_path: Path, monkeypatch: pytest.Monk
     assert database_url("sqlite:///other.db") == "sqlite:///other.db"
 
 
-def test_newer_than_code_database_names_the_revision(tmp_path: Path) -> None:
-    engine = open_database(_url(tmp_path))
+def test_newer_than_code_database_names_the_revision(db_url: str) -> None:
+    engine = open_database(db_url)
     with engine.begin() as conn:
         conn.execute(text("UPDATE alembic_version SET version_num = '9f9f_future'"))
-    for action in (lambda: open_database(_url(tmp_path)), lambda: check_database(engine)):
+    for action in (lambda: open_database(db_url), lambda: check_database(engine)):
         with pytest.raises(DatabaseError, match="revision '9f9f_future'.*newer disco-study"):
             action()
 
 
-def test_corrupt_and_foreign_databases(tmp_path: Path) -> None:
+def test_a_corrupt_sqlite_file_and_bad_urls(tmp_path: Path) -> None:
     junk = tmp_path / "junk.db"
     junk.write_bytes(b"this is not a database" * 200)
     with pytest.raises(DatabaseError, match="corrupt or not a database"):
         open_database(f"sqlite:///{junk}")
-    other = make_engine(_url(tmp_path, "other.db"))
+    with pytest.raises(DatabaseError, match="bad database URL"):
+        make_engine("nonsense://")
+    with pytest.raises(DatabaseError, match=r"needs a driver.*asyncpg"):
+        make_engine("postgresql+asyncpg://who:secret@localhost/x")
+    with pytest.raises(DatabaseError) as info:
+        make_engine("postgresql+asyncpg://who:secret@localhost/x")
+    assert "secret" not in str(info.value)
+
+
+def test_a_foreign_database_is_refused(db_url: str) -> None:
+    other = make_engine(db_url)
     with other.begin() as conn:
         conn.execute(text("CREATE TABLE things (id INTEGER PRIMARY KEY)"))
     with pytest.raises(DatabaseError, match="no Alembic revision"):
-        open_database(_url(tmp_path, "other.db"))
-    with pytest.raises(DatabaseError, match="bad database URL"):
-        make_engine("nonsense://")
+        open_database(db_url)
 
 
-def test_unknown_target_revision(tmp_path: Path) -> None:
-    engine = open_database(_url(tmp_path))
+def test_a_database_that_cannot_be_reached_says_so(pg_cluster: Any) -> None:
+    url = pg_cluster.url("no_such_database")
+    with pytest.raises(DatabaseError, match=r"cannot open database .*no_such_database"):
+        open_database(url)
+
+
+def test_unknown_target_revision(db_url: str) -> None:
+    engine = open_database(db_url)
     with pytest.raises(DatabaseError, match="cannot migrate to 'nope'"):
         downgrade(engine, "nope")
     with transaction(engine) as db:
         assert db.scalar(select(func.count()).select_from(Event)) == 0
 
 
-def test_cli_commands_register_on_an_app_and_upgrade(tmp_path: Path) -> None:
+def test_cli_commands_register_on_an_app_and_upgrade(db_url: str, tmp_path: Path) -> None:
     import typer
     from typer.testing import CliRunner
 
@@ -150,19 +250,18 @@ def test_cli_commands_register_on_an_app_and_upgrade(tmp_path: Path) -> None:
 
     app = typer.Typer()
     register(app)
-    url = _url(tmp_path, "cli.db")
-    result = CliRunner().invoke(app, ["db", "upgrade", "--db", url])
+    result = CliRunner().invoke(app, ["db", "upgrade", "--db", db_url])
     assert result.exit_code == 0, result.output
-    assert '"revision": "0001"' in result.output
-    assert current_revision(make_engine(url)) == head_revision()
+    assert f'"revision": "{head_revision()}"' in result.output
+    assert current_revision(make_engine(db_url)) == head_revision()
     junk = tmp_path / "junk.db"
     junk.write_bytes(b"x" * 4096)
     failed = CliRunner().invoke(app, ["db", "upgrade", "--db", f"sqlite:///{junk}"])
     assert failed.exit_code != 0 and isinstance(failed.exception, DatabaseError)
 
 
-def test_server_start_upgrades_and_recovers(tmp_path: Path) -> None:
+def test_server_start_upgrades_and_recovers(db_url: str) -> None:
     from study.session.flow import server_start
 
-    engine, flow, recovered = server_start(_url(tmp_path, "server.db"))
+    engine, flow, recovered = server_start(db_url)
     assert recovered == [] and current_revision(engine) == head_revision()

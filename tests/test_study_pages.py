@@ -4,7 +4,7 @@ re-run at the end of their round, idempotent and validated answers, balancing.""
 from __future__ import annotations
 
 import os
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import pytest
@@ -33,8 +33,8 @@ ECE_OK = {"ease": 4, "control": 3, "effect": 5}
 TLX_OK = {"mental_demand": 2, "physical_demand": 1, "effort": 3, "performance": 6, "frustration": 7}
 
 
-def _engine(tmp_path: Path) -> Engine:
-    return open_database(f"sqlite:///{tmp_path / 'study.db'}")
+def _engine(db_url: str) -> Engine:
+    return open_database(db_url)
 
 
 def _session(engine: Engine, pilot: bool = False, **overrides: Any) -> tuple[Flow, int, int]:
@@ -96,8 +96,8 @@ def test_the_step_table_is_the_stored_state_set_and_skips_what_a_study_lacks() -
     assert step_after(bare, "questionnaire") == "done"
 
 
-def test_steps_run_in_order_and_resume_after_reconnect(tmp_path: Path) -> None:
-    engine = _engine(tmp_path)
+def test_steps_run_in_order_and_resume_after_reconnect(db_url: str) -> None:
+    engine = _engine(db_url)
     flow, sid, _ = _session(engine, practice={"duration_s": 1.5})
     assert flow.view(sid).state == "consent"
     flow.consent(sid, True)
@@ -123,7 +123,7 @@ def test_steps_run_in_order_and_resume_after_reconnect(tmp_path: Path) -> None:
     assert v.trial.questionnaires == (ECE, TLX)
     assert [i.key for i in v.trial.items][:3] == ["ease", "control", "effect"]
     # A reconnect (a fresh process, a fresh engine) lands on the same step.
-    again = Flow(_engine(tmp_path)).view(sid)
+    again = Flow(_engine(db_url)).view(sid)
     assert (again.state, again.position, again.trial.trial_id) == (
         "questionnaire",
         0,
@@ -138,16 +138,16 @@ def test_steps_run_in_order_and_resume_after_reconnect(tmp_path: Path) -> None:
         assert db.scalar(select(func.count()).select_from(DemographicAnswer)) == 3
 
 
-def test_declining_consent_ends_the_session(tmp_path: Path) -> None:
-    flow, sid, _ = _session(_engine(tmp_path))
+def test_declining_consent_ends_the_session(db_url: str) -> None:
+    flow, sid, _ = _session(_engine(db_url))
     v = flow.consent(sid, False)
     assert v.state == "done" and v.ended_early
     with pytest.raises(StateError, match="not consent"):
         flow.consent(sid, True)
 
 
-def test_demographics_are_validated_and_idempotent(tmp_path: Path) -> None:
-    flow, sid, _ = _session(_engine(tmp_path))
+def test_demographics_are_validated_and_idempotent(db_url: str) -> None:
+    flow, sid, _ = _session(_engine(db_url))
     with pytest.raises(NotAwaitingError, match="not demographics"):
         flow.submit_demographics(sid, {"age": 30})
     flow.consent(sid, True)
@@ -161,9 +161,9 @@ def test_demographics_are_validated_and_idempotent(tmp_path: Path) -> None:
 
 
 def test_answers_are_idempotent_validated_and_only_for_a_trial_awaiting_them(
-    tmp_path: Path,
+    db_url: str,
 ) -> None:
-    engine = _engine(tmp_path)
+    engine = _engine(db_url)
     flow, sid, _ = _session(engine)
     _to_trials(flow, sid)
     first = flow.view(sid).trial
@@ -209,8 +209,8 @@ def _positions(engine: Engine, sid: int) -> list[tuple[int, int, int, str]]:
         return [tuple(r) for r in db.execute(q).all()]
 
 
-def test_an_aborted_trial_is_rerun_at_the_end_of_its_round(tmp_path: Path) -> None:
-    engine = _engine(tmp_path)
+def test_an_aborted_trial_is_rerun_at_the_end_of_its_round(db_url: str) -> None:
+    engine = _engine(db_url)
     flow, sid, _ = _session(engine)
     _to_trials(flow, sid)
     plan = flow.prepare(sid)
@@ -242,8 +242,8 @@ def test_an_aborted_trial_is_rerun_at_the_end_of_its_round(tmp_path: Path) -> No
         assert t is not None and t.retry_of_id == plan.trial_id and t.goal == plan.goal
 
 
-def test_reruns_stop_after_max_attempts_and_can_be_switched_off(tmp_path: Path) -> None:
-    engine = _engine(tmp_path)
+def test_reruns_stop_after_max_attempts_and_can_be_switched_off(db_url: str) -> None:
+    engine = _engine(db_url)
     flow, sid, _ = _session(engine, max_attempts=2, trials_per_condition=1)
     _to_trials(flow, sid)
     for _ in range(2):  # planned 0 aborted twice: its first re-run is the last of round 0
@@ -272,8 +272,8 @@ def _current_planned(engine: Engine, sid: int) -> int | None:
         )
 
 
-def test_pause_abort_and_end_early(tmp_path: Path) -> None:
-    engine = _engine(tmp_path)
+def test_pause_abort_and_end_early(db_url: str) -> None:
+    engine = _engine(db_url)
     flow, sid, _ = _session(engine)
     _to_trials(flow, sid)
     flow.pause(sid, reason="fixing the gamepad")
@@ -295,8 +295,8 @@ def test_pause_abort_and_end_early(tmp_path: Path) -> None:
         flow.end_session(sid, reason="twice")
 
 
-def test_a_late_result_after_the_experimenter_aborted_is_discarded(tmp_path: Path) -> None:
-    engine = _engine(tmp_path)
+def test_a_late_result_after_the_experimenter_aborted_is_discarded(db_url: str) -> None:
+    engine = _engine(db_url)
     flow, sid, _ = _session(engine)
     _to_trials(flow, sid)
     aborted: list[int] = []
@@ -315,8 +315,8 @@ def test_a_late_result_after_the_experimenter_aborted_is_discarded(tmp_path: Pat
         assert t.status == "aborted" and t.abort_reason == "experimenter" and t.outcome is None
 
 
-def test_recovery_aborts_trials_of_dead_processes_only(tmp_path: Path) -> None:
-    engine = _engine(tmp_path)
+def test_recovery_aborts_trials_of_dead_processes_only(db_url: str) -> None:
+    engine = _engine(db_url)
     flow, sid, _ = _session(engine)
     _to_trials(flow, sid)
     host = __import__("socket").gethostname()
@@ -341,8 +341,8 @@ def _complete(flow: Flow, sid: int) -> None:
             _answer(flow, sid)
 
 
-def test_balancing_counts_completed_non_pilot_sessions(tmp_path: Path) -> None:
-    engine = _engine(tmp_path)
+def test_balancing_counts_completed_non_pilot_sessions(db_url: str) -> None:
+    engine = _engine(db_url)
     study_id = create_study(
         engine, quick_study(trials_per_condition=1, order_scheme="latin-square")
     )
@@ -367,10 +367,10 @@ def test_balancing_counts_completed_non_pilot_sessions(tmp_path: Path) -> None:
     assert index(new()) == 1  # nor does a session that ended early
 
 
-def test_the_sequence_is_stored_and_reproducible(tmp_path: Path) -> None:
+def test_the_sequence_is_stored_and_reproducible(new_db_url: Callable[[], str]) -> None:
     sequences = []
-    for name in ("a", "b"):
-        engine = open_database(f"sqlite:///{tmp_path / name}.db")
+    for _ in ("a", "b"):
+        engine = open_database(new_db_url())
         study_id = create_study(engine, quick_study(seed=99))
         cred = add_participant(engine, study_id, code="P007")
         sid = Flow(engine).open_session(cred.participant_id).session_id
@@ -382,8 +382,8 @@ def test_the_sequence_is_stored_and_reproducible(tmp_path: Path) -> None:
     assert sequences[0] == sequences[1] and len(sequences[0]) == 6
 
 
-def test_nasa_tlx_every_block_and_no_questionnaire(tmp_path: Path) -> None:
-    engine = _engine(tmp_path)
+def test_nasa_tlx_every_block_and_no_questionnaire(db_url: str) -> None:
+    engine = _engine(db_url)
     flow, sid, _ = _session(
         engine, order_scheme="blocked", questionnaires={"nasa_tlx": "every-block"}
     )
@@ -402,8 +402,8 @@ def test_nasa_tlx_every_block_and_no_questionnaire(tmp_path: Path) -> None:
     assert (flow2.view(sid2).state, flow2.view(sid2).position) == ("trial", 1)
 
 
-def test_steps_out_of_order_are_refused(tmp_path: Path) -> None:
-    flow, sid, _ = _session(_engine(tmp_path))
+def test_steps_out_of_order_are_refused(db_url: str) -> None:
+    flow, sid, _ = _session(_engine(db_url))
     with pytest.raises(StateError, match="step 'consent'; no trial to run"):
         flow.prepare(sid)
     with pytest.raises(StateError, match="not instructions"):

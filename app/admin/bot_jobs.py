@@ -11,6 +11,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from core.settings import env_name
 from study.errors import StateError
 
 
@@ -67,12 +68,13 @@ class BotJobs:
             str(study_id),
             "--participants",
             str(participants),
-            "--db",
-            self.database_url,
         ]
+        # The URL goes in the environment, not on the command line: it may hold a password.
+        env = {**os.environ, env_name("database_url"): self.database_url}
         try:
             job.process = subprocess.Popen(
                 cmd,
+                env=env,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,

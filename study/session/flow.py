@@ -9,7 +9,8 @@ practice period of 0 s, a trial with no questionnaire due).
 * The whole trial sequence is planned (:mod:`study.order`) and stored when the session is
   created; the balancing slot ``participant_index`` counts completed, non-pilot sessions.
 * A trial is *prepared* (its :class:`~study.runner.TrialPlan`, nothing written), *started*
-  (``running``, with the host:pid that runs it), then either *completed* — outcome, metrics and
+  (``running``, with the lease id of the process that runs it: :mod:`study.session.owners`),
+  then either *completed* — outcome, metrics and
   trajectory in one transaction, session moved to its questionnaire — or *aborted* with a reason
   (experimenter, disconnect, error, or a crash found on restart by
   :meth:`Flow.recover_interrupted`).
@@ -43,6 +44,7 @@ from study.models import (
     Event,
     Participant,
     Response,
+    RunnerLease,
     Study,
     StudySession,
     Trajectory,
@@ -52,7 +54,7 @@ from study.models import (
 from study.order import plan_sequence
 from study.questionnaires import ECE, ITEMS_BY_KEY, TLX, check_answers, check_demographics
 from study.runner import TrialPlan, TrialResult
-from study.session.owners import owner_alive, runner_id
+from study.session.owners import Lease, database_now, orphan_reason, runner_id
 from study.session.seeds import derive_order_seed, main_trial_seed, practice_trial_seed
 from study.session.steps import (
     CONSENT,
@@ -65,6 +67,7 @@ from study.session.steps import (
     step_after,
 )
 from study.session.views import SessionView, TrialView, item_views
+from study.store import get_study
 from study.trajectory import ENCODING
 
 
@@ -94,12 +97,24 @@ def _opt_int(value: Any) -> int | None:
 class Flow:
     """The state machine over one database, in the order of :data:`~study.session.steps.STEPS`.
 
-    Methods are thread-safe (one transaction each).
+    Methods are thread-safe and safe across processes and servers sharing the database: each is
+    one transaction that first locks the row it changes — the study row to add a participant or
+    a session, else the session row — and reads everything it decides on after that lock
+    (``SELECT ... FOR UPDATE``; SQLite's ``BEGIN IMMEDIATE`` serializes writers anyway).
+
+    ``lease``: this process's :class:`~study.session.owners.Lease`; the trials it starts are its
+    (without one they are this ``host:pid``'s).
     """
 
-    def __init__(self, engine: Engine) -> None:
+    def __init__(self, engine: Engine, lease: Lease | None = None) -> None:
         self.engine = engine
+        self.lease = lease
         self._configs: dict[int, StudyConfig] = {}
+
+    @property
+    def runner_id(self) -> str:
+        """What the trials this flow starts store as their runner."""
+        return self.lease.id if self.lease is not None else runner_id()
 
     # -- helpers ------------------------------------------------------------------------
 
@@ -112,10 +127,24 @@ class Flow:
         return self._configs[study_id]
 
     def _session(self, db: Session, session_id: int) -> StudySession:
-        s = db.scalar(select(StudySession).where(StudySession.id == session_id).with_for_update())
+        """The session row, locked for this transaction (read fresh, after the lock)."""
+        s = db.scalar(
+            select(StudySession)
+            .where(StudySession.id == session_id)
+            .with_for_update()
+            .execution_options(populate_existing=True)
+        )
         if s is None:
             raise NotFoundError(f"no session with id {session_id}")
         return s
+
+    def _locked_trial(self, db: Session, trial_id: int) -> tuple[StudySession, Trial]:
+        """A trial and its session, the session locked and the trial read after the lock (so
+        a change another process committed meanwhile, e.g. an abort, is seen)."""
+        t = self._trial(db, trial_id)
+        s = self._session(db, t.session_id)
+        db.refresh(t)
+        return s, t
 
     def _trial(self, db: Session, trial_id: int) -> Trial:
         t = db.get(Trial, trial_id)
@@ -174,13 +203,14 @@ class Flow:
             p = db.get(Participant, participant_id)
             if p is None:
                 raise NotFoundError(f"no participant with id {participant_id}")
+            # The study row's lock makes session creation one at a time per study: the
+            # participant's session exists once, and the balancing count below is exact.
+            study = get_study(db, p.study_id, lock=True)
             existing = db.scalar(
                 select(StudySession.id).where(StudySession.participant_id == participant_id)
             )
             if existing is not None:
                 return self._view(db, existing)
-            study = db.get(Study, p.study_id)
-            assert study is not None
             cfg = self._config(db, study.id)
             completed = db.scalar(
                 select(func.count())
@@ -449,7 +479,7 @@ class Flow:
             s = self._session(db, session_id)
             if s.paused:
                 raise StateError(f"session {s.id} is paused")
-            owner = runner or runner_id()
+            owner = runner or self.runner_id
             if plan.is_practice:
                 if s.state != PRACTICE:
                     raise StateError(f"session {s.id} is at step {s.state!r}, not practice")
@@ -496,8 +526,7 @@ class Flow:
         if result.status != "completed":
             raise StateError(f"result of trial {trial_id} is {result.status}, not completed")
         with transaction(self.engine) as db:
-            t = self._trial(db, trial_id)
-            s = self._session(db, t.session_id)
+            s, t = self._locked_trial(db, trial_id)
             if t.status != "running":
                 raise StateError(f"trial {t.id} is {t.status}, not running; result discarded")
             m = _jsonable(result.metrics)
@@ -560,8 +589,7 @@ class Flow:
         if not reason or not reason.strip():
             raise StateError("an abort needs a reason")
         with transaction(self.engine) as db:
-            t = self._trial(db, trial_id)
-            s = self._session(db, t.session_id)
+            s, t = self._locked_trial(db, trial_id)
             return self._abort(db, s, t, reason, actor, result)
 
     def _abort(
@@ -748,30 +776,58 @@ class Flow:
     def recover_interrupted(
         self, session_ids: list[int] | None = None, reason: str = "server crash"
     ) -> list[int]:
-        """Abort every ``running`` trial whose process is gone (call on start); returns their ids.
+        """Abort every ``running`` trial whose runner is gone — its process dead, its lease
+        expired or released (:func:`~study.session.owners.orphan_reason`) — and return their
+        ids. A server calls this at start and at every renewal of its lease.
 
-        Each gets its re-run as any aborted trial does, so nothing is lost or run twice.
+        Each gets its re-run as any aborted trial does, so nothing is lost or run twice: every
+        trial is recovered in its own transaction, under its session's lock, after checking
+        again that it is still running under the same runner and that runner still gone, so two
+        servers recovering at once record it once.
         """
-        aborted: list[int] = []
+        me = self.lease.id if self.lease is not None else None
         with transaction(self.engine) as db:
-            q = select(Trial).where(Trial.status == "running").order_by(Trial.id)
+            q = select(Trial.id, Trial.runner).where(Trial.status == "running").order_by(Trial.id)
             if session_ids is not None:
                 q = q.where(Trial.session_id.in_(session_ids))
-            for t in list(db.scalars(q)):
-                if owner_alive(t.runner):
-                    continue
-                s = self._session(db, t.session_id)
+            running = [(int(i), r) for i, r in db.execute(q)]
+            if not running:
+                return []
+            now = database_now(db)
+            leases = self._leases(db, {r for _, r in running if r})
+            suspects = [
+                (i, r) for i, r in running if orphan_reason(r, leases.get(r or ""), now, me)
+            ]
+        aborted: list[int] = []
+        for trial_id, runner in suspects:
+            with transaction(self.engine) as db:
+                s, t = self._locked_trial(db, trial_id)
+                if t.status != "running" or t.runner != runner:
+                    continue  # it ended, or another process recovered it, meanwhile
+                lease = self._leases(db, {runner} if runner else set()).get(runner or "")
+                why = orphan_reason(runner, lease, database_now(db), me)
+                if why is None:
+                    continue  # its runner renewed its lease meanwhile
                 self._abort(db, s, t, reason, "system")
-                self._event(db, s, "recovered", "system", trial=t, runner=t.runner)
-                aborted.append(t.id)
+                self._event(
+                    db, s, "recovered", "system", trial=t, runner=runner, why=why, by=self.runner_id
+                )
+                aborted.append(trial_id)
         return aborted
+
+    def _leases(self, db: Session, ids: set[str]) -> dict[str, RunnerLease]:
+        if not ids:
+            return {}
+        rows = db.scalars(select(RunnerLease).where(RunnerLease.id.in_(ids)))
+        return {row.id: row for row in rows}
 
 
 def server_start(url: str | None = None) -> tuple[Engine, Flow, list[int]]:
-    """What the web server calls when it starts: upgrade the schema to the code's head, then
-    abort (and schedule re-runs of) the trials a crashed process left ``running``."""
+    """What the web server calls when it starts: upgrade the schema to the code's head, register
+    this server's lease (renewing it is the caller's: :meth:`Lease.start`), then abort (and
+    schedule re-runs of) the trials a crashed process left ``running``."""
     from study.db import open_database
 
     engine = open_database(url, upgrade_schema=True)
-    flow = Flow(engine)
+    flow = Flow(engine, lease=Lease(engine, "server").register())
     return engine, flow, flow.recover_interrupted()

@@ -236,3 +236,18 @@ def new_db_url(
 def db_url(new_db_url: Callable[[], str]) -> str:
     """The URL of a new, empty database on the test's backend (SQLite file or PostgreSQL)."""
     return new_db_url()
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def module_db_url(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[str]:
+    """One database per test module and backend (for module-scoped servers); a test pins it to
+    one backend with ``@pytest.mark.parametrize("module_db_url", ["sqlite"], indirect=True)``."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path_factory.mktemp('module-db') / 'study.db'}"
+        return
+    cluster: PostgresCluster = request.getfixturevalue("pg_cluster")
+    name, url = cluster.new_database()
+    yield url
+    cluster.drop_database(name)

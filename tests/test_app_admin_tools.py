@@ -1,7 +1,8 @@
-"""Admin tools: editing a study (GET/POST ``/admin/studies/{id}/edit``) and replaying a stored
-trial in a viser view (``/admin/studies/{id}/trials/{trial}/replay``, ``/api/admin/trials/{trial}
-/replay``): login and CSRF required, bad values refused with nothing changed, edits locked to
-the name once sessions exist, replays re-simulated bit for bit and played frame by frame."""
+"""Admin tools, on SQLite and on PostgreSQL: editing a study (GET/POST
+``/admin/studies/{id}/edit``) and replaying a stored trial in a viser view
+(``/admin/studies/{id}/trials/{trial}/replay``, ``/api/admin/trials/{trial}/replay``): login and
+CSRF required, bad values refused with nothing changed, edits locked to the name once sessions
+exist, replays re-simulated bit for bit and played frame by frame."""
 
 from __future__ import annotations
 
@@ -44,11 +45,13 @@ FORM = {
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DiscoServer]:
+def server(module_db_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[DiscoServer]:
+    """The app on SQLite and on PostgreSQL (tests whose cost is the simulator, not the
+    database, pin it to SQLite)."""
     tmp = tmp_path_factory.mktemp("admin-tools")
     s = build_server(
         ServerSettings(
-            database_url=f"sqlite:///{tmp}/app.db",
+            database_url=module_db_url,
             admin_password=PASSWORD,
             admin_file=tmp / "admin.json",
             demo_studies=False,
@@ -58,6 +61,9 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DiscoServer]:
     yield s
     s.replays.shutdown()
     s.manager.shutdown()
+
+
+SQLITE_ONLY = pytest.mark.parametrize("module_db_url", ["sqlite"], indirect=True)
 
 
 @pytest.fixture(scope="module")
@@ -279,6 +285,7 @@ def _bot_study(server: DiscoServer, task: str, time_limit_s: float) -> tuple[int
     return study_id, trial
 
 
+@SQLITE_ONLY  # the simulator's cost, not the database's
 def test_a_bot_trial_replays_frame_by_frame_in_the_viewer(
     client: TestClient, anon: TestClient, server: DiscoServer
 ) -> None:
@@ -341,6 +348,7 @@ def test_an_unrun_trial_cannot_be_replayed(client: TestClient, server: DiscoServ
     assert r.status_code == 409 and "no stored frames" in r.json()["detail"]
 
 
+@SQLITE_ONLY  # the simulator's cost, not the database's
 def test_an_arm_trial_re_simulates_exactly(server: DiscoServer, tmp_path: Path) -> None:
     study_id, trial = _bot_study(server, "block-choice", 2.0)
     data = load_replay(server.engine, trial.id, study_id)

@@ -1,7 +1,8 @@
 """The study web app without a browser: admin auth (every admin route refused without a session,
 CSRF), studies from the form and from TOML, participant links, exports, the participant's pages
 step by step through a live trial, and a control loop that keeps its 10 Hz under garbage, NaN
-and flooded input over real websockets."""
+and flooded input over real websockets. The database paths (studies, links, exports, pausing,
+aborting and re-running live trials, recovery on restart) run on SQLite and on PostgreSQL."""
 
 from __future__ import annotations
 
@@ -43,9 +44,9 @@ ANSWERS = {
 }
 
 
-def _settings(tmp: Path, **kw: Any) -> ServerSettings:
+def _settings(tmp: Path, url: str | None = None, **kw: Any) -> ServerSettings:
     base = dict(
-        database_url=f"sqlite:///{tmp}/app.db",
+        database_url=url or f"sqlite:///{tmp}/app.db",
         admin_password=PASSWORD,
         admin_file=tmp / "admin.json",
         countdown_s=0.2,
@@ -57,8 +58,14 @@ def _settings(tmp: Path, **kw: Any) -> ServerSettings:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> DiscoServer:
-    return build_server(_settings(tmp_path_factory.mktemp("app")))
+def server(module_db_url: str, tmp_path_factory: pytest.TempPathFactory) -> DiscoServer:
+    """The app on SQLite and on PostgreSQL; tests whose cost is not the database's (auth pages,
+    copilot statistics, bots: those run on PostgreSQL in tests/test_study_bots.py) are
+    ``SQLITE_ONLY``."""
+    return build_server(_settings(tmp_path_factory.mktemp("app"), module_db_url))
+
+
+SQLITE_ONLY = pytest.mark.parametrize("module_db_url", ["sqlite"], indirect=True)
 
 
 @pytest.fixture(scope="module")
@@ -114,6 +121,7 @@ def _admin_routes(app: Any) -> list[tuple[str, str]]:
     return out
 
 
+@SQLITE_ONLY
 def test_every_admin_route_is_refused_without_a_session(server: DiscoServer) -> None:
     app = create_app(server)
     routes = _admin_routes(app)
@@ -138,6 +146,7 @@ def test_every_admin_route_is_refused_without_a_session(server: DiscoServer) -> 
             anon.cookies.clear()
 
 
+@SQLITE_ONLY
 def test_login_sets_a_strict_http_only_cookie_and_rejects_bad_passwords(
     server: DiscoServer,
 ) -> None:
@@ -162,6 +171,7 @@ def test_login_sets_a_strict_http_only_cookie_and_rejects_bad_passwords(
         assert c.get("/admin", follow_redirects=False).status_code == 303
 
 
+@SQLITE_ONLY
 def test_state_changing_admin_requests_need_the_csrf_token(
     client: TestClient, server: DiscoServer
 ) -> None:
@@ -301,6 +311,7 @@ def _wait_state(c: TestClient, token: str, state: str) -> dict[str, Any]:
     raise AssertionError(f"session never reached {state!r}: {s}")
 
 
+@SQLITE_ONLY
 def test_participant_pages_follow_the_session_through_a_trial(
     client: TestClient, server: DiscoServer
 ) -> None:
@@ -425,6 +436,7 @@ def test_admin_sees_live_sessions_and_can_pause_abort_and_end(
     assert "aborted" in statuses
 
 
+@SQLITE_ONLY
 def test_admin_live_shows_the_copilots_latency_and_stutters(
     client: TestClient, server: DiscoServer
 ) -> None:
@@ -634,13 +646,13 @@ def test_a_lost_connection_aborts_the_trial_and_it_is_rerun_later(
         assert rerun.retry_of_id == first and rerun.status == "pending"
 
 
-def test_a_restart_records_trials_a_dead_process_left_running(tmp_path: Path) -> None:
+def test_a_restart_records_trials_a_dead_process_left_running(db_url: str, tmp_path: Path) -> None:
     import subprocess
     import sys
 
     from study.session.flow import Flow
 
-    first = build_server(_settings(tmp_path))
+    first = build_server(_settings(tmp_path, db_url))
     study_id = _study(first, practice={"duration_s": 0})
     cred = add_participant(first.engine, study_id)
     flow: Flow = first.flow
@@ -656,13 +668,14 @@ def test_a_restart_records_trials_a_dead_process_left_running(tmp_path: Path) ->
     ).stdout.strip()
     plan = flow.start(sid, flow.prepare(sid), runner=f"{socket.gethostname()}:{dead}")
     first.engine.dispose()
-    again = build_server(_settings(tmp_path))
+    again = build_server(_settings(tmp_path, db_url))
     assert again.recovered == [plan.trial_id]
     with transaction(again.engine) as db:
         t = db.get(Trial, plan.trial_id)
         assert t.status == "aborted" and t.abort_reason == "server crash"
 
 
+@SQLITE_ONLY
 def test_admin_runs_bots_as_a_pilot_and_analyses_their_data(
     client: TestClient, server: DiscoServer
 ) -> None:

@@ -28,30 +28,24 @@ from study.testing import quick_study
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _engine(tmp_path: Path) -> Engine:
-    return open_database(f"sqlite:///{tmp_path / 'study.db'}")
+def test_bots_complete_a_three_condition_study_and_export_it(db_url: str, tmp_path: Path) -> None:
+    cfg = quick_study(
+        conditions=[{"label": "A"}, {"label": "B"}, {"label": "C"}], practice={"duration_s": 3}
+    )
+    _bots_and_export(open_database(db_url), cfg, tmp_path)
 
 
-CONDITION_SETS = [
-    pytest.param(
-        [{"label": "A"}, {"label": "B"}, {"label": "C"}], id="three-no-copilot-conditions"
-    ),
-    # The paper's conditions with the shipped checkpoints (committed, so never skipped).
-    pytest.param(None, id="paper-default-conditions"),
-]
+# The copilots make this one expensive for reasons other than the database: SQLite only.
+@pytest.mark.parametrize("db_backend", ["sqlite"])
+def test_bots_run_the_papers_conditions_and_export_them(db_url: str, tmp_path: Path) -> None:
+    # The paper's No Copilot / State-Based / DiSCo with the shipped checkpoints (committed).
+    cfg = StudyConfig.parse(
+        {"task": "intersection", "trials_per_condition": 2, "practice": {"duration_s": 3}}
+    )
+    _bots_and_export(open_database(db_url), cfg, tmp_path)
 
 
-@pytest.mark.parametrize("conditions", CONDITION_SETS)
-def test_bots_complete_a_three_condition_study_and_export_it(
-    tmp_path: Path, conditions: list | None
-) -> None:
-    engine = _engine(tmp_path)
-    if conditions is None:  # the paper's No Copilot / State-Based / DiSCo
-        cfg = StudyConfig.parse(
-            {"task": "intersection", "trials_per_condition": 2, "practice": {"duration_s": 3}}
-        )
-    else:
-        cfg = quick_study(conditions=conditions, practice={"duration_s": 3})
+def _bots_and_export(engine: Engine, cfg: StudyConfig, tmp_path: Path) -> None:
     study_id = create_study(engine, cfg)
     report = run_bots(engine, study_id, participants=2)
     assert report.states == {sid: "done" for sid in report.session_ids}
@@ -88,8 +82,8 @@ def test_bots_complete_a_three_condition_study_and_export_it(
     assert len(analysed) == 12 and (analysed["is_bot"] == 1).all()
 
 
-def test_real_participants_are_exported_by_default_and_pilots_are_not(tmp_path: Path) -> None:
-    engine = _engine(tmp_path)
+def test_real_participants_are_exported_by_default_and_pilots_are_not(db_url: str) -> None:
+    engine = open_database(db_url)
     study_id = create_study(engine, quick_study(trials_per_condition=1))
     flow = Flow(engine)
     for pilot in (False, True):
@@ -125,8 +119,12 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_cli_create_bots_export(tmp_path: Path) -> None:
-    url = f"sqlite:///{tmp_path / 'cli.db'}"
+# Five CLI processes (their imports are the cost): SQLite only; the same paths run on PostgreSQL
+# in-process above, and `disco serve --db` / `disco db upgrade --db` take PostgreSQL URLs in
+# tests/test_app_two_servers.py and tests/test_study_db.py.
+@pytest.mark.parametrize("db_backend", ["sqlite"])
+def test_cli_create_bots_export(db_url: str, tmp_path: Path) -> None:
+    url = db_url
     config = tmp_path / "study.toml"
     config.write_text(
         'task = "intersection"\ntrials_per_condition = 1\n[practice]\nduration_s = 0\n'

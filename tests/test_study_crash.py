@@ -1,6 +1,7 @@
-"""A real crash: a subprocess runs a bot session, is killed with SIGKILL in the middle of a trial,
-is restarted and finishes. Every completed trial and answer is intact, the interrupted trial is
-recorded as aborted and re-run once, and nothing is duplicated."""
+"""A real crash, on SQLite and on PostgreSQL: a subprocess runs a bot session, is killed with
+SIGKILL in the middle of a trial, is restarted and finishes. Every completed trial and answer is
+intact, the interrupted trial is recorded as aborted and re-run once, and nothing is
+duplicated."""
 
 from __future__ import annotations
 
@@ -46,8 +47,8 @@ def _bots(url: str, study_id: int, *extra: str) -> subprocess.Popen[str]:
     )
 
 
-def test_sigkill_mid_trial_then_restart_finishes_cleanly(tmp_path: Path) -> None:
-    url = f"sqlite:///{tmp_path / 'crash.db'}"
+def test_sigkill_mid_trial_then_restart_finishes_cleanly(db_url: str) -> None:
+    url = db_url
     engine = open_database(url)
     study_id = create_study(engine, quick_study())  # 3 conditions x 2 trials, paper corruption
     # Slow the bot (20 ms per frame) so the kill lands inside a trial, after two answered trials.

@@ -436,6 +436,41 @@ def test_admin_sees_live_sessions_and_can_pause_abort_and_end(
     assert "aborted" in statuses
 
 
+def test_a_live_trial_aborted_from_another_server_stops_here(
+    client: TestClient, server: DiscoServer
+) -> None:
+    from study.session.flow import Flow
+
+    study_id = _study(server, time_limit_s=30.0)
+    token, p, live = _at_trial(client, server, study_id)
+    with client.websocket_connect(f"/input/{token}") as ws:
+        ws.send_text(_frame(0))
+        assert client.post(f"{p}/api/begin").status_code == 200
+        deadline = time.monotonic() + WAIT_S
+        seq = 1
+        while live.run is None or live.run.frames < 3:
+            assert time.monotonic() < deadline, live.run
+            ws.send_text(_frame(seq))
+            seq += 1
+            time.sleep(0.02)
+        trial_id = live.run.trial_id
+        # Another server's admin page (its own flow on the same database) aborts it ...
+        Flow(server.engine).abort_trial(trial_id, "stopped on the other server", actor="admin")
+        server.manager.reconcile()  # ... and this server's next lease renewal stops it here
+        deadline = time.monotonic() + WAIT_S
+        while live.busy:
+            assert time.monotonic() < deadline, live.run
+            ws.send_text(_frame(seq))
+            seq += 1
+            time.sleep(0.02)
+    assert (live.run.status, live.run.reason) == ("aborted", "superseded")
+    assert live.run.outcome is None and live.run.frames < 30.0 / live.run.control_dt  # stopped
+    with transaction(server.engine) as db:
+        t = db.get(Trial, trial_id)
+        assert (t.status, t.abort_reason) == ("aborted", "stopped on the other server")
+        assert db.scalar(select(func.count()).where(Trial.retry_of_id == trial_id)) == 1
+
+
 @SQLITE_ONLY
 def test_admin_live_shows_the_copilots_latency_and_stutters(
     client: TestClient, server: DiscoServer

@@ -7,7 +7,8 @@
   run and commit the session's next trial;
 * :mod:`study.session.views` — what a page sees of a session (frozen snapshots);
 * :mod:`study.session.seeds` — every seed of a session, from the study seed and the code;
-* :mod:`study.session.owners` — which process runs a trial, and whether it is still alive.
+* :mod:`study.session.owners` — which process runs a trial (runner leases), and whether it
+  still does.
 
 Nothing is imported here: :mod:`study.models` builds its state CHECK constraint from the step
 table, so importing the steps must not pull in the flow (which imports the models).

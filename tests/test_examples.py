@@ -96,11 +96,11 @@ def test_the_pilot_is_short() -> None:
 
 def test_disco_study_create_accepts_every_example(
     run_cli: Callable[..., tuple[int, str, str]],
-    tmp_path: Path,
+    db_url: str,
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     monkeypatch.chdir(ROOT)
-    db = f"sqlite:///{tmp_path / 'examples.db'}"
+    db = db_url
     ids = []
     for path in EXAMPLES:
         code, out, err = run_cli("study", "create", "--config", str(path), "--db", db)

@@ -100,7 +100,8 @@ class Flow:
     Methods are thread-safe and safe across processes and servers sharing the database: each is
     one transaction that first locks the row it changes — the study row to add a participant or
     a session, else the session row — and reads everything it decides on after that lock
-    (``SELECT ... FOR UPDATE``; SQLite's ``BEGIN IMMEDIATE`` serializes writers anyway).
+    (PostgreSQL: ``SELECT … FOR [NO KEY] UPDATE``; SQLite's ``BEGIN IMMEDIATE`` serializes the
+    writers anyway).
 
     ``lease``: this process's :class:`~study.session.owners.Lease`; the trials it starts are its
     (without one they are this ``host:pid``'s).

@@ -1,7 +1,8 @@
-"""A real crash, on SQLite and on PostgreSQL: a subprocess runs a bot session, is killed with
-SIGKILL in the middle of a trial, is restarted and finishes. Every completed trial and answer is
-intact, the interrupted trial is recorded as aborted and re-run once, and nothing is
-duplicated."""
+"""A real crash: a subprocess runs a bot session, is killed with SIGKILL in the middle of a trial,
+is restarted and finishes. Every completed trial and answer is intact, the interrupted trial is
+recorded as aborted and re-run once, and nothing is duplicated. (SQLite only: its cost is the bot
+processes; the same recovery on PostgreSQL, by another server and on restart, is in
+tests/test_app_two_servers.py, tests/test_study_leases.py and tests/test_app_server.py.)"""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import pytest
 from sqlalchemy import Engine, select
 
 from study.db import open_database, transaction
@@ -47,6 +49,7 @@ def _bots(url: str, study_id: int, *extra: str) -> subprocess.Popen[str]:
     )
 
 
+@pytest.mark.parametrize("db_backend", ["sqlite"])
 def test_sigkill_mid_trial_then_restart_finishes_cleanly(db_url: str) -> None:
     url = db_url
     engine = open_database(url)

@@ -529,7 +529,7 @@ def serve(settings: ServerSettings, echo: Callable[[str], None] = print) -> None
         base = f"http://{display_host(settings.host)}:{settings.port}"
         if server.recovered:
             echo(f"recovered {len(server.recovered)} interrupted trial(s): recorded as aborted")
-        echo(f"database: {server.url}")
+        echo(f"database: {server.engine.url.render_as_string(hide_password=True)}")
         echo(f"admin: {base}/admin")
         echo(server.password.describe())
         if settings.split_origins:

@@ -180,6 +180,13 @@ def pg_cluster() -> Iterator[PostgresCluster]:
     bindir = _postgres_bindir()
     if bindir is None:
         problems.append("PostgreSQL is not installed (initdb not found): run `make postgresql`")
+    if os.geteuid() == 0:
+        import pwd
+
+        try:
+            pwd.getpwnam("postgres")
+        except KeyError:
+            problems.append("initdb refuses root and there is no `postgres` user to run it as")
     try:
         import psycopg  # noqa: F401
     except ImportError:

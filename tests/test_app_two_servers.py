@@ -150,7 +150,9 @@ def test_two_servers_share_a_study_and_one_recovers_the_others_trial(
     )
     study_id = create_study(engine, cfg)
     first, second = (add_participant(engine, study_id).token for _ in range(2))
-    a, b = Server(tmp_path / "a", url), Server(tmp_path / "b", url)
+    # The cluster trusts its socket, so a password in the URL is ignored, and must not be shown.
+    served = url.replace("postgres@", "postgres:not-for-the-log@")
+    a, b = Server(tmp_path / "a", served), Server(tmp_path / "b", served)
     pads: list[Pad] = []
     try:
         a.ready()
@@ -206,4 +208,6 @@ def test_two_servers_share_a_study_and_one_recovers_the_others_trial(
         assert (stopped.status, stopped.abort_reason) == ("aborted", "server stopped")
     engine.dispose()
     pg_cluster.drop_database(name)
-    assert re.search(r"database: postgresql\+psycopg://", "\n".join(a.lines))
+    out = "\n".join(a.lines)
+    assert re.search(r"database: postgresql\+psycopg://postgres:\*\*\*@", out), out
+    assert "not-for-the-log" not in out

@@ -6,11 +6,12 @@ STAMP := $(VENV)/.installed
 # The package's extras `make install` adds, one a line (the tests need each of them).
 EXTRAS := test
 EXTRAS += ray
+EXTRAS += postgres
 comma := ,
 empty :=
 space := $(empty) $(empty)
 
-.PHONY: serve test install lint clean chromium
+.PHONY: serve test install lint clean chromium postgresql
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -33,7 +34,11 @@ lint: $(STAMP)
 chromium:
 	@scripts/install_chromium.sh
 
-test: $(STAMP) chromium
+# Database tests also run on a PostgreSQL cluster they start themselves (Debian's server).
+postgresql:
+	@scripts/install_postgresql.sh
+
+test: $(STAMP) chromium postgresql
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest

@@ -1,7 +1,8 @@
 """The study web app without a browser: admin auth (every admin route refused without a session,
 CSRF), studies from the form and from TOML, participant links, exports, the participant's pages
 step by step through a live trial, and a control loop that keeps its 10 Hz under garbage, NaN
-and flooded input over real websockets."""
+and flooded input over real websockets. The database paths (studies, links, exports, pausing,
+aborting and re-running live trials, recovery on restart) run on SQLite and on PostgreSQL."""
 
 from __future__ import annotations
 
@@ -49,9 +50,9 @@ ANSWERS = {
 }
 
 
-def _settings(tmp: Path, **kw: Any) -> ServerSettings:
+def _settings(tmp: Path, url: str | None = None, **kw: Any) -> ServerSettings:
     base = dict(
-        database_url=f"sqlite:///{tmp}/app.db",
+        database_url=url or f"sqlite:///{tmp}/app.db",
         admin_password=PASSWORD,
         admin_file=tmp / "admin.json",
         countdown_s=0.2,
@@ -64,8 +65,14 @@ def _settings(tmp: Path, **kw: Any) -> ServerSettings:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> DiscoServer:
-    return build_server(_settings(tmp_path_factory.mktemp("app")))
+def server(module_db_url: str, tmp_path_factory: pytest.TempPathFactory) -> DiscoServer:
+    """The app on SQLite and on PostgreSQL; tests whose cost is not the database's (auth pages,
+    copilot statistics, bots: those run on PostgreSQL in tests/test_study_bots.py) are
+    ``SQLITE_ONLY``."""
+    return build_server(_settings(tmp_path_factory.mktemp("app"), module_db_url))
+
+
+SQLITE_ONLY = pytest.mark.parametrize("module_db_url", ["sqlite"], indirect=True)
 
 
 @pytest.fixture(scope="module")
@@ -121,6 +128,7 @@ def _admin_routes(app: Any) -> list[tuple[str, str]]:
     return out
 
 
+@SQLITE_ONLY
 def test_every_admin_route_is_refused_without_a_session(server: DiscoServer) -> None:
     app = create_app(server)
     routes = _admin_routes(app)
@@ -272,6 +280,7 @@ def _drawers_with(checkpoint: str) -> dict[str, Any]:
     return {"task": "drawers", "conditions": conditions, "practice": {"duration_s": 0}}
 
 
+@SQLITE_ONLY
 def test_login_sets_a_strict_http_only_cookie_and_rejects_bad_passwords(
     server: DiscoServer,
 ) -> None:
@@ -296,6 +305,7 @@ def test_login_sets_a_strict_http_only_cookie_and_rejects_bad_passwords(
         assert c.get("/admin", follow_redirects=False).status_code == 303
 
 
+@SQLITE_ONLY
 def test_state_changing_admin_requests_need_the_csrf_token(
     client: TestClient, server: DiscoServer
 ) -> None:
@@ -435,6 +445,7 @@ def _wait_state(c: TestClient, token: str, state: str) -> dict[str, Any]:
     raise AssertionError(f"session never reached {state!r}: {s}")
 
 
+@SQLITE_ONLY
 def test_participant_pages_follow_the_session_through_a_trial(
     client: TestClient, server: DiscoServer
 ) -> None:
@@ -560,6 +571,42 @@ def test_admin_sees_live_sessions_and_can_pause_abort_and_end(
     assert "aborted" in statuses
 
 
+def test_a_live_trial_aborted_from_another_server_stops_here(
+    client: TestClient, server: DiscoServer
+) -> None:
+    from study.session.flow import Flow
+
+    study_id = _study(server, time_limit_s=30.0)
+    token, p, live = _at_trial(client, server, study_id)
+    with client.websocket_connect(f"/input/{token}") as ws:
+        ws.send_text(_frame(0))
+        assert client.post(f"{p}/api/begin").status_code == 200
+        deadline = time.monotonic() + WAIT_S
+        seq = 1
+        while live.run is None or live.run.frames < 3:
+            assert time.monotonic() < deadline, live.run
+            ws.send_text(_frame(seq))
+            seq += 1
+            time.sleep(0.02)
+        trial_id = live.run.trial_id
+        # Another server's admin page (its own flow on the same database) aborts it ...
+        Flow(server.engine).abort_trial(trial_id, "stopped on the other server", actor="admin")
+        server.manager.reconcile()  # ... and this server's next lease renewal stops it here
+        deadline = time.monotonic() + WAIT_S
+        while live.busy:
+            assert time.monotonic() < deadline, live.run
+            ws.send_text(_frame(seq))
+            seq += 1
+            time.sleep(0.02)
+    assert (live.run.status, live.run.reason) == ("aborted", "superseded")
+    assert live.run.outcome is None and live.run.frames < 30.0 / live.run.control_dt  # stopped
+    with transaction(server.engine) as db:
+        t = db.get(Trial, trial_id)
+        assert (t.status, t.abort_reason) == ("aborted", "stopped on the other server")
+        assert db.scalar(select(func.count()).where(Trial.retry_of_id == trial_id)) == 1
+
+
+@SQLITE_ONLY
 def test_admin_live_shows_the_copilots_latency_and_stutters(
     client: TestClient, server: DiscoServer
 ) -> None:
@@ -771,13 +818,13 @@ def test_a_lost_connection_aborts_the_trial_and_it_is_rerun_later(
         assert rerun.retry_of_id == first and rerun.status == "pending"
 
 
-def test_a_restart_records_trials_a_dead_process_left_running(tmp_path: Path) -> None:
+def test_a_restart_records_trials_a_dead_process_left_running(db_url: str, tmp_path: Path) -> None:
     import subprocess
     import sys
 
     from study.session.flow import Flow
 
-    first = build_server(_settings(tmp_path))
+    first = build_server(_settings(tmp_path, db_url))
     study_id = _study(first, practice={"duration_s": 0})
     cred = add_participant(first.engine, study_id)
     flow: Flow = first.flow
@@ -793,13 +840,14 @@ def test_a_restart_records_trials_a_dead_process_left_running(tmp_path: Path) ->
     ).stdout.strip()
     plan = flow.start(sid, flow.prepare(sid), runner=f"{socket.gethostname()}:{dead}")
     first.engine.dispose()
-    again = build_server(_settings(tmp_path))
+    again = build_server(_settings(tmp_path, db_url))
     assert again.recovered == [plan.trial_id]
     with transaction(again.engine) as db:
         t = db.get(Trial, plan.trial_id)
         assert t.status == "aborted" and t.abort_reason == "server crash"
 
 
+@SQLITE_ONLY
 def test_admin_runs_bots_as_a_pilot_and_analyses_their_data(
     client: TestClient, server: DiscoServer
 ) -> None:

@@ -38,10 +38,14 @@ chromium:
 postgresql:
 	@scripts/install_postgresql.sh
 
+# Two test processes, a test file each at a time: many tests wait on wall-clock trials, servers
+# and browsers, so two overlap well even on two cores. TEST_WORKERS=0 runs them in this process.
+TEST_WORKERS ?= 2
+
 test: $(STAMP) chromium postgresql
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -24,9 +24,16 @@ def one_thread() -> Iterator[None]:
 @pytest.fixture(scope="session")
 def ckpts(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Tiny intersection checkpoints, trained once per session (simulated-evaluation tests)."""
+    from filelock import FileLock
+
     from study.simeval.testing import tiny_checkpoints
 
-    return tiny_checkpoints(tmp_path_factory.getbasetemp() / "simeval-checkpoints")
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # shared by the workers of one run: trained once, by the first
+    folder = base / "simeval-checkpoints"
+    with FileLock(str(base / "simeval-checkpoints.lock")):
+        return tiny_checkpoints(folder)
 
 
 @pytest.fixture

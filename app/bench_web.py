@@ -299,7 +299,13 @@ def study_toml(time_limit_s: float, copilot: str = "none") -> str:
 class ServeProcess:
     """``disco serve`` in a child process on free ports with a fresh database."""
 
-    def __init__(self, workdir: Path, loop_process: bool = True) -> None:
+    def __init__(
+        self,
+        workdir: Path,
+        loop_process: bool = True,
+        loop_priority: int | None = None,
+        extra_args: tuple[str, ...] = (),
+    ) -> None:
         self.workdir = workdir
         self.port, self.view_port = free_port(), free_port()
         while self.view_port == self.port:
@@ -324,6 +330,8 @@ class ServeProcess:
             str(self.view_port),
             "--no-demo",
             "--loop-process" if loop_process else "--no-loop-process",
+            *(() if loop_priority is None else ("--loop-priority", str(loop_priority))),
+            *extra_args,
         ]
         self._log = open(self.log_path, "w")  # noqa: SIM115 (closed in stop)
         self.proc = subprocess.Popen(
@@ -379,25 +387,45 @@ def admin_login(client: Any, password: str) -> str:
     return m.group(1)
 
 
-def create_link(
-    client: Any, csrf: str, time_limit_s: float, copilot: str = "none"
-) -> tuple[int, str]:
-    """Create the study and one participant through the admin forms: (study id, link)."""
+def create_links(
+    client: Any, csrf: str, time_limit_s: float, copilot: str = "none", n: int = 1
+) -> tuple[int, dict[str, str]]:
+    """Create the study and ``n`` participants through the admin forms: (study id,
+    {participant code: link}) in the order the links page lists them."""
     toml = study_toml(time_limit_s, copilot)
     r = client.post("/admin/studies", data={"csrf": csrf, "toml": toml})
     if r.status_code != 303:
         raise BenchError(f"creating the study failed ({r.status_code}): {r.text[:300]}")
     study_id = int(r.headers["location"].rstrip("/").rsplit("/", 1)[1])
-    r = client.post(f"/admin/studies/{study_id}/participants", data={"csrf": csrf, "n": "1"})
-    links = re.findall(r'data-copy="(http://[^"]+/p/[^"]+)"', r.text)
-    if r.status_code != 200 or not links:
-        raise BenchError(f"creating a participant link failed ({r.status_code})")
-    return study_id, links[0]
+    r = client.post(f"/admin/studies/{study_id}/participants", data={"csrf": csrf, "n": str(n)})
+    rows = re.findall(r'<tr><td>([^<\s]+).*?data-copy="(http://[^"]+/p/[^"]+)"', r.text, re.S)
+    if r.status_code != 200 or len(rows) != n:
+        raise BenchError(f"creating {n} participant link(s) failed ({r.status_code})")
+    return study_id, dict(rows)
+
+
+def create_link(
+    client: Any, csrf: str, time_limit_s: float, copilot: str = "none"
+) -> tuple[int, str]:
+    """Create the study and one participant through the admin forms: (study id, link)."""
+    study_id, links = create_links(client, csrf, time_limit_s, copilot, 1)
+    return study_id, next(iter(links.values()))
+
+
+def split_live(payload: Any) -> tuple[list[dict[str, Any]], Any]:
+    """``/api/admin/live``'s rows and its admission queue: a list of rows (no queue: None), or
+    an object holding the rows (``sessions`` / ``rows``) beside ``admission``."""
+    if isinstance(payload, list):
+        return payload, None
+    if isinstance(payload, dict):
+        rows = payload.get("sessions", payload.get("rows", []))
+        return (rows if isinstance(rows, list) else []), payload.get("admission")
+    raise BenchError(f"unexpected /api/admin/live answer: {str(payload)[:200]}")
 
 
 def live_row(client: Any, study_id: int) -> dict[str, Any] | None:
     """The study's row of ``/api/admin/live`` (None before the page attached)."""
-    rows = client.get("/api/admin/live").json()["sessions"]
+    rows, _ = split_live(client.get("/api/admin/live").json())
     return next((r for r in rows if r["study_id"] == study_id), None)
 
 
@@ -431,9 +459,11 @@ def bench_web(
     progress: bool = False,
     copilot: str = "none",
     loop_process: bool = True,
+    loop_priority: int | None = None,
 ) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); returns the JSON object. ``copilot``: the
-    trial's condition; ``loop_process``: ``disco serve --loop-process`` or not."""
+    trial's condition; ``loop_process``: ``disco serve --loop-process`` or not;
+    ``loop_priority``: ``disco serve --loop-priority`` (None: serve's default)."""
     if not (0 < seconds <= MAX_SECONDS):
         raise BenchError(f"--seconds must be in (0, {MAX_SECONDS:g}], got {seconds:g}")
     study_toml(1.0, copilot)  # refuses an unknown copilot before anything starts
@@ -449,7 +479,7 @@ def bench_web(
 
     time_limit_s = float(seconds) + 15.0  # the car waits braked until the measurement is over
     with tempfile.TemporaryDirectory(prefix="disco-bench-web-") as tmp:
-        serve = ServeProcess(Path(tmp), loop_process=loop_process)
+        serve = ServeProcess(Path(tmp), loop_process=loop_process, loop_priority=loop_priority)
         memory = PeakMemory(serve.proc.pid)
         stop_sampling = threading.Event()
 
@@ -501,6 +531,7 @@ def bench_web(
         "task": "intersection",
         "copilot": copilot,
         "loop_process": loop_process,
+        "loop_priority": loop_priority,
         "corruption": "none",
         "control_period_ms": 100.0,
         "trial_time_limit_s": time_limit_s,

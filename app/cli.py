@@ -261,11 +261,48 @@ def bench_web(
     loop_process: Annotated[
         bool, typer.Option(help="serve with --loop-process (default) or --no-loop-process")
     ] = True,
+    participants: Annotated[
+        int,
+        typer.Option(
+            help="live sessions at once; more than 1 (or --no-browser): headless "
+            "protocol-level participants, one JSON object per session"
+        ),
+    ] = 1,
+    browser: Annotated[
+        bool | None,
+        typer.Option(
+            help="participant 1 is a real headless Chromium (default: only with --participants 1)"
+        ),
+    ] = None,
+    loop_priority: Annotated[
+        int | None,
+        typer.Option(min=0, max=99, help="serve with --loop-priority (0: normal scheduling)"),
+    ] = None,
 ) -> None:
-    """The study app with a live headless Chromium: input Hz, scene updates/s, loop jitter, RSS."""
-    from app.bench_web import bench_web as run
+    """The study app under live sessions: input Hz, scene updates/s, loop jitter, memory, CPU."""
+    with_browser = participants == 1 if browser is None else browser
+    if participants == 1 and with_browser:
+        from app.bench_web import bench_web as run
 
-    out = run(seconds=seconds, progress=not as_json, copilot=copilot, loop_process=loop_process)
+        out = run(
+            seconds=seconds,
+            progress=not as_json,
+            copilot=copilot,
+            loop_process=loop_process,
+            loop_priority=loop_priority,
+        )
+    else:
+        from app.bench_load import bench_load
+
+        out = bench_load(
+            participants,
+            seconds=seconds,
+            copilot=copilot,
+            loop_process=loop_process,
+            loop_priority=loop_priority,
+            browser=with_browser,
+            progress=not as_json,
+        )
     _emit(out, as_json)
 
 

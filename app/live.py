@@ -782,11 +782,12 @@ class LiveManager:
             }
         return out
 
-    def snapshot(self, live: LiveSession) -> dict[str, Any]:
+    def snapshot(self, live: LiveSession, ticks_last: int | None = None) -> dict[str, Any]:
         """One row of the admin's live list (condition labels included), with the counters
         ``disco bench web`` reads: ``input_received``, ``viewer_updates`` and, for the trial,
-        ``ticks`` (:meth:`study.runner.TickStats.summary` of its control periods) and
-        ``copilot_stats`` (:meth:`CopilotStats.summary`: plan latency, stutters, warm-up)."""
+        ``ticks`` (:meth:`study.runner.TickStats.summary` of its control periods; the newest
+        ``ticks_last`` only, when given) and ``copilot_stats`` (:meth:`CopilotStats.summary`:
+        plan latency, stutters, warm-up)."""
         stats = live.channel.stats()
         run = live.run
         try:
@@ -828,7 +829,7 @@ class LiveManager:
             )
             r = {f.name: getattr(run, f.name) for f in fields(run) if f.name not in hidden}
             r["loop"] = run.loop
-            r["ticks"] = run.ticks.summary(run.control_dt)
+            r["ticks"] = run.ticks.summary(run.control_dt, last=ticks_last)
             r["copilot_stats"] = run.copilot_stats.summary()
             r["loop_hz"] = _round(run.loop_hz())
             r["time_left_s"] = _round(run.time_left_s(time.monotonic()))

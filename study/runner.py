@@ -360,12 +360,17 @@ class TickStats:
     def __len__(self) -> int:
         return len(self._starts)
 
-    def summary(self, period_s: float) -> dict[str, Any]:
+    def summary(self, period_s: float, last: int | None = None) -> dict[str, Any]:
         """``n`` periods seen, ``jitter_{p50,p99,max}_ms`` and ``late_{p50,p99,max}_ms``
-        (``None`` until there are two starts)."""
+        (``None`` until there are two starts). ``last``: only the newest ``last`` periods (a
+        measurement window, e.g. ``disco bench web``'s); ``n`` is then how many were used."""
         with self._lock:
             starts = np.fromiter(self._starts, dtype=np.float64, count=len(self._starts))
             late = np.fromiter(self._late, dtype=np.float64, count=len(self._late))
+        if last is not None:
+            if last < 1:
+                raise ValueError(f"last must be >= 1, got {last}")
+            starts, late = starts[-last:], late[-last:]
         out: dict[str, Any] = {"n": int(len(starts))}
         jitter = np.abs(np.diff(starts) - period_s) * 1e3 if len(starts) > 1 else None
         for name, values in (("jitter", jitter), ("late", late * 1e3 if len(late) > 1 else None)):

@@ -146,3 +146,122 @@ def test_disco_bench_web_end_to_end(needs_browser: None) -> None:
     assert out["viewer_clients"] >= 1, "the browser's viewer was connected"
     assert out["settings"]["seconds"] == 3.0
     assert np.isfinite(out["control_loop_jitter_p99_ms"])
+
+
+# ----------------------------------------------------------------------------- --participants N
+def test_tick_stats_summarise_the_newest_periods_only() -> None:
+    ticks = TickStats()
+    for i in range(40):
+        late = 0.004 if i == 5 else 0.0  # one late start, early in the trial
+        ticks.record(i * 0.1, i * 0.1 + late)
+    whole, window = ticks.summary(0.1), ticks.summary(0.1, last=20)
+    assert whole["n"] == 40 and whole["jitter_max_ms"] == pytest.approx(4.0, abs=1e-6)
+    assert window["n"] == 20 and window["jitter_max_ms"] == pytest.approx(0.0, abs=1e-6)
+    assert ticks.summary(0.1, last=1000)["n"] == 40
+    with pytest.raises(ValueError):
+        ticks.summary(0.1, last=0)
+
+
+def test_the_creep_pad_moves_the_car_every_frame_in_its_lane_to_the_time_limit() -> None:
+    """Braked, a car stops and viser sends no pose; the pad's car must move every control
+    period by more than viser's tolerance (np.allclose) and time out, never crash or exit."""
+    from app.bench_clients import NORTH, CreepPad, _wrap, yaw_of
+    from app.input.channel import InputSample
+    from app.input.mapping import car_action
+    from study.runner import make_trial_env
+
+    limit = 200.0
+    pad = CreepPad.for_trial(limit)
+    for seed in (0, 1):
+        env = make_trial_env("intersection", limit)
+        env.reset(seed=seed, options={"goal": "left"})
+        last, still, info = env.poses()["car"], 0, {}
+        for i in range(int(limit / 0.1)):
+            axes, buttons = pad.state(i * 0.1, _wrap(yaw_of(env.poses()["car"][1]) - NORTH))
+            sample = InputSample(i, 0.0, tuple(axes), tuple(map(float, buttons)), "gamepad", 0.0)
+            _, _, done, _, info = env.step(car_action(sample))
+            pose = env.poses()["car"]
+            if i * 0.1 > pad.brake_s + pad.accel_s:
+                still += bool(np.allclose(pose[0], last[0]) and np.allclose(pose[1], last[1]))
+            last = pose
+            if done:
+                break
+        env.close()
+        assert info.get("outcome") == "timeout", (seed, i, info)
+        assert still == 0, f"seed {seed}: {still} frames without a pose viser would send"
+    with pytest.raises(ValueError, match="too long"):
+        CreepPad.for_trial(1e5)
+
+
+def test_a_session_object_has_window_rates_and_its_misses() -> None:
+    from app.bench_load import TARGETS, session_summary, summarize_load
+
+    def row(t: int, jitter: float, stutters: int) -> dict:
+        run = {"frames": 10 * t, "late_frames": 0, "loop": {"where": "process", "pid": 7}}
+        run["copilot_stats"] = {"stutters": stutters, "warmup_frames": 0}
+        run["ticks"] = {"n": 10 * t, "jitter_p99_ms": jitter}
+        return {
+            "participant": "P001",
+            "input_received": 100 * t,
+            "viewer_updates": 10 * t,
+            "run": run,
+        }
+
+    first, last = row(5, 0.1, 0), row(15, 0.3, 0)
+    ok = session_summary(first, last, 10.0, delivered=(99, 150.0), inputs_sent=1000)
+    assert ok["input_hz"] == 100.0 and ok["scene_updates_pushed_per_s"] == 10.0
+    assert ok["scene_updates_per_s"] == 9.9  # one update short: the window's edges
+    assert ok["control_loop_hz"] == 10.0 and ok["stutters"] == 0 and ok["meets_targets"]
+    bad = session_summary(first, row(15, 2.5, 3), 10.0, delivered=(50, 900.0))
+    assert set(bad["misses"]) == {"control_loop_jitter_p99_ms", "stutters", "scene_updates_per_s"}
+    out = summarize_load([ok, bad], 1000.0, 8, 8)
+    assert out["meets_targets"]["live_sessions"] and out["meets_targets"]["input_hz"]
+    assert not out["meets_targets"]["stutters"] and not out["meets_targets"]["all"]
+    assert out["worst"]["control_loop_jitter_p99_ms"] == 2.5
+    assert set(out["targets"]) == set(TARGETS)
+
+
+def test_bad_participant_counts_are_refused() -> None:
+    from app.bench_load import bench_load
+
+    for n in (0, 1000):
+        with pytest.raises(BenchError, match="--participants"):
+            bench_load(n)
+
+
+def test_disco_bench_web_participants_end_to_end() -> None:
+    """Two protocol-level participants through a real server: both sessions get input and
+    scene updates at their viewer clients, and the JSON has the load run's shape."""
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "app.cli",
+            "bench",
+            "web",
+            "--participants",
+            "2",
+            "--seconds",
+            "3",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=480,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout)
+    assert out["participants"] == 2 and len(out["sessions"]) == 2 and out["serve_pss_mb"] > 0
+    assert {"cpu", "admission", "targets", "meets_targets", "settings"} <= set(out)
+    for s in out["sessions"]:
+        print({k: s[k] for k in ("input_hz", "scene_updates_per_s", "control_loop_jitter_p99_ms")})
+        assert s["client"] == "protocol" and s["input_hz"] > 0 and s["input_sent_hz"] > 0
+        assert s["scene_updates_per_s"] > 0 and s["view_decode_errors"] == 0
+        assert s["stutters"] == 0 and np.isfinite(s["control_loop_jitter_p99_ms"])
+        assert s["scheduling"]["where"] == "process"
+        # the window's jitter is over the window's periods, not the whole trial's
+        assert s["control_periods"] < s["trial_control_periods"]
+    roles = {p["role"] for p in out["cpu"]["processes"]}
+    assert {"server", "trial"} <= roles
+    trials = [p for p in out["cpu"]["processes"] if p["role"] == "trial"]
+    assert {p["participant"] for p in trials} == {s["participant"] for s in out["sessions"]}

@@ -13,11 +13,12 @@ if TYPE_CHECKING:
     from app.live import LiveManager
 
 
-def live_rows(manager: LiveManager) -> list[dict[str, Any]]:
-    """One row per live session: the manager's snapshot plus the table's text cells."""
+def live_rows(manager: LiveManager, ticks_last: int | None = None) -> list[dict[str, Any]]:
+    """One row per live session: the manager's snapshot plus the table's text cells
+    (``ticks_last``: the tick statistics of each trial's newest periods only)."""
     rows = []
     for live in manager.sessions():
-        row = manager.snapshot(live)
+        row = manager.snapshot(live, ticks_last=ticks_last)
         run = row.get("run")
         if run and run.get("goal"):
             run["goal_text"] = goal_prompt(live.task, run["goal"]).plain

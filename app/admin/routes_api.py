@@ -48,16 +48,22 @@ def admin_api_router() -> APIRouter:
         return study_detail(server_of(request).engine, study_id)
 
     @router.get("/live")
-    def api_live(request: Request) -> dict[str, Any]:
+    def api_live(
+        request: Request, ticks_last: Annotated[int | None, Query(ge=2, le=100_000)] = None
+    ) -> dict[str, Any]:
         """``sessions``: the live sessions — step, trial in flight, condition, input rate and
-        count, viewer pose updates, loop rate, tick jitter (``run.ticks``), copilot plan
-        latency, stutters and warm-up frames (``run.copilot_stats``), stutters of finished
-        trials, whether it holds a live slot (``slot``) or its place in the queue
-        (``queue_position``). ``admission``: the slots (``max_live``, 0 = no limit; ``live``
-        held, ``running`` trials) and the queue (``queue``: who, since when, position; see
+        count, viewer pose updates, loop rate, tick jitter (``run.ticks``; over each trial's
+        newest ``ticks_last`` periods when given), copilot plan latency, stutters and warm-up
+        frames (``run.copilot_stats``), stutters of finished trials, whether it holds a live
+        slot (``slot``) or its place in the queue (``queue_position``). ``admission``: the
+        slots (``max_live``, 0 = no limit; ``live`` held, ``running`` trials) and the queue
+        (``queue``: who, since when, position; see
         :meth:`app.live.LiveManager.admission_view`)."""
         manager = server_of(request).manager
-        return {"sessions": live_rows(manager), "admission": admission_table(manager)}
+        return {
+            "sessions": live_rows(manager, ticks_last=ticks_last),
+            "admission": admission_table(manager),
+        }
 
     @router.get("/trials/{trial_id}/replay")
     def api_replay(request: Request, trial_id: RowId) -> dict[str, Any]:

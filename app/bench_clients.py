@@ -73,6 +73,10 @@ class ParticipantError(RuntimeError):
     """A participant could not follow the page flow (the server said no, a page was wrong)."""
 
 
+# idle connections closed before the server's keep-alive timeout (uvicorn's: 5 s) can close
+# them under a request in flight
+_LIMITS = httpx.Limits(keepalive_expiry=2.0)
+
 # what a status poll survives (and tries again a poll later, as the page does)
 _RETRIED = (httpx.HTTPError, ValueError, OSError, ParticipantError, WebSocketException)
 
@@ -85,9 +89,9 @@ class CreepPad:
     Full brake (right stick down) until ``brake_s`` into the trial — the fastest start speed
     has come to rest by then — then the right trigger at ``accel_throttle`` for ``accel_s``
     (the stopped car gains ``cruise_m_s``), then at ``hold_throttle``, which exactly cancels
-    the rolling drag, so the car cruises at that speed. The left stick holds the car's heading
-    on its lane (north) from the heading its view last showed, so the creep stays in the lane
-    for as long as the trial runs.
+    the rolling drag, so the car cruises at that speed. Once the car has stopped, the left
+    stick holds its heading on the lane (north) from the heading its view last showed, so the
+    creep stays in the lane for as long as the trial runs.
     """
 
     brake_s: float
@@ -128,13 +132,13 @@ class CreepPad:
         """``(axes, buttons)`` at ``elapsed_s`` into the trial (``None``: not running yet);
         ``heading_error``: the car's heading minus north, radians (positive: turned left)."""
         buttons: list[bool | float] = [False] * GAMEPAD_BUTTONS
+        if elapsed_s is None or elapsed_s < self.brake_s:
+            return [0.0, 0.0, 0.0, 1.0], buttons  # no steering at speed: the view lags
         steer = 0.0
         if heading_error is not None:
             u = max(-1.0, min(1.0, self.heading_gain * heading_error))  # right turn: u > 0
             if u:  # through the page's deadzone: the mapping rescales it back to u
                 steer = math.copysign(GAMEPAD_DEADZONE + (1.0 - GAMEPAD_DEADZONE) * abs(u), u)
-        if elapsed_s is None or elapsed_s < self.brake_s:
-            return [steer, 0.0, 0.0, 1.0], buttons
         accelerating = elapsed_s < self.brake_s + self.accel_s
         buttons[7] = self.accel_throttle if accelerating else self.hold_throttle
         return [steer, 0.0, 0.0, 0.0], buttons
@@ -282,7 +286,7 @@ class Participant:
 
     async def open(self) -> None:
         """Consent, instructions, the live page: as far as the page with the Start button."""
-        self._http = httpx.AsyncClient(base_url=self.origin, timeout=60.0)
+        self._http = httpx.AsyncClient(base_url=self.origin, timeout=60.0, limits=_LIMITS)
         for _ in range(8):
             text = await self._get_page(self.path)
             attrs = dict(_DATA_ATTR.findall(text[: text.find(">", text.find("<body")) + 1]))
@@ -343,7 +347,7 @@ class Participant:
         if view_url.startswith("/"):
             view_url = self.origin + view_url
         view_origin = _origin(view_url)
-        async with httpx.AsyncClient(timeout=60.0) as http:  # the iframe's own origin
+        async with httpx.AsyncClient(timeout=60.0, limits=_LIMITS) as http:  # the iframe's
             r = await http.get(view_url)
             if r.status_code != 200:
                 raise ParticipantError(f"GET {view_url}: {r.status_code}")

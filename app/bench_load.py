@@ -40,6 +40,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+import httpx
+from websockets.exceptions import WebSocketException
+
 from app.bench_clients import CreepPad, Participant, ParticipantError, send_inputs
 from app.bench_web import (
     CHROMIUM_ARGS,
@@ -303,6 +306,22 @@ def _running(row: dict[str, Any] | None, min_frames: int = 0) -> bool:
     return run.get("phase") == "running" and run.get("frames", 0) >= min_frames
 
 
+async def _until_running(client: Any, code: str, deadline: float) -> None:
+    """Until participant ``code``'s trial runs; :class:`BenchError` if it ends or does not by
+    ``deadline`` (monotonic seconds)."""
+    while time.monotonic() < deadline:
+        rows, _, _ = await asyncio.to_thread(_rows, client)
+        run = (rows.get(code) or {}).get("run") or {}
+        if run.get("phase") == "running":
+            return
+        if run.get("phase") in ("finished", "error"):
+            keys = ("phase", "status", "outcome", "reason", "message", "detail", "frames")
+            why = {k: run.get(k) for k in keys}
+            raise BenchError(f"the trial of {code} ended before it ran: {why}")
+        await asyncio.sleep(0.25)
+    raise BenchError(f"the trial of {code} did not start running in time")
+
+
 class _Chromium:
     """Participant 1 as a real headless Chromium (sync Playwright on its own thread)."""
 
@@ -362,9 +381,16 @@ async def _drive(
             await asyncio.wait_for(
                 asyncio.gather(*(p.scene_ready.wait() for p in protocol)), timeout=WAIT_S
             )
-            await asyncio.gather(*(p.begin() for p in protocol))
-        except ParticipantError as exc:
-            raise BenchError(f"a participant failed: {exc}") from None
+            # Start one after another, each once the one before runs, as participants arrive:
+            # every trial process builds its copilot on start (DiSCo: seconds of CPU), and N at
+            # once on two cores can outlast the server's ready timeout
+            deadline = time.monotonic() + wait_s
+            for i, p in enumerate(protocol):
+                say(f"participant {p.code}: start ({i + 1} of {len(protocol)}) ...")
+                await p.begin()
+                await _until_running(client, p.code, deadline)
+        except (ParticipantError, httpx.HTTPError, WebSocketException) as exc:
+            raise BenchError(f"a participant failed: {exc!r}") from None
         except TimeoutError:
             errors = {p.code: p.error for p in protocol if not p.scene_ready.is_set()}
             raise BenchError(f"views without their scene after {WAIT_S:g} s: {errors}") from None
@@ -375,7 +401,6 @@ async def _drive(
             if chromium.error or not chromium.ready.is_set():
                 raise BenchError(f"the browser participant failed: {chromium.error}")
         say(f"waiting for all {len(codes)} trials to run ...")
-        deadline = time.monotonic() + wait_s
         # measure once every car cruises (braked and stopped, a car's pose is not sent)
         settled = int((pad.brake_s + pad.accel_s) / CONTROL_DT_S) + 5
         while True:
@@ -388,7 +413,8 @@ async def _drive(
                 if ((rows.get(c) or {}).get("run") or {}).get("phase") in ("finished", "error")
             ]
             if ended:
-                runs = {c: (rows[c].get("run") or {}).get("message") for c in ended}
+                keys = ("phase", "status", "outcome", "reason", "detail", "frames")
+                runs = {c: {k: (rows[c].get("run") or {}).get(k) for k in keys} for c in ended}
                 raise BenchError(f"trials ended before the measurement: {runs}")
             if time.monotonic() > deadline:
                 waiting = [c for c in codes if not _running(rows.get(c), settled)]
@@ -499,15 +525,16 @@ def bench_load(
         problems = browser_problems()
         if problems:
             raise BenchError("; ".join(problems))
-    import httpx
+
+    began = time.monotonic()
 
     def say(msg: str) -> None:
         if progress:
-            print(msg, file=sys.stderr, flush=True)
+            print(f"[{time.monotonic() - began:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
     # every trial runs braked, then creeping, until the measurement is over: room for the
     # other sessions' start-up (each forks, loads its copilot, builds its view) and S
-    wait_s = WAIT_S + 10.0 * participants
+    wait_s = WAIT_S + 20.0 * participants
     time_limit_s = min(3600.0, float(seconds) + wait_s + 15.0)
     pad = CreepPad.for_trial(time_limit_s)
     max_live = serve_offers("max-live")
@@ -535,9 +562,13 @@ def bench_load(
                 _, links = create_links(client, csrf, time_limit_s, copilot, participants)
                 if browser:
                     chromium = _Chromium(next(iter(links.values())))
-                out = asyncio.run(
-                    _drive(client, links, chromium, pad, seconds, wait_s, serve.proc.pid, say)
-                )
+                try:
+                    out = asyncio.run(
+                        _drive(client, links, chromium, pad, seconds, wait_s, serve.proc.pid, say)
+                    )
+                except BenchError as exc:
+                    tail = serve.log_tail()
+                    raise BenchError(f"{exc}\n(disco serve's log ends:)\n{tail}") from None
                 memory.sample()
         finally:
             if chromium is not None:

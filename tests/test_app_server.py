@@ -539,6 +539,10 @@ def test_admin_sees_live_sessions_and_can_pause_abort_and_end(
         assert loop["where"] == "process" and loop["pid"] != os.getpid()
         assert row["loop_text"].endswith(("process, real-time", "process, normal priority"))
         assert "input_hz" in row and row["state"] == "trial"
+        window = client.get("/api/admin/live", params={"ticks_last": 2}).json()
+        ticks = next(r for r in window if r["session_id"] == sid)["run"]["ticks"]
+        assert ticks["n"] == 2  # the newest periods only (disco bench web's window)
+        assert client.get("/api/admin/live", params={"ticks_last": 1}).status_code == 422
         assert "No Copilot" in client.get("/admin/live").text
         # abort needs a reason
         r = client.post(f"/admin/sessions/{sid}/abort", data={"csrf": csrf, "reason": " "})

@@ -24,10 +24,10 @@ One :class:`Participant` per link, all on one asyncio loop in the benchmark's pr
 
 Why the pad creeps instead of braking: viser sends a pose only when it changed (beyond a
 relative 1e-5), so a braked, stopped car would deliver no scene updates at all.
-:class:`CreepPad` brakes until the car has surely stopped, then lets it cruise at a few
-centimetres per second, holding its heading on the lane from the orientation its view shows:
-every control period moves the car, and it stays in its start lane, short of the box, until the
-trial's time limit.
+:class:`CreepPad` brakes until the car has surely stopped, then keeps it at a few centimetres
+per second by cruise control on what the view shows (a gap in the input that stops the car is
+made up for), holding its heading on the lane: every control period moves the car, and it
+stays in its start lane, short of the box, until the trial's time limit.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ import json
 import math
 import re
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import urlsplit
@@ -67,6 +67,9 @@ CAR_NODE = f"{ROOT}/car"  # the intersection's car in the viewer (app.viewer.sce
 NORTH = math.pi / 2  # the start lane's heading
 MIN_CRUISE_M_S = 0.01  # viser drops a pose within rtol 1e-5 of the last (~0.5 mm here)
 MAX_CRUISE_M_S = 0.02
+SLOW_DOWN_AT = 1.5  # × the cruise speed: the pad decelerates above it
+CRUISE_ACCEL_M_S2 = 0.01  # the pad's gentle speed changes
+SPEED_WINDOW_S = 1.5  # the car's speed: its view's positions over this long
 
 
 class ParticipantError(RuntimeError):
@@ -87,50 +90,58 @@ class CreepPad:
     """A scripted standard gamepad for the intersection (see the module docstring).
 
     Full brake (right stick down) until ``brake_s`` into the trial — the fastest start speed
-    has come to rest by then — then the right trigger at ``accel_throttle`` for ``accel_s``
-    (the stopped car gains ``cruise_m_s``), then at ``hold_throttle``, which exactly cancels
-    the rolling drag, so the car cruises at that speed. Once the car has stopped, the left
-    stick holds its heading on the lane (north) from the heading its view last showed, so the
-    creep stays in the lane for as long as the trial runs.
+    has come to rest by then — then cruise control on the right trigger: ``hold_throttle``
+    exactly cancels the rolling drag, and ``nudge`` more (less) accelerates (decelerates)
+    gently while the car's speed, as its view shows it, is under ``cruise_m_s`` (over
+    ``SLOW_DOWN_AT`` × ``cruise_m_s``). A car the view shows still — its pose not sent since
+    it stopped, after a gap in the input for instance — speeds up again. Once the car has
+    stopped, the left stick holds its heading on the lane (north) from the heading its view
+    last showed, so the creep stays in the lane for as long as the trial runs.
     """
 
     brake_s: float
-    accel_s: float
-    accel_throttle: float
-    hold_throttle: float
     cruise_m_s: float
+    hold_throttle: float
+    nudge: float
     heading_gain: float = 10.0  # steering command per radian of heading error
 
     @classmethod
     def for_trial(cls, time_limit_s: float, room_m: float = 30.0) -> CreepPad:
-        """The pad for a trial of ``time_limit_s``: a cruise speed that covers at most
-        ``room_m`` of the start lane (the car starts farther than that before the box) and
-        is fast enough for viser to send every frame's pose (:data:`MIN_CRUISE_M_S`)."""
+        """The pad for a trial of ``time_limit_s``: a cruise speed at which the car covers at
+        most ``room_m`` of its start lane (it starts farther than that before the box) and
+        moves enough every period for viser to send its pose (:data:`MIN_CRUISE_M_S`)."""
         from sim.intersection.world import IntersectionConfig
 
         cfg = IntersectionConfig()
         v = cfg.vehicle
         brake_s = cfg.start.speed_max / (v.max_brake + v.drag) + 1.0
-        accel_s = 2.0
-        cruise = min(MAX_CRUISE_M_S, room_m / max(1e-9, time_limit_s - brake_s))
+        cruise = min(MAX_CRUISE_M_S, room_m / (SLOW_DOWN_AT * max(1e-9, time_limit_s)))
         if cruise < MIN_CRUISE_M_S:
             raise ValueError(
                 f"a trial of {time_limit_s:g} s is too long for the scripted pad: its car "
-                f"would leave the lane or move too little for viser to send its pose"
+                f"would leave its lane or move too little for viser to send its pose"
             )
         return cls(
             brake_s=brake_s,
-            accel_s=accel_s,
-            accel_throttle=(v.drag + cruise / accel_s) / v.max_accel,
-            hold_throttle=v.drag / v.max_accel,
             cruise_m_s=cruise,
+            hold_throttle=v.drag / v.max_accel,
+            nudge=CRUISE_ACCEL_M_S2 / v.max_accel,
         )
 
+    @property
+    def settle_s(self) -> float:
+        """Seconds into the trial by which the car cruises (braked, then sped up)."""
+        return self.brake_s + self.cruise_m_s / CRUISE_ACCEL_M_S2 + SPEED_WINDOW_S
+
     def state(
-        self, elapsed_s: float | None, heading_error: float | None = None
+        self,
+        elapsed_s: float | None,
+        heading_error: float | None = None,
+        speed_m_s: float = 0.0,
     ) -> tuple[list[float], list[bool | float]]:
         """``(axes, buttons)`` at ``elapsed_s`` into the trial (``None``: not running yet);
-        ``heading_error``: the car's heading minus north, radians (positive: turned left)."""
+        ``heading_error``: the car's heading minus north, radians (positive: turned left);
+        ``speed_m_s``: the car's speed as its view shows it."""
         buttons: list[bool | float] = [False] * GAMEPAD_BUTTONS
         if elapsed_s is None or elapsed_s < self.brake_s:
             return [0.0, 0.0, 0.0, 1.0], buttons  # no steering at speed: the view lags
@@ -139,8 +150,12 @@ class CreepPad:
             u = max(-1.0, min(1.0, self.heading_gain * heading_error))  # right turn: u > 0
             if u:  # through the page's deadzone: the mapping rescales it back to u
                 steer = math.copysign(GAMEPAD_DEADZONE + (1.0 - GAMEPAD_DEADZONE) * abs(u), u)
-        accelerating = elapsed_s < self.brake_s + self.accel_s
-        buttons[7] = self.accel_throttle if accelerating else self.hold_throttle
+        throttle = self.hold_throttle
+        if speed_m_s < self.cruise_m_s:
+            throttle += self.nudge
+        elif speed_m_s > SLOW_DOWN_AT * self.cruise_m_s:
+            throttle -= self.nudge
+        buttons[7] = throttle
         return [steer, 0.0, 0.0, 0.0], buttons
 
 
@@ -224,6 +239,7 @@ class Counts:
     decode_errors: int = 0
     message_types: Counter[str] = field(default_factory=Counter)
     update_times: list[float] = field(default_factory=list)  # monotonic arrival, pose messages
+    poll_latencies: list[tuple[float, float]] = field(default_factory=list)  # (answered, s)
 
 
 _DATA_ATTR = re.compile(r'data-([a-z-]+)="([^"]*)"')
@@ -256,6 +272,8 @@ class Participant:
         self.error: str | None = None
         self.scene_ready = asyncio.Event()
         self.car_yaw: float | None = None  # from the view's last car orientation
+        self._car_track: deque[tuple[float, float, float]] = deque(maxlen=64)  # t, x, y
+        self.view_closed: str | None = None  # the view socket's close code and reason
         self._http: httpx.AsyncClient | None = None
         self._input: ClientConnection | None = None
         self._view: ClientConnection | None = None
@@ -326,12 +344,14 @@ class Participant:
         assert self._http is not None
         while True:
             try:
+                asked = time.monotonic()
                 r = await self._http.get(
                     self.page["status"], headers={"Accept": "application/json"}
                 )
                 if r.status_code == 200:
                     self.status, self.status_at = r.json(), time.monotonic()
                     self.counts.polls += 1
+                    self.counts.poll_latencies.append((self.status_at, self.status_at - asked))
                     if self.status.get("viewer") and self._view is None:
                         self._view = await self._open_view()
                         self._tasks.append(asyncio.create_task(self._watch_view()))
@@ -360,49 +380,73 @@ class Participant:
         )
 
     async def _watch_view(self) -> None:
-        assert self._view is not None
+        ws = self._view
+        assert ws is not None
+        try:
+            await self._read_view(ws)
+        except ConnectionClosed:
+            pass
+        except Exception as exc:  # reported in the session's object, never silently lost
+            self.error = f"view: {exc!r}"
+            raise
+        finally:
+            self.view_closed = f"{ws.close_code} {ws.close_reason or ''}".strip()
+
+    async def _read_view(self, ws: ClientConnection) -> None:
+        """Count what the view receives; report the camera as a browser's viewer does."""
         c = self.counts
         pos: Any = None
         look: Any = None
-        with contextlib.suppress(ConnectionClosed):
-            async for msg in self._view:
-                now = time.monotonic()
-                if not isinstance(msg, bytes):
-                    continue
-                c.view_messages += 1
-                c.view_bytes += len(msg)
-                try:
-                    messages = viser_messages(msg)
-                except ValueError:
-                    c.decode_errors += 1
-                    continue
-                types = [m.get("type", "?") for m in messages]
-                c.message_types.update(types)
-                if POSE_MESSAGES.intersection(types):
-                    c.scene_updates += 1
-                    c.update_times.append(now)
-                moved = False
-                for m in messages:
-                    kind = m.get("type")
-                    if kind == "SetOrientationMessage" and m.get("name") == CAR_NODE:
-                        self.car_yaw = yaw_of(m["wxyz"])
-                    elif kind == "SetCameraPositionMessage":
-                        pos, moved = m["position"], True
-                    elif kind == "SetCameraLookAtMessage":
-                        look, moved = m["look_at"], True
-                c.camera_updates += moved
-                done = "ReplayDoneMessage" in types
-                if done or (moved and self.scene_ready.is_set()):
-                    await self._view.send(camera_message(pos or [0, -10, 5], look or [0, 0, 0]))
-                    c.camera_reports += 1
-                if done:
-                    self.scene_ready.set()
+        async for msg in ws:
+            now = time.monotonic()
+            if not isinstance(msg, bytes):
+                continue
+            c.view_messages += 1
+            c.view_bytes += len(msg)
+            try:
+                messages = viser_messages(msg)
+            except ValueError:
+                c.decode_errors += 1
+                continue
+            types = [m.get("type", "?") for m in messages]
+            c.message_types.update(types)
+            if POSE_MESSAGES.intersection(types):
+                c.scene_updates += 1
+                c.update_times.append(now)
+            moved = False
+            for m in messages:
+                kind = m.get("type")
+                if kind == "SetOrientationMessage" and m.get("name") == CAR_NODE:
+                    self.car_yaw = yaw_of(m["wxyz"])
+                elif kind == "SetPositionMessage" and m.get("name") == CAR_NODE:
+                    x, y = (float(v) for v in m["position"][:2])
+                    self._car_track.append((now, x, y))
+                elif kind == "SetCameraPositionMessage":
+                    pos, moved = m["position"], True
+                elif kind == "SetCameraLookAtMessage":
+                    look, moved = m["look_at"], True
+            c.camera_updates += moved
+            done = "ReplayDoneMessage" in types
+            if done or (moved and self.scene_ready.is_set()):
+                await ws.send(camera_message(pos or [0, -10, 5], look or [0, 0, 0]))
+                c.camera_reports += 1
+            if done:
+                self.scene_ready.set()
 
     async def begin(self) -> None:
         """The Start button: ``POST api/begin``."""
         await self._post(self.page["begin"])
 
     # --- input
+    def car_speed(self, now: float) -> float:
+        """The car's speed from its view's positions over the last :data:`SPEED_WINDOW_S`
+        (0 when the view sent fewer than two: stopped, or too slow to be sent)."""
+        track = [p for p in self._car_track if now - p[0] <= SPEED_WINDOW_S]
+        if len(track) < 2 or track[-1][0] <= track[0][0]:
+            return 0.0
+        (t0, x0, y0), (t1, x1, y1) = track[0], track[-1]
+        return math.hypot(x1 - x0, y1 - y0) / (t1 - t0)
+
     def elapsed_s(self) -> float | None:
         """Seconds into the running trial, from the last status poll (None: not running)."""
         run = self.status.get("run") or {}
@@ -420,7 +464,7 @@ class Participant:
             self.counts.inputs_skipped += 1
             return
         error = None if self.car_yaw is None else _wrap(self.car_yaw - NORTH)
-        axes, buttons = self.pad.state(self.elapsed_s(), error)
+        axes, buttons = self.pad.state(self.elapsed_s(), error, self.car_speed(time.monotonic()))
         frame = {
             "seq": self._seq,
             "t": time.time() * 1e3,

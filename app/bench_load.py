@@ -162,6 +162,12 @@ def _tree_ticks(root: int) -> dict[int, tuple[int, int]]:
 
 
 # ----------------------------------------------------------------------------- the numbers
+def _pct(values: list[float], q: float) -> float | None:
+    import numpy as np
+
+    return round(float(np.percentile(values, q)), 1) if values else None
+
+
 def _check(name: str, value: Any) -> bool:
     op, target = TARGETS[name]
     if value is None:
@@ -402,7 +408,7 @@ async def _drive(
                 raise BenchError(f"the browser participant failed: {chromium.error}")
         say(f"waiting for all {len(codes)} trials to run ...")
         # measure once every car cruises (braked and stopped, a car's pose is not sent)
-        settled = int((pad.brake_s + pad.accel_s) / CONTROL_DT_S) + 5
+        settled = int(pad.settle_s / CONTROL_DT_S)
         while True:
             rows, _, _ = await asyncio.to_thread(_rows, client)
             if all(_running(rows.get(c), min_frames=settled) for c in codes):
@@ -471,7 +477,14 @@ async def _drive(
             client_window_s=window,
         )
         if p is not None:
+            s["view_messages"] = p.counts.view_messages
+            s["view_closed"] = p.view_closed
             s["view_decode_errors"] = p.counts.decode_errors
+            s["client_error"] = p.error
+            lat = [1e3 * d for t, d in p.counts.poll_latencies if t0 <= t <= t1]
+            s["status_polls_per_s"] = round(len(lat) / window, 2)
+            s["status_latency_p50_ms"] = _pct(lat, 50.0)
+            s["status_latency_p99_ms"] = _pct(lat, 99.0)
             s["status_poll_errors"] = p.counts.poll_errors
         sessions.append(s)
     trial_pids = {

@@ -164,31 +164,39 @@ def test_tick_stats_summarise_the_newest_periods_only() -> None:
 
 def test_the_creep_pad_moves_the_car_every_frame_in_its_lane_to_the_time_limit() -> None:
     """Braked, a car stops and viser sends no pose; the pad's car must move every control
-    period by more than viser's tolerance (np.allclose) and time out, never crash or exit."""
+    period by more than viser's tolerance (np.allclose) and time out, never crash or exit —
+    with its view's heading and speed a second late, and after a gap in the input."""
     from app.bench_clients import NORTH, CreepPad, _wrap, yaw_of
     from app.input.channel import InputSample
     from app.input.mapping import car_action
     from study.runner import make_trial_env
 
-    limit = 200.0
+    limit, lag, gap = 200.0, 10, range(1000, 1010)  # frames
     pad = CreepPad.for_trial(limit)
     for seed in (0, 1):
         env = make_trial_env("intersection", limit)
-        env.reset(seed=seed, options={"goal": "left"})
-        last, still, info = env.poses()["car"], 0, {}
+        obs, _ = env.reset(seed=seed, options={"goal": "left"})
+        seen, last, still, info = [], env.poses()["car"], [], {}
         for i in range(int(limit / 0.1)):
-            axes, buttons = pad.state(i * 0.1, _wrap(yaw_of(env.poses()["car"][1]) - NORTH))
+            seen.append((env.poses()["car"][1], float(obs[4])))  # heading, speed
+            quat, speed = seen[max(0, i - lag)]
+            axes, buttons = pad.state(i * 0.1, _wrap(yaw_of(quat) - NORTH), speed)
             sample = InputSample(i, 0.0, tuple(axes), tuple(map(float, buttons)), "gamepad", 0.0)
-            _, _, done, _, info = env.step(car_action(sample))
+            action = np.zeros(2) if i in gap else car_action(sample)
+            obs, _, done, _, info = env.step(action)
             pose = env.poses()["car"]
-            if i * 0.1 > pad.brake_s + pad.accel_s:
-                still += bool(np.allclose(pose[0], last[0]) and np.allclose(pose[1], last[1]))
+            if (
+                i * 0.1 > pad.settle_s
+                and np.allclose(pose[0], last[0])
+                and np.allclose(pose[1], last[1])
+            ):
+                still.append(i)
             last = pose
             if done:
                 break
         env.close()
         assert info.get("outcome") == "timeout", (seed, i, info)
-        assert still == 0, f"seed {seed}: {still} frames without a pose viser would send"
+        assert still and all(gap[0] <= i < gap[-1] + 30 for i in still), (seed, still)
     with pytest.raises(ValueError, match="too long"):
         CreepPad.for_trial(1e5)
 

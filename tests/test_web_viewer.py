@@ -249,3 +249,86 @@ def test_live_viewer_start_and_stop(intersection: Any) -> None:
         assert s.connect_ex(("127.0.0.1", v.port)) != 0
     with pytest.raises(ValueError, match="port"):
         LiveViewer.start(intersection.scene(), port=70000)
+
+
+def _connected_client(viewer: LiveViewer) -> Any:
+    """A protocol-level viser client (a thread) connected to ``viewer`` that has reported its
+    camera, as a browser's viewer does; returns the server's handle of it."""
+    import asyncio
+    import threading
+    import time
+
+    from websockets.asyncio.client import connect
+
+    from app.bench_clients import camera_message, viser_messages
+    from app.proxy import VISER_SUBPROTOCOL
+
+    async def client() -> None:
+        url = f"ws://127.0.0.1:{viewer.port}/"
+        async with connect(url, subprotocols=[VISER_SUBPROTOCOL], max_size=None) as ws:
+            async for msg in ws:
+                if any(m["type"] == "ReplayDoneMessage" for m in viser_messages(msg)):
+                    await ws.send(camera_message([0.0, -60.0, 5.0], [0.0, -50.0, 0.0]))
+
+    threading.Thread(target=lambda: asyncio.run(client()), daemon=True).start()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        for c in viewer.server.get_clients().values():
+            if c.camera._state.update_timestamp != 0.0:
+                return c
+        time.sleep(0.05)
+    raise AssertionError("the client never reported its camera")
+
+
+def test_the_chase_camera_moves_a_client_as_the_setters_do(intersection: Any) -> None:
+    """move_camera sends the messages viser's position and look_at setters send (none when
+    nothing moved beyond their tolerance) and keeps the same camera for the client."""
+    from app.viewer.camera_moves import move_camera
+
+    viewer = LiveViewer.start(intersection.scene(), shadows=False)
+    try:
+        client = _connected_client(viewer)
+        state, conn = client.camera._state, client._websock_connection
+        sent: list[Any] = []
+        queue = conn.queue_message
+        conn.queue_message = lambda m: (sent.append(m), queue(m))[1]
+        moves = [
+            ([0.0, -58.0, 5.0], [0.0, -48.0, 0.0]),  # both move
+            ([0.0, -58.0, 5.0], [0.0, -48.0, 0.0]),  # nothing moved: nothing sent
+            ([0.0, -58.0, 5.0], [0.5, -48.0, 0.0]),  # the look-at point only
+            ([0.0, -57.999999, 5.0], [0.5, -48.0, 0.0]),  # below the tolerance
+            ([1.0, -57.0, 5.0], [2.0, -47.0, 0.0]),  # moved together: no second look-at
+            ([1.0, -56.0, 4.0], [2.0, -47.0, 0.5]),
+        ]
+        for pos, look in moves:
+            before = (state.position.copy(), state.look_at.copy())
+            sent.clear()
+            with client.atomic():
+                client.camera.position = tuple(pos)
+                client.camera.look_at = tuple(look)
+            by_setters, kept = list(sent), (state.position.copy(), state.look_at.copy())
+            state.position, state.look_at = before
+            sent.clear()
+            with client.atomic():
+                assert move_camera(client, pos, look)
+            assert sent == by_setters, (pos, look)
+            np.testing.assert_array_equal(state.position, kept[0])
+            np.testing.assert_array_equal(state.look_at, kept[1])
+        with pytest.raises(ValueError, match="finite"):
+            move_camera(client, [np.nan, 0.0, 0.0], [0.0, 0.0, 0.0])
+    finally:
+        viewer.stop()
+
+
+def test_all_close_agrees_with_numpy_on_finite_vectors() -> None:
+    from app.viewer.geometry import all_close
+
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        b = rng.normal(scale=10.0 ** rng.integers(-3, 3), size=3)
+        a = b + rng.normal(scale=10.0 ** rng.integers(-9, -3), size=3)
+        for rtol, atol in ((1e-5, 1e-8), (0.0, 1e-6)):
+            assert all_close(a, b, rtol, atol) == np.allclose(a, b, rtol=rtol, atol=atol)
+    assert not all_close([np.nan, 0.0, 0.0], [np.nan, 0.0, 0.0])
+    with pytest.raises(ValueError, match="shapes"):
+        all_close([0.0, 0.0], [0.0, 0.0, 0.0])

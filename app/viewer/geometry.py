@@ -144,6 +144,18 @@ def unit_quat(q: Any) -> np.ndarray | None:
     return None if n < 1e-9 else a / n
 
 
+def all_close(a: Any, b: Any, rtol: float = 1e-5, atol: float = 1e-8) -> bool:
+    """``np.allclose(a, b, rtol, atol)`` for short finite vectors (``|a − b| <= atol + rtol ·
+    |b|`` everywhere, NaN never close), in plain floats: numpy's call costs tens of
+    microseconds on three numbers, and the viewer makes several per client and frame.
+    Unlike numpy, an infinity is never close (the viewer's points are finite)."""
+    xs = a.tolist() if isinstance(a, np.ndarray) else a
+    ys = b.tolist() if isinstance(b, np.ndarray) else b
+    if len(xs) != len(ys):
+        raise ValueError(f"shapes differ: {len(xs)} and {len(ys)}")
+    return all(abs(x - y) <= atol + rtol * abs(y) for x, y in zip(xs, ys, strict=True))
+
+
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``v`` (3,) rotated by the unit quaternion ``q`` (w, x, y, z)."""
     w, x, y, z = q

@@ -11,7 +11,8 @@ flat two-sided mesh, so road surfaces render; ``polyline`` becomes line segments
 
 Camera per client (:mod:`app.viewer.cameras`): a fixed camera is applied when a client
 connects; a chase camera follows its body (:class:`~app.viewer.cameras.ChaseCamera`), smoothed
-per update, and is pushed to every connected client. A scene with a fixed camera and a table (the
+per update, and is pushed to every connected client (:func:`~app.viewer.camera_moves.move_camera`:
+the setters' messages without their orientation solve). A scene with a fixed camera and a table (the
 Panda tasks) is shown from :class:`~app.viewer.cameras.TableCamera` instead
 (:meth:`SceneView.heading_deg` tells the input map which way "forward" is).
 
@@ -33,9 +34,11 @@ from typing import Any
 import numpy as np
 import viser
 
+from app.viewer.camera_moves import move_camera
 from app.viewer.cameras import ChaseCamera, TableCamera, view_heading_deg
 from app.viewer.geometry import (
     SceneBuildError,
+    all_close,
     capsule_mesh,
     plane_mesh,
     triangulate_polygon,
@@ -379,8 +382,8 @@ class SceneView:
                 if (
                     h.last_pos is not None
                     and h.last_quat is not None
-                    and np.allclose(pos, h.last_pos, atol=_POSE_ATOL, rtol=0)
-                    and np.allclose(quat, h.last_quat, atol=_POSE_ATOL, rtol=0)
+                    and all_close(pos, h.last_pos, atol=_POSE_ATOL, rtol=0)
+                    and all_close(quat, h.last_quat, atol=_POSE_ATOL, rtol=0)
                 ):
                     continue
                 h.frame.position = pos
@@ -469,7 +472,8 @@ class SceneView:
                     client.camera.up_direction = tuple(float(x) for x in up)
                     if "fov_deg" in self._camera:
                         client.camera.fov = math.radians(float(self._camera["fov_deg"]))
-                client.camera.position = tuple(float(x) for x in pos)
-                client.camera.look_at = tuple(float(x) for x in look)
+                if first or not move_camera(client, pos, look):  # the setters' messages
+                    client.camera.position = tuple(float(x) for x in pos)
+                    client.camera.look_at = tuple(float(x) for x in look)
         except (AssertionError, ValueError) as exc:  # camera state not known yet / degenerate
             log.debug("camera not set for client %s: %s", client.client_id, exc)

@@ -46,7 +46,6 @@ from urllib.parse import urlsplit
 
 import httpx
 import msgspec
-import numpy as np
 import zstandard
 from websockets.asyncio.client import ClientConnection
 from websockets.asyncio.client import connect as ws_connect
@@ -189,36 +188,54 @@ def yaw_of(wxyz: Any) -> float:
 
 def camera_message(position: list[float], look_at: list[float]) -> bytes:
     """The ``ViewerCameraMessage`` a browser's viewer sends (msgpack, no compression): its
-    camera at ``position`` looking at ``look_at`` with +z up (OpenCV axes: +z forward)."""
-    from viser import transforms
-
-    pos, look = np.asarray(position, float), np.asarray(look_at, float)
-    z = look - pos
-    if not np.linalg.norm(z) > 0:
-        z = np.array([0.0, 1.0, 0.0])
-    z = z / np.linalg.norm(z)
-    up = np.array([0.0, 0.0, 1.0])
-    y = -(up - (up @ z) * z)
-    if not np.linalg.norm(y) > 1e-9:
-        y = np.array([0.0, -1.0, 0.0])
-    y = y / np.linalg.norm(y)
-    x = np.cross(y, z)
-    wxyz = transforms.SO3.from_matrix(np.stack([x, y, z], axis=1)).wxyz
+    camera at ``position`` looking at ``look_at`` with +z up (OpenCV axes: +z forward, -y up)."""
+    px, py, pz = (float(v) for v in position)
+    lx, ly, lz = (float(v) for v in look_at)
+    z = _unit((lx - px, ly - py, lz - pz)) or (0.0, 1.0, 0.0)
+    # y: minus the world's up (+z) without its part along the view direction
+    y = _unit((z[2] * z[0], z[2] * z[1], z[2] * z[2] - 1.0)) or (0.0, -1.0, 0.0)
+    x = (y[1] * z[2] - y[2] * z[1], y[2] * z[0] - y[0] * z[2], y[0] * z[1] - y[1] * z[0])
     width, height = VIEWPORT
     return msgspec.msgpack.encode(
         {
             "type": "ViewerCameraMessage",
-            "wxyz": [float(v) for v in wxyz],
-            "position": [float(v) for v in pos],
+            "wxyz": list(_quat_of_columns(x, y, z)),
+            "position": [px, py, pz],
             "fov": math.radians(50.0),
             "near": 0.01,
             "far": 1000.0,
             "image_height": height,
             "image_width": width,
-            "look_at": [float(v) for v in look],
+            "look_at": [lx, ly, lz],
             "up_direction": [0.0, 0.0, 1.0],
         }
     )
+
+
+def _unit(v: tuple[float, float, float]) -> tuple[float, float, float] | None:
+    n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    return None if n < 1e-9 else (v[0] / n, v[1] / n, v[2] / n)
+
+
+def _quat_of_columns(x: Any, y: Any, z: Any) -> tuple[float, float, float, float]:
+    """The unit quaternion (w, x, y, z) of the rotation matrix with columns ``x, y, z``."""
+    m00, m01, m02 = x[0], y[0], z[0]
+    m10, m11, m12 = x[1], y[1], z[1]
+    m20, m21, m22 = x[2], y[2], z[2]
+    trace = m00 + m11 + m22
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
+    return q if q[0] >= 0 else (-q[0], -q[1], -q[2], -q[3])
 
 
 # ----------------------------------------------------------------------------- a participant
@@ -273,6 +290,7 @@ class Participant:
         self.scene_ready = asyncio.Event()
         self.car_yaw: float | None = None  # from the view's last car orientation
         self._car_track: deque[tuple[float, float, float]] = deque(maxlen=64)  # t, x, y
+        self._car_speed = 0.0
         self.view_closed: str | None = None  # the view socket's close code and reason
         self._http: httpx.AsyncClient | None = None
         self._input: ClientConnection | None = None
@@ -421,6 +439,7 @@ class Participant:
                 elif kind == "SetPositionMessage" and m.get("name") == CAR_NODE:
                     x, y = (float(v) for v in m["position"][:2])
                     self._car_track.append((now, x, y))
+                    self._car_speed = self._speed_over_track(now)
                 elif kind == "SetCameraPositionMessage":
                     pos, moved = m["position"], True
                 elif kind == "SetCameraLookAtMessage":
@@ -441,6 +460,11 @@ class Participant:
     def car_speed(self, now: float) -> float:
         """The car's speed from its view's positions over the last :data:`SPEED_WINDOW_S`
         (0 when the view sent fewer than two: stopped, or too slow to be sent)."""
+        if not self._car_track or now - self._car_track[-1][0] > SPEED_WINDOW_S:
+            return 0.0
+        return self._car_speed
+
+    def _speed_over_track(self, now: float) -> float:
         track = [p for p in self._car_track if now - p[0] <= SPEED_WINDOW_S]
         if len(track) < 2 or track[-1][0] <= track[0][0]:
             return 0.0

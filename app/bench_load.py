@@ -20,7 +20,9 @@ What it reports (one JSON object), between two reads taken ``seconds`` apart:
   whole trial's jitter beside it (``trial_jitter_p99_ms``: it includes the other sessions'
   start-up);
 * ``serve_pss_mb``: the peak memory of the serve process tree (server, fork server, every trial
-  process), each page counted once (the largest sampled sum of proportional set sizes);
+  process), each page counted once (the largest sampled sum of proportional set sizes; sampled
+  every few seconds and at the window's start and end, not inside it: a PSS read walks every
+  process's page tables);
 * ``cpu``: CPU per process of the tree over the window (utime + stime from ``/proc/PID/stat``,
   in % of one core), the benchmark's own clients, and the machine's busy share;
 * ``admission``: the server's admission queue as ``/api/admin/live`` reports it (null when the
@@ -76,7 +78,8 @@ TARGETS: dict[str, tuple[str, float]] = {
 SESSION_TARGETS = ("control_loop_jitter_p99_ms", "stutters", "input_hz", "scene_updates_per_s")
 MAX_PARTICIPANTS = 64
 CONTROL_DT_S = 0.1  # the intersection's control period (sim.tasks)
-MEMORY_SAMPLE_S = 2.0  # PSS reads walk every process's page tables: not too often
+MEMORY_SAMPLE_S = 5.0  # PSS reads walk every process's page tables: not often, and not
+# during the measured window (its start and end are sampled instead)
 POLL_ADMIN_S = 1.0
 
 
@@ -368,8 +371,11 @@ async def _drive(
     wait_s: float,
     root: int,
     say: Any,
+    memory: PeakMemory,
+    quiet: threading.Event,
 ) -> dict[str, Any]:
-    """Open every participant, start every trial, measure ``seconds`` once all run."""
+    """Open every participant, start every trial, measure ``seconds`` once all run (``memory``
+    sampled just before and after, ``quiet`` set in between for the background sampler)."""
     codes = list(links)
     protocol = [
         Participant(c, links[c], pad)
@@ -427,6 +433,8 @@ async def _drive(
                 raise BenchError(f"not every trial ran within {wait_s:g} s: waiting {waiting}")
             await asyncio.sleep(0.5)
         say(f"all {len(codes)} running; measuring for {seconds:g} s ...")
+        await asyncio.to_thread(memory.sample)
+        quiet.set()
         t0 = time.monotonic()  # the clients' and the CPU window: their counters now and at t1
         c0 = {p.code: p.counts.inputs_sent for p in protocol}
         ticks0, machine0 = _tree_ticks(root), machine_ticks()
@@ -448,6 +456,8 @@ async def _drive(
         last, admission, s1 = await asyncio.to_thread(_rows, client, periods)
         window, server_window = t1 - t0, s1 - s0
         whole, _, _ = await asyncio.to_thread(_rows, client)
+        quiet.clear()
+        await asyncio.to_thread(memory.sample)
     finally:
         stop.set()
         late_ticks = await ticker if ticker is not None else 0
@@ -559,9 +569,12 @@ def bench_load(
         memory = PeakMemory(serve.proc.pid)
         stop_sampling = threading.Event()
 
+        quiet = threading.Event()  # set during the measured window
+
         def sample_memory() -> None:
             while not stop_sampling.is_set():
-                memory.sample()
+                if not quiet.is_set():
+                    memory.sample()
                 stop_sampling.wait(MEMORY_SAMPLE_S)
 
         sampler = threading.Thread(target=sample_memory, daemon=True)
@@ -577,7 +590,18 @@ def bench_load(
                     chromium = _Chromium(next(iter(links.values())))
                 try:
                     out = asyncio.run(
-                        _drive(client, links, chromium, pad, seconds, wait_s, serve.proc.pid, say)
+                        _drive(
+                            client,
+                            links,
+                            chromium,
+                            pad,
+                            seconds,
+                            wait_s,
+                            serve.proc.pid,
+                            say,
+                            memory,
+                            quiet,
+                        )
                     )
                 except BenchError as exc:
                     tail = serve.log_tail()

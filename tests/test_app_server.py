@@ -539,7 +539,7 @@ def test_admin_sees_live_sessions_and_can_pause_abort_and_end(
         assert loop["where"] == "process" and loop["pid"] != os.getpid()
         assert row["loop_text"].endswith(("process, real-time", "process, normal priority"))
         assert "input_hz" in row and row["state"] == "trial"
-        window = client.get("/api/admin/live", params={"ticks_last": 2}).json()
+        window = client.get("/api/admin/live", params={"ticks_last": 2}).json()["sessions"]
         ticks = next(r for r in window if r["session_id"] == sid)["run"]["ticks"]
         assert ticks["n"] == 2  # the newest periods only (disco bench web's window)
         assert client.get("/api/admin/live", params={"ticks_last": 1}).status_code == 422

@@ -262,10 +262,16 @@ def _connected_client(viewer: LiveViewer) -> Any:
 
     from app.bench_clients import camera_message, viser_messages
     from app.proxy import VISER_SUBPROTOCOL
+    from app.viewer.server import VIEWER_SECRET_HEADER, viewer_secret
 
     async def client() -> None:
         url = f"ws://127.0.0.1:{viewer.port}/"
-        async with connect(url, subprotocols=[VISER_SUBPROTOCOL], max_size=None) as ws:
+        async with connect(
+            url,
+            subprotocols=[VISER_SUBPROTOCOL],  # type: ignore[list-item]
+            max_size=None,
+            additional_headers={VIEWER_SECRET_HEADER: viewer_secret()},  # as the proxy does
+        ) as ws:
             async for msg in ws:
                 if any(m["type"] == "ReplayDoneMessage" for m in viser_messages(msg)):
                     await ws.send(camera_message([0.0, -60.0, 5.0], [0.0, -50.0, 0.0]))

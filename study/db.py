@@ -3,8 +3,9 @@
 The URL is the argument, else ``$DISCO_DATABASE_URL``, else ``sqlite:///./disco.db``. SQLite
 connections get ``foreign_keys=ON``, WAL journaling, a busy timeout and ``BEGIN IMMEDIATE``
 transactions (a writer takes the lock up front, so two processes never dead-lock upgrading a
-read lock). PostgreSQL (``postgresql+psycopg://…``, the ``postgres`` extra) runs at its default
-READ COMMITTED; the study code locks the rows it changes (:mod:`study.session.flow`), and a
+read lock); :func:`read_transaction` begins ``DEFERRED`` instead (a reader needs no lock).
+PostgreSQL (``postgresql+psycopg://…``, the ``postgres`` extra) runs at its default READ
+COMMITTED; the study code locks the rows it changes (:mod:`study.session.flow`), and a
 migration holds a transaction-level advisory lock, so servers starting together on one database
 migrate it once. :func:`open_database` is what the server and the CLI call: it upgrades the
 schema to the code's head revision (``upgrade=True``) and refuses, naming the revision, a
@@ -79,7 +80,9 @@ def make_engine(url: str | None = None) -> Engine:
 
         @event.listens_for(engine, "begin")
         def _sqlite_begin(conn: Any) -> None:
-            conn.exec_driver_sql("BEGIN IMMEDIATE")
+            # a writer takes the lock up front; a reader (read_transaction) takes none
+            reader = conn.get_execution_options().get(READ_ONLY, False)
+            conn.exec_driver_sql("BEGIN DEFERRED" if reader else "BEGIN IMMEDIATE")
 
     return engine
 
@@ -93,6 +96,21 @@ def session_factory(engine: Engine) -> sessionmaker[Session]:
 def transaction(engine: Engine) -> Iterator[Session]:
     """One ORM session in one transaction: committed on success, rolled back on error."""
     with session_factory(engine).begin() as session:
+        yield session
+
+
+READ_ONLY = "disco_read_only"  # the execution option of read_transaction's connections
+
+
+@contextmanager
+def read_transaction(engine: Engine) -> Iterator[Session]:
+    """One ORM session in a transaction that only reads (what a status poll needs). On SQLite
+    it begins ``DEFERRED``: in WAL mode a reader sees the last commit without any lock, where
+    ``BEGIN IMMEDIATE`` would queue every read behind the one write lock — with a few pages
+    polling, reads waited on each other and on SQLite's busy back-off (``disco bench web
+    --participants N``). Elsewhere it is :func:`transaction`. Never write in it: on SQLite the
+    write could not take the lock it skipped."""
+    with session_factory(engine.execution_options(**{READ_ONLY: True})).begin() as session:
         yield session
 
 

@@ -170,6 +170,37 @@ def test_sqlite_settings(tmp_path: Path) -> None:
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
 
 
+def test_a_status_read_does_not_wait_for_a_writer(db_url: str) -> None:
+    """Flow.view (every status poll) reads without the write lock: it returns while another
+    connection holds an open write transaction, and sees the last commit. (On SQLite it used
+    to begin IMMEDIATE and queue behind every writer and every other poll.)"""
+    engine = open_database(db_url)
+    study_id = create_study(engine, quick_study())
+    flow = Flow(engine)
+    session_id = flow.open_session(add_participant(engine, study_id).participant_id).session_id
+    holding, viewed = threading.Event(), threading.Event()
+    released_by: list[str] = []
+
+    def writer() -> None:
+        with transaction(engine) as db:
+            db.add(Event(study_id=study_id, kind="lock-holder", actor="test", detail={}))
+            db.flush()  # the write lock is held from here to the commit
+            holding.set()
+            released_by.append("view" if viewed.wait(20.0) else "timeout")
+
+    t = threading.Thread(target=writer)
+    t.start()
+    try:
+        assert holding.wait(20.0)
+        view = flow.view(session_id)
+        viewed.set()
+    finally:
+        t.join()
+    assert released_by == ["view"], "the read waited for the writer's lock"
+    assert view.session_id == session_id and view.state == "consent"
+    engine.dispose()
+
+
 def test_foreign_keys_and_checks_are_enforced(db_url: str) -> None:
     engine = open_database(db_url)
     with pytest.raises(Exception, match="(?i)foreign key"):

@@ -36,7 +36,7 @@ from sqlalchemy import Engine, func, select, update
 from sqlalchemy.orm import Session
 
 from study.config import ConditionConfig, StudyConfig
-from study.db import transaction
+from study.db import read_transaction, transaction
 from study.errors import NotAwaitingError, NotFoundError, StateError
 from study.models import (
     Condition,
@@ -286,8 +286,8 @@ class Flow:
             return self._view(db, s.id)
 
     def view(self, session_id: int) -> SessionView:
-        """The session's current step (what a reconnecting page renders)."""
-        with transaction(self.engine) as db:
+        """The session's current step (what a reconnecting page renders; a read: no lock)."""
+        with read_transaction(self.engine) as db:
             return self._view(db, session_id)
 
     def _view(self, db: Session, session_id: int) -> SessionView:

@@ -269,6 +269,7 @@ def test_disco_bench_web_participants_end_to_end() -> None:
         assert s["scheduling"]["where"] == "process"
         # the window's jitter is over the window's periods, not the whole trial's
         assert s["control_periods"] < s["trial_control_periods"]
+    assert out["admission"]["max_live"] == 2 and out["admission"]["waiting"] == 0  # all live
     roles = {p["role"] for p in out["cpu"]["processes"]}
     assert {"server", "trial"} <= roles
     trials = [p for p in out["cpu"]["processes"] if p["role"] == "trial"]

@@ -45,7 +45,7 @@ from typing import Any
 import httpx
 from websockets.exceptions import WebSocketException
 
-from app.bench_clients import CreepPad, Participant, ParticipantError, send_inputs
+from app.bench_clients import POLL_S, CreepPad, Participant, ParticipantError, send_inputs
 from app.bench_web import (
     CHROMIUM_ARGS,
     FAKE_GAMEPAD,
@@ -80,7 +80,7 @@ MAX_PARTICIPANTS = 64
 CONTROL_DT_S = 0.1  # the intersection's control period (sim.tasks)
 MEMORY_SAMPLE_S = 5.0  # PSS reads walk every process's page tables: not often, and not
 # during the measured window (its start and end are sampled instead)
-POLL_ADMIN_S = 1.0
+POLL_ADMIN_S = 5.0  # the admin list during the window (only with a browser participant)
 
 
 # ----------------------------------------------------------------------------- /proc
@@ -315,6 +315,11 @@ def _running(row: dict[str, Any] | None, min_frames: int = 0) -> bool:
     return run.get("phase") == "running" and run.get("frames", 0) >= min_frames
 
 
+def links_code(links: dict[str, str], link: str) -> str:
+    """The participant code of ``link``."""
+    return next(code for code, url in links.items() if url == link)
+
+
 async def _until_running(client: Any, code: str, deadline: float) -> None:
     """Until participant ``code``'s trial runs; :class:`BenchError` if it ends or does not by
     ``deadline`` (monotonic seconds)."""
@@ -442,12 +447,20 @@ async def _drive(
         first, admission0, s0 = await asyncio.to_thread(_rows, client)
         end = t0 + seconds
         live = len(codes)
+        next_admin = t0 + POLL_ADMIN_S
         while time.monotonic() < end:
-            await asyncio.sleep(min(POLL_ADMIN_S, max(0.0, end - time.monotonic())))
-            rows, _, _ = await asyncio.to_thread(_rows, client)
-            live = min(live, sum(_running(rows.get(c)) for c in codes))
+            # a trial that ends (State-Based may drive to an exit) ends the window: the clients'
+            # own status polls say so; the admin list (a read of every session) only for the
+            # browser, and rarely — it is load the measurement would add
+            await asyncio.sleep(min(POLL_S, max(0.0, end - time.monotonic())))
+            running = sum((p.status.get("run") or {}).get("phase") == "running" for p in protocol)
+            if chromium is not None and time.monotonic() >= next_admin:
+                next_admin += POLL_ADMIN_S
+                rows, _, _ = await asyncio.to_thread(_rows, client)
+                running += _running(rows.get(links_code(links, chromium.link)))
+            live = min(live, running)
             if live < len(codes):
-                break  # a trial ended (State-Based may drive to an exit): measure up to here
+                break
         periods = max(2, int((time.monotonic() - s0) / CONTROL_DT_S))
         t1 = time.monotonic()
         c1 = {p.code: p.counts.inputs_sent for p in protocol}

@@ -5,7 +5,8 @@ are the named constants below. They are the cost of one *live slot* (see :mod:`a
 a participant whose trials run — the trial's own process with its 10 Hz control loop and the
 copilot's planner, the session's viser server pushing poses, its share of the server's event loop
 (input frames at 100 Hz, status polls). What is left after the server's own share, divided by
-one slot's cost, is the number of slots; the scarcer of cores and memory decides.
+one slot's cost, is the number of slots; the scarcer of cores and memory decides, and one server
+process never takes more than :data:`SERVER_MAX_LIVE`.
 
 The constants are deliberately round, conservative values, not measurements: ``disco bench web
 --participants N`` measures where the live targets break as participants are added, and the
@@ -22,16 +23,24 @@ from pathlib import Path
 
 GIB = 1 << 30
 
-CORES_PER_SLOT: float = 1.0
-"""CPU cores one live slot needs: its trial process (control loop, simulator step, copilot plans)
-plus its viewer's pose updates and its input and polls in the server process."""
+CORES_PER_SLOT: float = 0.1875
+"""CPU cores one live slot needs: its trial process (control loop, simulator step, copilot plans
+— DiSCo planning every frame) plus its viewer's pose updates and its input and polls in the
+server process (3/16: exact in binary, so the division below does not round a whole count
+down)."""
 
 MEMORY_PER_SLOT: int = GIB // 2
 """Bytes one live slot needs: the trial process forked from the fork server (its copilot's
 weights and buffers, the simulator) plus the session's viser server."""
 
-SERVER_CORES: float = 1.0
+SERVER_CORES: float = 0.5
 """Cores kept for the server process itself (uvicorn, the proxy, the database) before any slot."""
+
+SERVER_MAX_LIVE: int = 8
+"""Live slots one server process serves, whatever the cores: every session's viewer, input
+socket and status polls share its one interpreter lock, and past this many the scene updates
+reached the participants late (``disco bench web --participants N``, docs/performance.md). More
+participants at once need more server processes on one database (docs/experimenter.md)."""
 
 SERVER_MEMORY: int = GIB // 2
 """Memory kept free for the server process's growth and the rest of the machine."""
@@ -54,10 +63,11 @@ class Resources:
 
 def machine_max_live(resources: Resources | None = None) -> int:
     """The default number of live slots: ``min(floor((cores - SERVER_CORES) / CORES_PER_SLOT),
-    floor((memory - SERVER_MEMORY) / MEMORY_PER_SLOT))``, at least 1 (a server always runs one
-    participant). ``resources`` defaults to this machine's (:func:`machine_resources`)."""
+    floor((memory - SERVER_MEMORY) / MEMORY_PER_SLOT), SERVER_MAX_LIVE)``, at least 1 (a server
+    always runs one participant). ``resources`` defaults to this machine's
+    (:func:`machine_resources`)."""
     r = resources or machine_resources()
-    n = math.floor((r.cores - SERVER_CORES) / CORES_PER_SLOT)
+    n = min(math.floor((r.cores - SERVER_CORES) / CORES_PER_SLOT), SERVER_MAX_LIVE)
     if r.memory_bytes is not None:
         n = min(n, (r.memory_bytes - SERVER_MEMORY) // MEMORY_PER_SLOT)
     return max(1, int(n))

@@ -16,6 +16,7 @@ from app.capacity import (
     GIB,
     MEMORY_PER_SLOT,
     SERVER_CORES,
+    SERVER_MAX_LIVE,
     SERVER_MEMORY,
     Resources,
     cgroup_cpu_quota,
@@ -199,10 +200,18 @@ def test_the_default_is_the_scarcer_of_cores_and_memory() -> None:
     assert machine_max_live(Resources(cores=cores, memory_bytes=plenty)) == 3
     mem = SERVER_MEMORY + 2 * MEMORY_PER_SLOT + MEMORY_PER_SLOT // 2
     assert machine_max_live(Resources(cores=64.0, memory_bytes=mem)) == 2
-    assert machine_max_live(Resources(cores=64.0, memory_bytes=None)) == int(
-        (64.0 - SERVER_CORES) // CORES_PER_SLOT
-    )
+    assert machine_max_live(Resources(cores=64.0, memory_bytes=None)) == SERVER_MAX_LIVE
+    few = SERVER_CORES + (SERVER_MAX_LIVE - 1) * CORES_PER_SLOT
+    assert machine_max_live(Resources(cores=few, memory_bytes=None)) == SERVER_MAX_LIVE - 1
     assert machine_max_live(Resources(cores=1.0, memory_bytes=GIB // 8)) == 1  # at least one
+
+
+def test_one_server_takes_no_more_than_it_serves() -> None:
+    """Cores and memory to spare do not raise the default past one server process's limit
+    (its one interpreter lock serves every session: disco bench web --participants N)."""
+    for cores in (2.0, 16.0, 256.0):
+        n = machine_max_live(Resources(cores=cores, memory_bytes=1000 * GIB))
+        assert 1 <= n <= SERVER_MAX_LIVE
 
 
 def test_cgroup_quota_caps_the_cores(tmp_path: Path) -> None:

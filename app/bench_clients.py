@@ -60,7 +60,6 @@ POLL_S = 0.25  # the page's status poll (app/static/participant.js POLL_MS)
 SEND_BUFFER_LIMIT = 16384  # bytes queued on the socket above which a frame is skipped (input.js)
 GAMEPAD_BUTTONS = 17  # a standard-mapping pad; 6 = LT (brake), 7 = RT (throttle)
 POSE_MESSAGES = frozenset({"SetPositionMessage", "SetOrientationMessage"})
-CAMERA_MESSAGES = frozenset({"SetCameraPositionMessage", "SetCameraLookAtMessage"})
 VIEWPORT = (1100, 650)  # the camera size the client reports (bench_web's browser viewport)
 CAR_NODE = f"{ROOT}/car"  # the intersection's car in the viewer (app.viewer.scene)
 NORTH = math.pi / 2  # the start lane's heading

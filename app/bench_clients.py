@@ -68,6 +68,7 @@ MAX_CRUISE_M_S = 0.02
 SLOW_DOWN_AT = 1.5  # × the cruise speed: the pad decelerates above it
 CRUISE_ACCEL_M_S2 = 0.01  # the pad's gentle speed changes
 SPEED_WINDOW_S = 1.5  # the car's speed: its view's positions over this long
+BLIND_ACCEL_S = 4.0  # the pad speeds up this long at most while the view shows no move
 
 
 class ParticipantError(RuntimeError):
@@ -136,10 +137,13 @@ class CreepPad:
         elapsed_s: float | None,
         heading_error: float | None = None,
         speed_m_s: float = 0.0,
+        unseen_s: float = 0.0,
     ) -> tuple[list[float], list[bool | float]]:
         """``(axes, buttons)`` at ``elapsed_s`` into the trial (``None``: not running yet);
         ``heading_error``: the car's heading minus north, radians (positive: turned left);
-        ``speed_m_s``: the car's speed as its view shows it."""
+        ``speed_m_s``: the car's speed as its view shows it; ``unseen_s``: how long the view has
+        shown no move (blind, the pad speeds up for :data:`BLIND_ACCEL_S` at most: a view that
+        stopped arriving must not run the car off the road)."""
         buttons: list[bool | float] = [False] * GAMEPAD_BUTTONS
         if elapsed_s is None or elapsed_s < self.brake_s:
             return [0.0, 0.0, 0.0, 1.0], buttons  # no steering at speed: the view lags
@@ -150,7 +154,7 @@ class CreepPad:
                 steer = math.copysign(GAMEPAD_DEADZONE + (1.0 - GAMEPAD_DEADZONE) * abs(u), u)
         throttle = self.hold_throttle
         if speed_m_s < self.cruise_m_s:
-            throttle += self.nudge
+            throttle += self.nudge if unseen_s < BLIND_ACCEL_S else 0.0
         elif speed_m_s > SLOW_DOWN_AT * self.cruise_m_s:
             throttle -= self.nudge
         buttons[7] = throttle
@@ -487,7 +491,9 @@ class Participant:
             self.counts.inputs_skipped += 1
             return
         error = None if self.car_yaw is None else _wrap(self.car_yaw - NORTH)
-        axes, buttons = self.pad.state(self.elapsed_s(), error, self.car_speed(time.monotonic()))
+        now = time.monotonic()
+        unseen = now - self._car_track[-1][0] if self._car_track else 0.0
+        axes, buttons = self.pad.state(self.elapsed_s(), error, self.car_speed(now), unseen)
         frame = {
             "seq": self._seq,
             "t": time.time() * 1e3,

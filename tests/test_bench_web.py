@@ -197,6 +197,10 @@ def test_the_creep_pad_moves_the_car_every_frame_in_its_lane_to_the_time_limit()
         env.close()
         assert info.get("outcome") == "timeout", (seed, i, info)
         assert still and all(gap[0] <= i < gap[-1] + 30 for i in still), (seed, still)
+    # a view that shows nothing for long: the pad stops speeding up (holds against the drag)
+    _, blind = pad.state(100.0, 0.0, 0.0, unseen_s=60.0)
+    _, seeing = pad.state(100.0, 0.0, 0.0, unseen_s=0.5)
+    assert blind[7] == pad.hold_throttle < seeing[7]
     with pytest.raises(ValueError, match="too long"):
         CreepPad.for_trial(1e5)
 

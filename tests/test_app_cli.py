@@ -19,6 +19,8 @@ import httpx
 
 WAIT_S = 120.0
 
+HTTP_TIMEOUT_S = 60.0  # a busy 2-core machine (the server warming trial processes) answers late
+
 
 def _free_ports(n: int) -> list[int]:
     socks = []
@@ -107,20 +109,29 @@ def test_serve_first_and_second_start(tmp_path: Path) -> None:
         n = machine_max_live()
         line = first.wait_for(r"^live participants: ")
         assert f"at most {n} participant" in line and "derived from this machine" in line
-        assert httpx.get(f"{base}/healthz").json()["admission"]["max_live"] == n
+        assert (
+            httpx.get(f"{base}/healthz", timeout=HTTP_TIMEOUT_S).json()["admission"]["max_live"]
+            == n
+        )
         stored = (tmp_path / "disco-admin.json").read_text()
         assert password not in stored and "$argon2id$" in stored
         for _, link in links:
-            r = httpx.get(link)
+            r = httpx.get(link, timeout=HTTP_TIMEOUT_S)
             assert r.status_code == 200 and "I agree" in r.text
-        assert httpx.get(f"{base}/p/nope").status_code == 404
+        assert httpx.get(f"{base}/p/nope", timeout=HTTP_TIMEOUT_S).status_code == 404
         # the second origin serves the viewer only
-        assert httpx.get(f"http://127.0.0.1:{view_port}/admin").status_code == 404
         assert (
-            httpx.get(f"http://127.0.0.1:{view_port}{links[0][1][len(base) :]}").status_code == 404
+            httpx.get(f"http://127.0.0.1:{view_port}/admin", timeout=HTTP_TIMEOUT_S).status_code
+            == 404
+        )
+        assert (
+            httpx.get(
+                f"http://127.0.0.1:{view_port}{links[0][1][len(base) :]}", timeout=HTTP_TIMEOUT_S
+            ).status_code
+            == 404
         )
         # the printed password logs in
-        with httpx.Client(base_url=base) as c:
+        with httpx.Client(base_url=base, timeout=HTTP_TIMEOUT_S) as c:
             assert c.get("/admin").status_code == 303
             form = c.get("/admin/login").text
             csrf = re.search(r'name="csrf" value="([^"]+)"', form).group(1)
@@ -145,7 +156,10 @@ def test_serve_first_and_second_start(tmp_path: Path) -> None:
         second.wait_for(r"admin password: the one printed at first start")
         assert "no limit" in second.wait_for(r"^live participants: ")
         _ready(f"{base}/healthz")
-        assert httpx.get(f"{base}/healthz").json()["admission"]["max_live"] == 0
+        assert (
+            httpx.get(f"{base}/healthz", timeout=HTTP_TIMEOUT_S).json()["admission"]["max_live"]
+            == 0
+        )
         assert not [line for line in second.lines if "participant link" in line]
     finally:
         assert second.stop() == 0, "\n".join(second.lines)

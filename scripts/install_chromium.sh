@@ -17,23 +17,7 @@ if [ "${1:-}" = "--check" ]; then
     echo "chromium: missing ($CHROMIUM); run scripts/install_chromium.sh as root" >&2
     exit 1
 fi
-if ! command -v apt-get >/dev/null 2>&1; then
-    echo "chromium: missing, and apt-get is not available: install Chromium so that" \
-         "$CHROMIUM exists" >&2
-    exit 1
-fi
-SUDO=""
-if [ "$(id -u)" -ne 0 ]; then
-    if command -v sudo >/dev/null 2>&1; then
-        SUDO="sudo"
-    else
-        echo "chromium: missing; run as root: apt-get update && apt-get install -y chromium" >&2
-        exit 1
-    fi
-fi
-echo "chromium: installing Debian's package (apt-get install -y chromium)"
-$SUDO apt-get update -qq
-DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium
+"$(dirname "$0")/apt_install.sh" chromium chromium
 if [ -x "$CHROMIUM" ]; then
     echo "chromium: $("$CHROMIUM" --version 2>/dev/null) at $CHROMIUM"
 else

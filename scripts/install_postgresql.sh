@@ -20,23 +20,7 @@ if [ "${1:-}" = "--check" ]; then
     echo "postgresql: missing (no initdb); run scripts/install_postgresql.sh as root" >&2
     exit 1
 fi
-if ! command -v apt-get >/dev/null 2>&1; then
-    echo "postgresql: missing, and apt-get is not available: install a PostgreSQL server" \
-         "(initdb and pg_ctl on the PATH)" >&2
-    exit 1
-fi
-SUDO=""
-if [ "$(id -u)" -ne 0 ]; then
-    if command -v sudo >/dev/null 2>&1; then
-        SUDO="sudo"
-    else
-        echo "postgresql: missing; run as root: apt-get update && apt-get install -y postgresql" >&2
-        exit 1
-    fi
-fi
-echo "postgresql: installing Debian's package (apt-get install -y postgresql)"
-$SUDO apt-get update -qq
-DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq postgresql
+"$(dirname "$0")/apt_install.sh" postgresql postgresql
 INITDB="$(find_initdb || true)"
 if [ -n "$INITDB" ] && [ -x "$INITDB" ]; then
     echo "postgresql: $("$INITDB" --version) at $(dirname "$INITDB")"

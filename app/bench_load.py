@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import inspect
+import math
 import os
 import sys
 import tempfile
@@ -75,6 +76,12 @@ TARGETS: dict[str, tuple[str, float]] = {
     "scene_updates_per_s": (">=", 10.0),
     "serve_pss_mb": ("<=", 3072.0),
 }
+SCENE_RATE = TARGETS["scene_updates_per_s"][1]
+SCENE_DELAY_UPDATES = 1
+"""How the scene-update target is checked: a window of ``w`` seconds holds at least
+``floor(SCENE_RATE * w)`` pushes at one per control period, whatever its phase; the updates
+delivered in it may fall short of that by this many — a delivery delay that grew by up to one
+period between the window's start and its end — and still be one per period."""
 SESSION_TARGETS = ("control_loop_jitter_p99_ms", "stutters", "input_hz", "scene_updates_per_s")
 MAX_PARTICIPANTS = 64
 CONTROL_DT_S = 0.1  # the intersection's control period (sim.tasks)
@@ -233,16 +240,17 @@ def session_summary(
     }
     if delivered is not None:
         n, gap = delivered
-        out["scene_updates_per_s"] = round(n / cw, 2)
+        counted, counted_s = n, cw
         out["scene_update_gap_max_ms"] = None if gap is None else round(gap, 1)
     else:  # a browser: what the server pushed to its view
-        out["scene_updates_per_s"] = out["scene_updates_pushed_per_s"]
+        counted, counted_s = pushed, window_s
+    out["scene_updates_per_s"] = round(counted / counted_s, 2)
     meets = {}
     for name in SESSION_TARGETS:
         value = out[name]
-        if name == "scene_updates_per_s" and value is not None:
-            # the window's edges: one update fewer than rate × window is still every period
-            value = value + 1.0 / (cw if delivered is not None else window_s)
+        if name == "scene_updates_per_s":
+            meets[name] = counted + SCENE_DELAY_UPDATES >= math.floor(SCENE_RATE * counted_s)
+            continue
         meets[name] = _check(name, value)
     out["meets_targets"] = all(meets.values())
     out["misses"] = [k for k, ok in meets.items() if not ok]

@@ -8,10 +8,12 @@ copilot's planner, the session's viser server pushing poses, its share of the se
 one slot's cost, is the number of slots; the scarcer of cores and memory decides, and one server
 process never takes more than :data:`SERVER_MAX_LIVE`.
 
-The constants are deliberately round, conservative values, not measurements: ``disco bench web
---participants N`` measures where the live targets break as participants are added, and the
-values here are to be set from that measurement (the command and its figures live in
-docs/performance.md, never here).
+The constants are round values set from ``disco bench web --participants N``, which measures
+where the live targets break as participants are added (the command and its figures live in
+docs/performance.md, never here): :data:`SERVER_MAX_LIVE` is the largest N that met them, and
+the per-slot costs are what one more live session took there, rounded up. The same N holds
+with and without real-time priority for the loops (without, each loop asks for the kernel's
+shortest slice: :mod:`policies.short_slice`), so the derivation does not depend on it.
 """
 
 from __future__ import annotations

@@ -276,7 +276,9 @@ def bench_web(
     ] = None,
     loop_priority: Annotated[
         int | None,
-        typer.Option(min=0, max=99, help="serve with --loop-priority (0: normal scheduling)"),
+        typer.Option(
+            min=0, max=99, help="serve with --loop-priority (0: normal priority, short slice)"
+        ),
     ] = None,
 ) -> None:
     """The study app under live sessions: input Hz, scene updates/s, loop jitter, memory, CPU."""
@@ -547,7 +549,8 @@ def serve(
             min=0,
             max=99,
             help="SCHED_FIFO priority of that loop (default 10; needs root, CAP_SYS_NICE or an "
-            "rtprio limit, else it runs at normal priority; 0 = normal scheduling)",
+            "rtprio limit; else, and with 0, it runs at normal priority with the kernel's "
+            "shortest slice)",
         ),
     ] = None,
     forwarded_allow_ips: Annotated[

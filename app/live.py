@@ -75,6 +75,11 @@ log = logging.getLogger(__name__)
 
 MAX_INPUT_CONNECTIONS = 4  # per session: a second tab is fine, a socket flood is not
 VIEW_CACHE_S = 0.2  # status polls within this reuse the last database read
+VIEW_CACHE_BUSY_S = 1.0
+"""The same while a trial is in flight: its step cannot change until the trial ends (which drops
+the cached step), and the page's 4 Hz polls of every live session were a tenth of the server's
+interpreter-lock time (``disco bench web --participants 8``, docs/performance.md). A pause or
+an end from another server's admin page shows within this."""
 ADMIT_PERIOD_S = 0.25  # how often waiters are checked and free slots given
 
 
@@ -349,11 +354,13 @@ class LiveManager:
         return live.viewer.port
 
     def view(self, live: LiveSession, fresh: bool = False) -> SessionView:
-        """The session's step from the database (cached for a fraction of a second). A session
+        """The session's step from the database (cached for a fraction of a second, for up to a
+        second while a trial is in flight: :data:`VIEW_CACHE_BUSY_S`). A session
         seen at its end gives up its live slot (every way there — the last answers, the
         experimenter ending it, declining consent — is followed by a read of its step)."""
         now = time.monotonic()
-        if fresh or live._view is None or now - live._view_at > VIEW_CACHE_S:
+        ttl = VIEW_CACHE_BUSY_S if live.busy else VIEW_CACHE_S
+        if fresh or live._view is None or now - live._view_at > ttl:
             live._view = self.flow.view(live.session_id)
             live._view_at = now
             if live._view.state == DONE:

@@ -24,6 +24,7 @@ import gc
 import logging
 import re
 import socket
+import sys
 import threading
 from collections.abc import Callable
 from contextlib import asynccontextmanager
@@ -549,6 +550,22 @@ def warm_up(loop_process: bool = True) -> None:
         import policies.copilots  # noqa: F401  (torch)
 
 
+SWITCH_INTERVAL_S = 0.0005
+"""How long a thread of the server may hold the interpreter lock while another waits for it
+(``sys.setswitchinterval``; Python's default is 5 ms). The server's threads — every session's
+viewer and trial thread, the event loop with its input sockets, the request pool — do short
+pieces of work between system calls, and each call gives the lock up: at 5 ms a thread waking
+for a socket waited behind one busy thread after another, so poses reached the participants
+in bursts. Measured with ``disco bench web --participants 8`` (docs/performance.md). Only with
+the loops in their own processes: a control loop on a server thread (``--no-loop-process``)
+waited longer for the lock with a shorter interval (docs/history.md, "The live loop")."""
+
+
+def shorten_switch_interval() -> None:
+    """Set this process's interpreter switch interval to :data:`SWITCH_INTERVAL_S`."""
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+
+
 def freeze_heap() -> None:
     """Collect once, then move every object alive now (torch, MuJoCo, viser, the imports) to
     the collector's permanent generation: a full collection then walks only what trials and
@@ -605,6 +622,8 @@ def serve(settings: ServerSettings, echo: Callable[[str], None] = print) -> None
         demos = create_demo_studies(server, echo) if settings.demo_studies else []
         app = create_app(server)
         freeze_heap()
+        if server.manager.loop_process:  # a loop on a server thread fares worse with it
+            shorten_switch_interval()
         base = f"http://{display_host(settings.host)}:{settings.port}"
         if server.recovered:
             echo(f"recovered {len(server.recovered)} interrupted trial(s): recorded as aborted")

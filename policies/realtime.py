@@ -24,6 +24,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
+from policies.short_slice import describe_slice, request_short_slice
+
 if TYPE_CHECKING:  # annotations only: the web server imports this module (raise_priority)
     import torch  # without loading torch, which its trial processes use and it does not
 
@@ -110,6 +112,16 @@ def raise_priority(priority: int) -> str:
         return f"SCHED_FIFO {priority}"
     except (PermissionError, OSError):
         return "normal (no permission for SCHED_FIFO)"
+
+
+def raise_loop_priority(priority: int) -> str:
+    """What a live control loop's thread asks for: ``SCHED_FIFO`` at ``priority`` where allowed
+    (:func:`raise_priority`), else normal priority with the kernel's shortest slice
+    (:mod:`policies.short_slice`: it still wakes on time); returns what it got."""
+    got = raise_priority(priority)
+    if got.startswith("SCHED_FIFO"):
+        return got
+    return got + describe_slice(request_short_slice())
 
 
 class WallClockScheduler:

@@ -9,7 +9,8 @@ for the lock (docs/history.md, "The live loop"; docs/performance.md, ``disco ben
 the loop runs in a child process (its own interpreter lock) and, once the copilot's planner
 thread and torch's worker pool exist at normal priority, raises its own thread to
 ``SCHED_FIFO`` (needs root, ``CAP_SYS_NICE`` or an rtprio limit; otherwise it stays at normal
-priority and says so in :attr:`TrialProcess.priority`).
+priority with the kernel's shortest slice, :mod:`policies.short_slice`, and says so in
+:attr:`TrialProcess.priority`).
 
 The parent keeps everything else: the database, the session state machine, the input channel and
 the viewer. The child gets the :class:`~study.runner.TrialPlan`, builds the copilot and the
@@ -43,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from policies.realtime import raise_priority
+from policies.realtime import raise_loop_priority, raise_priority
 from study.errors import CopilotUnavailableError
 from study.runner import (
     CopilotFrame,
@@ -185,7 +186,8 @@ class _ForwardTicks:
 
 
 class RealtimeWallClock(WallClock):
-    """A wall clock whose first wait raises the calling thread to ``SCHED_FIFO`` (if allowed).
+    """A wall clock whose first wait raises the calling thread to ``SCHED_FIFO`` (if allowed;
+    else a short slice at normal priority: :func:`~policies.realtime.raise_loop_priority`).
 
     The first wait comes after the copilot's reset, so the planner thread and torch's pool
     were started at normal priority; threads started later get normal priority too
@@ -201,7 +203,7 @@ class RealtimeWallClock(WallClock):
 
     def wait_until(self, t: float) -> None:
         if self.obtained is None:
-            self.obtained = raise_priority(self.priority)
+            self.obtained = raise_loop_priority(self.priority)
         super().wait_until(t)
 
 

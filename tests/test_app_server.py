@@ -537,7 +537,9 @@ def test_admin_sees_live_sessions_and_can_pause_abort_and_end(
         assert row["run"]["condition"] == "No Copilot" and row["run"]["phase"] == "running"
         loop = row["run"]["loop"]  # the loop runs in its own process, and says how scheduled
         assert loop["where"] == "process" and loop["pid"] != os.getpid()
-        assert row["loop_text"].endswith(("process, real-time", "process, normal priority"))
+        assert row["loop_text"].endswith(
+            ("process, real-time", "process, normal priority", "normal priority, short slice")
+        )
         assert "input_hz" in row and row["state"] == "trial"
         window = client.get("/api/admin/live", params={"ticks_last": 2}).json()["sessions"]
         ticks = next(r for r in window if r["session_id"] == sid)["run"]["ticks"]
@@ -882,3 +884,16 @@ def test_admin_runs_bots_as_a_pilot_and_analyses_their_data(
     assert "Kruskal" in page.text
     md = client.get(f"/admin/studies/{study_id}/analysis?include_pilot=true&download=true")
     assert md.headers["content-disposition"].startswith("attachment")
+
+
+def test_the_server_hands_the_interpreter_lock_over_sooner_than_python_does() -> None:
+    import sys
+
+    from app.server import SWITCH_INTERVAL_S, shorten_switch_interval
+
+    before = sys.getswitchinterval()
+    try:
+        shorten_switch_interval()
+        assert sys.getswitchinterval() == pytest.approx(SWITCH_INTERVAL_S) < before
+    finally:
+        sys.setswitchinterval(before)

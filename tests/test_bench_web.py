@@ -224,6 +224,12 @@ def test_a_session_object_has_window_rates_and_its_misses() -> None:
     assert ok["input_hz"] == 100.0 and ok["scene_updates_pushed_per_s"] == 10.0
     assert ok["scene_updates_per_s"] == 9.9  # one update short: the window's edges
     assert ok["control_loop_hz"] == 10.0 and ok["stutters"] == 0 and ok["meets_targets"]
+    # a window of 20.01 s holds at least 200 pushes; one fewer delivered (a delivery delay grown
+    # by a period) still counts, two fewer does not
+    edge = session_summary(first, last, 10.0, delivered=(199, 150.0), client_window_s=20.01)
+    assert "scene_updates_per_s" not in edge["misses"] and edge["scene_updates_per_s"] == 9.95
+    short = session_summary(first, last, 10.0, delivered=(198, 150.0), client_window_s=20.01)
+    assert short["misses"] == ["scene_updates_per_s"]
     bad = session_summary(first, row(15, 2.5, 3), 10.0, delivered=(50, 900.0))
     assert set(bad["misses"]) == {"control_loop_jitter_p99_ms", "stutters", "scene_updates_per_s"}
     out = summarize_load([ok, bad], 1000.0, 8, 8)

@@ -193,3 +193,27 @@ def test_the_copilot_passes_its_planner_priority_to_the_planner_thread() -> None
     _wait(lambda: wall.completed == 1, "the first plan")
     assert cop.planner_obtained == wall.obtained != "normal"
     cop.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="POSIX scheduling only")
+def test_a_loop_without_real_time_priority_asks_for_the_shortest_slice() -> None:
+    from policies.realtime import raise_loop_priority
+    from policies.short_slice import LOOP_SLICE_NS, current_slice_ns
+
+    out: dict[str, object] = {}
+
+    def loop() -> None:
+        out["before"] = current_slice_ns()
+        out["got"] = raise_loop_priority(0)  # 0: no SCHED_FIFO asked, as without root
+        out["after"] = current_slice_ns()
+        out["policy"] = _scheduling()
+
+    t = threading.Thread(target=loop)
+    t.start()
+    t.join()
+    assert out["policy"] == os.SCHED_OTHER
+    if out["got"] == "normal, 0.1 ms slice":  # Linux >= 6.12 keeps the slice it was asked
+        assert out["after"] == LOOP_SLICE_NS != out["before"]
+    else:  # an older kernel (or not Linux): it says it has none, and reads none back
+        assert out["got"] == "normal" and out["after"] != LOOP_SLICE_NS
+    assert current_slice_ns() != LOOP_SLICE_NS  # per thread: the caller was never touched

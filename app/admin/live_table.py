@@ -69,5 +69,8 @@ def _loop_text(row: dict[str, Any]) -> str:
     hz = run.get("loop_hz")
     loop = run.get("loop") or {}
     priority = str(loop.get("priority", ""))
-    sched = "real-time" if priority.startswith("SCHED_FIFO") else "normal priority"
+    if priority.startswith("SCHED_FIFO"):
+        sched = "real-time"
+    else:
+        sched = "normal priority" + (", short slice" if "slice" in priority else "")
     return f"{'–' if hz is None else hz} · {loop.get('where', 'thread')}, {sched}"

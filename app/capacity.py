@@ -8,12 +8,13 @@ copilot's planner, the session's viser server pushing poses, its share of the se
 one slot's cost, is the number of slots; the scarcer of cores and memory decides, and one server
 process never takes more than :data:`SERVER_MAX_LIVE`.
 
-The constants are round values set from ``disco bench web --participants N``, which measures
-where the live targets break as participants are added (the command and its figures live in
-docs/performance.md, never here): :data:`SERVER_MAX_LIVE` is the largest N that met them, and
-the per-slot costs are what one more live session took there, rounded up. The same N holds
-with and without real-time priority for the loops (without, each loop asks for the kernel's
-shortest slice: :mod:`policies.short_slice`), so the derivation does not depend on it.
+The constants are set from ``disco bench web --participants N``, which measures where the live
+targets break as participants are added (the command and its figures live in
+docs/performance.md, never here): on the 2-core machine measured there, the per-slot and server
+cores give the largest N that met every target in every run, and :data:`SERVER_MAX_LIVE` is
+where one server process fell behind with CPU to spare. The same N held with and without
+real-time priority for the loops (without, each loop asks for the kernel's shortest slice:
+:mod:`policies.short_slice`), so the derivation does not depend on it.
 """
 
 from __future__ import annotations
@@ -25,15 +26,16 @@ from pathlib import Path
 
 GIB = 1 << 30
 
-CORES_PER_SLOT: float = 0.1875
-"""CPU cores one live slot needs: its trial process (control loop, simulator step, copilot plans
-— DiSCo planning every frame) plus its viewer's pose updates and its input and polls in the
-server process (3/16: exact in binary, so the division below does not round a whole count
-down)."""
+CORES_PER_SLOT: float = 0.25
+"""CPU cores one live slot is given: its trial process (control loop, simulator step, copilot
+plans — DiSCo planning every frame) plus its viewer's pose updates and its input and polls in
+the server process, with the headroom the 10 Hz loops need to wake on time — more than those
+use on average, which is why it is calibrated on where the targets held rather than summed."""
 
 MEMORY_PER_SLOT: int = GIB // 2
 """Bytes one live slot needs: the trial process forked from the fork server (its copilot's
-weights and buffers, the simulator) plus the session's viser server."""
+weights and buffers, the simulator) plus the session's viser server — rounded well up from
+what each added session took, so memory is not what limits a machine with cores to spare."""
 
 SERVER_CORES: float = 0.5
 """Cores kept for the server process itself (uvicorn, the proxy, the database) before any slot."""
@@ -41,8 +43,8 @@ SERVER_CORES: float = 0.5
 SERVER_MAX_LIVE: int = 8
 """Live slots one server process serves, whatever the cores: every session's viewer, input
 socket and status polls share its one interpreter lock, and past this many the scene updates
-reached the participants late (``disco bench web --participants N``, docs/performance.md). More
-participants at once need more server processes on one database (docs/experimenter.md)."""
+reached the participants seconds late while the machine still had idle CPU. More participants
+at once need more server processes on one database (docs/experimenter.md)."""
 
 SERVER_MEMORY: int = GIB // 2
 """Memory kept free for the server process's growth and the rest of the machine."""

@@ -9,12 +9,10 @@ one slot's cost, is the number of slots; the scarcer of cores and memory decides
 process never takes more than :data:`SERVER_MAX_LIVE`.
 
 The constants are set from ``disco bench web --participants N``, which measures where the live
-targets break as participants are added (the command and its figures live in
-docs/performance.md, never here): on the 2-core machine measured there, the per-slot and server
-cores give the largest N that met every target in every run, and :data:`SERVER_MAX_LIVE` is
-where one server process fell behind with CPU to spare. The same N held with and without
-real-time priority for the loops (without, each loop asks for the kernel's shortest slice:
-:mod:`policies.short_slice`), so the derivation does not depend on it.
+targets break as participants are added (the command, its figures and the machine live in
+docs/performance.md, never here): the per-slot and server cores give the largest N that met
+every per-session target there in every run, with and without real-time priority for the loops,
+and one server process is never given more (:data:`SERVER_MAX_LIVE`).
 """
 
 from __future__ import annotations
@@ -40,11 +38,11 @@ what each added session took, so memory is not what limits a machine with cores 
 SERVER_CORES: float = 0.5
 """Cores kept for the server process itself (uvicorn, the proxy, the database) before any slot."""
 
-SERVER_MAX_LIVE: int = 8
+SERVER_MAX_LIVE: int = 6
 """Live slots one server process serves, whatever the cores: every session's viewer, input
-socket and status polls share its one interpreter lock, and past this many the scene updates
-reached the participants seconds late while the machine still had idle CPU. More participants
-at once need more server processes on one database (docs/experimenter.md)."""
+socket and status polls share its one interpreter lock, which is what gave out first as
+participants were added (docs/performance.md). More participants at once need more server
+processes on one database (docs/experimenter.md)."""
 
 SERVER_MEMORY: int = GIB // 2
 """Memory kept free for the server process's growth and the rest of the machine."""

@@ -77,9 +77,9 @@ MAX_INPUT_CONNECTIONS = 4  # per session: a second tab is fine, a socket flood i
 VIEW_CACHE_S = 0.2  # status polls within this reuse the last database read
 VIEW_CACHE_BUSY_S = 1.0
 """The same while a trial is in flight: its step cannot change until the trial ends (which drops
-the cached step), and the page's 4 Hz polls of every live session were a tenth of the server's
-interpreter-lock time (``disco bench web --participants 8``, docs/performance.md). A pause or
-an end from another server's admin page shows within this."""
+the cached step), and every live session's page polls at 4 Hz (docs/performance.md, ``disco
+bench web --participants N``). A pause or an end from another server's admin page shows within
+this."""
 ADMIT_PERIOD_S = 0.25  # how often waiters are checked and free slots given
 
 

@@ -554,11 +554,10 @@ SWITCH_INTERVAL_S = 0.0005
 """How long a thread of the server may hold the interpreter lock while another waits for it
 (``sys.setswitchinterval``; Python's default is 5 ms). The server's threads — every session's
 viewer and trial thread, the event loop with its input sockets, the request pool — do short
-pieces of work between system calls, and each call gives the lock up: at 5 ms a thread waking
-for a socket waited behind one busy thread after another, so poses reached the participants
-in bursts. Measured with ``disco bench web --participants 8`` (docs/performance.md). Only with
-the loops in their own processes: a control loop on a server thread (``--no-loop-process``)
-waited longer for the lock with a shorter interval (docs/history.md, "The live loop")."""
+pieces of work between system calls, each of which gives the lock up, so a thread woken by its
+socket should not wait long behind a busy one (docs/architecture.md, "Real-time design"). Only
+with the loops in their own processes: a control loop on a server thread (``--no-loop-process``)
+fares worse with it (docs/history.md, "The live loop")."""
 
 
 def shorten_switch_interval() -> None:

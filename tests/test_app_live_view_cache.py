@@ -53,4 +53,4 @@ def test_status_polls_reuse_the_step_longer_while_a_trial_is_in_flight(
     assert poll_for(4.0) == pytest.approx(4.0 / VIEW_CACHE_BUSY_S, abs=1)
     manager.forget_view(live)  # what the trial's end does: the next poll reads again
     live.run.phase = "finished"
-    assert poll_for(0.25) == 1
+    assert poll_for(1.0) == 4  # and back to VIEW_CACHE_S

@@ -894,6 +894,7 @@ def test_the_server_hands_the_interpreter_lock_over_sooner_than_python_does() ->
     before = sys.getswitchinterval()
     try:
         shorten_switch_interval()
-        assert sys.getswitchinterval() == pytest.approx(SWITCH_INTERVAL_S) < before
+        got = sys.getswitchinterval()
+        assert got == pytest.approx(SWITCH_INTERVAL_S) and got < before
     finally:
         sys.setswitchinterval(before)

@@ -222,7 +222,7 @@ def test_a_session_object_has_window_rates_and_its_misses() -> None:
     first, last = row(5, 0.1, 0), row(15, 0.3, 0)
     ok = session_summary(first, last, 10.0, delivered=(99, 150.0), inputs_sent=1000)
     assert ok["input_hz"] == 100.0 and ok["scene_updates_pushed_per_s"] == 10.0
-    assert ok["scene_updates_per_s"] == 9.9  # one update short: the window's edges
+    assert ok["scene_updates_per_s"] == 9.9  # one update short of 100: still one per period
     assert ok["control_loop_hz"] == 10.0 and ok["stutters"] == 0 and ok["meets_targets"]
     # a window of 20.01 s holds at least 200 pushes; one fewer delivered (a delivery delay grown
     # by a period) still counts, two fewer does not

@@ -207,13 +207,16 @@ def test_a_loop_without_real_time_priority_asks_for_the_shortest_slice() -> None
         out["got"] = raise_loop_priority(0)  # 0: no SCHED_FIFO asked, as without root
         out["after"] = current_slice_ns()
         out["policy"] = _scheduling()
+        later = threading.Thread(target=lambda: out.update(later=current_slice_ns()))
+        later.start()  # started by the loop: the default slice again (reset on fork)
+        later.join()
 
     t = threading.Thread(target=loop)
     t.start()
     t.join()
     assert out["policy"] == os.SCHED_OTHER
     if out["got"] == "normal, 0.1 ms slice":  # Linux >= 6.12 keeps the slice it was asked
-        assert out["after"] == LOOP_SLICE_NS != out["before"]
+        assert out["after"] == LOOP_SLICE_NS != out["before"] == out["later"]
     else:  # an older kernel (or not Linux): it says it has none, and reads none back
         assert out["got"] == "normal" and out["after"] != LOOP_SLICE_NS
     assert current_slice_ns() != LOOP_SLICE_NS  # per thread: the caller was never touched

@@ -5,100 +5,32 @@ one. The view port serves only the viewer. Ctrl-C stops it cleanly; a busy port 
 
 from __future__ import annotations
 
-import os
 import re
-import signal
-import socket
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import httpx
 
-WAIT_S = 120.0
+from tests.harness import WAIT_S, ServeChild, free_ports
 
 HTTP_TIMEOUT_S = 60.0  # a busy 2-core machine (the server warming trial processes) answers late
 
 
-def _free_ports(n: int) -> list[int]:
-    socks = []
-    for _ in range(n):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-    ports = [int(s.getsockname()[1]) for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
-class Serve:
-    """``python -m app.cli serve`` in ``cwd``; collects what it prints."""
-
-    def __init__(self, cwd: Path, port: int, view_port: int, *args: str) -> None:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("DISCO_")}
-        env["DISCO_DATABASE_URL"] = f"sqlite:///{cwd}/serve.db"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--port", str(port)]
-            + ["--view-port", str(view_port), *args],
-            cwd=cwd,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip("\n"))
-
-    def wait_for(self, pattern: str) -> str:
-        deadline = time.monotonic() + WAIT_S
-        while time.monotonic() < deadline:
-            for line in self.lines:
-                if re.search(pattern, line):
-                    return line
-            if self.proc.poll() is not None and not self._reader.is_alive():
-                break
-            time.sleep(0.1)
-        raise AssertionError(f"never printed {pattern!r}:\n" + "\n".join(self.lines))
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-        try:
-            return self.proc.wait(30)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-
-
-def _ready(url: str) -> None:
-    deadline = time.monotonic() + WAIT_S
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(url, timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    raise AssertionError(f"{url} never answered")
+def _serve(cwd: Path, port: int, view_port: int, *args: str) -> ServeChild:
+    """``disco serve`` on ``port`` and ``view_port`` with a database in ``cwd``."""
+    env = {"DISCO_DATABASE_URL": f"sqlite:///{cwd}/serve.db"}
+    return ServeChild(cwd, port, "--view-port", str(view_port), *args, env=env)
 
 
 def test_serve_first_and_second_start(tmp_path: Path) -> None:
-    port, view_port = _free_ports(2)
+    port, view_port = free_ports(2)
     base = f"http://127.0.0.1:{port}"
-    first = Serve(tmp_path, port, view_port)
+    first = _serve(tmp_path, port, view_port)
     try:
         first.wait_for(r"links are shown once")
-        _ready(f"{base}/healthz")
-        out = "\n".join(first.lines)
+        first.ready()
+        out = first.output
         password = re.search(r"admin password \(generated, shown only now\): (\S+)", out).group(1)
         links = re.findall(r"participant link, demo study \d+ \((\S+)\): (\S+)", out)
         assert [task for task, _ in links] == ["intersection", "block-choice", "drawers"]
@@ -150,16 +82,16 @@ def test_serve_first_and_second_start(tmp_path: Path) -> None:
         assert busy.returncode == 2
         assert busy.stderr.startswith("error: cannot listen on") and "Traceback" not in busy.stderr
     finally:
-        assert first.stop() == 0, "\n".join(first.lines)
-    second = Serve(tmp_path, port, view_port, "--max-live", "0")
+        assert first.stop() == 0, first.output
+    second = _serve(tmp_path, port, view_port, "--max-live", "0")
     try:
         second.wait_for(r"admin password: the one printed at first start")
         assert "no limit" in second.wait_for(r"^live participants: ")
-        _ready(f"{base}/healthz")
+        second.ready()
         assert (
             httpx.get(f"{base}/healthz", timeout=HTTP_TIMEOUT_S).json()["admission"]["max_live"]
             == 0
         )
         assert not [line for line in second.lines if "participant link" in line]
     finally:
-        assert second.stop() == 0, "\n".join(second.lines)
+        assert second.stop() == 0, second.output

@@ -20,7 +20,6 @@ from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 from fastapi import FastAPI, WebSocket
 from fastapi.routing import APIRoute
 from websockets.sync.client import connect
@@ -28,43 +27,20 @@ from websockets.sync.client import connect
 from app.auth import MAX_VERIFYING, AdminAuth
 from app.http_limits import MAX_BODY_BYTES, parse_forwarded_allow_ips
 from app.server import DiscoServer, ServerSettings, build_server, create_app, uvicorn_config
+from tests.harness import ThreadedUvicorn
 
 PASSWORD = "correct horse battery"
 WAIT_S = 60.0  # upper bound for an answer (never an assertion on speed)
 HEAD_TIMEOUT_S = 1.0  # short, so the head-timeout test is quick; the default is the CLI's
 
 
-class _Served:
-    """``app`` under :func:`uvicorn_config` for ``settings``, in a thread, on a free port."""
-
-    def __init__(self, app: Any, settings: ServerSettings, lifespan: bool = True) -> None:
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        config = uvicorn_config(app, settings)
-        if not lifespan:  # a second server on the same app must not shut the app down
-            config.lifespan = "off"
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(
-            target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True
-        )
-        self.thread.start()
-        deadline = time.monotonic() + WAIT_S
-        while not self.server.started and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert self.server.started
-
-    @property
-    def port(self) -> int:
-        return int(self.sock.getsockname()[1])
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(10)
-        self.sock.close()
+def _served(app: Any, settings: ServerSettings, lifespan: bool = True) -> ThreadedUvicorn:
+    """``app`` under :func:`uvicorn_config` for ``settings`` (a second server on the same app
+    runs with ``lifespan=False``: it must not shut the app down)."""
+    config = uvicorn_config(app, settings)
+    if not lifespan:
+        config.lifespan = "off"
+    return ThreadedUvicorn(app, config)
 
 
 def _settings(tmp: Path, **kw: Any) -> ServerSettings:
@@ -92,8 +68,8 @@ def app(disco: DiscoServer) -> Any:
 
 
 @pytest.fixture(scope="module")
-def served(app: Any, disco: DiscoServer) -> Iterator[_Served]:
-    s = _Served(app, disco.settings)
+def served(app: Any, disco: DiscoServer) -> Iterator[ThreadedUvicorn]:
+    s = _served(app, disco.settings)
     yield s
     s.stop()
 
@@ -165,7 +141,7 @@ def _status_line(sock: socket.socket) -> bytes:
 
 # ----------------------------------------------------------------------------- login burst
 def test_a_burst_of_wrong_logins_is_throttled_before_hashing(
-    served: _Served, auth: AdminAuth
+    served: ThreadedUvicorn, auth: AdminAuth
 ) -> None:
     n = 30
     clients = [_client(served.url) for _ in range(n)]
@@ -209,7 +185,7 @@ def test_a_burst_of_wrong_logins_is_throttled_before_hashing(
         assert r.status_code == 429 and "too many login attempts" in r.text
 
 
-def test_the_right_password_still_logs_in(served: _Served, auth: AdminAuth) -> None:
+def test_the_right_password_still_logs_in(served: ThreadedUvicorn, auth: AdminAuth) -> None:
     with _client(served.url) as c:
         csrf = _login_form(c)
         assert _try_login(c, csrf, "wrong password").status_code == 401
@@ -220,7 +196,7 @@ def test_the_right_password_still_logs_in(served: _Served, auth: AdminAuth) -> N
 
 # ----------------------------------------------------------------------------- forwarded headers
 def test_forwarded_for_from_loopback_does_not_dodge_the_throttle(
-    served: _Served, auth: AdminAuth
+    served: ThreadedUvicorn, auth: AdminAuth
 ) -> None:
     with _client(served.url) as c:
         csrf = _login_form(c)
@@ -236,7 +212,7 @@ def test_forwarded_for_counts_from_a_configured_proxy(
     app: Any, disco: DiscoServer, auth: AdminAuth
 ) -> None:
     settings = dataclasses.replace(disco.settings, forwarded_allow_ips="127.0.0.1")
-    proxied = _Served(app, settings, lifespan=False)
+    proxied = _served(app, settings, lifespan=False)
     try:
         with _client(proxied.url) as c:
             csrf = _login_form(c)
@@ -262,7 +238,7 @@ def test_forwarded_allow_ips_are_checked(run_cli: Any) -> None:
 
 
 # ----------------------------------------------------------------------------- bodies
-def test_a_huge_declared_body_is_refused_before_it_is_sent(served: _Served) -> None:
+def test_a_huge_declared_body_is_refused_before_it_is_sent(served: ThreadedUvicorn) -> None:
     head = (
         b"POST /api/admin/sessions/1/pause HTTP/1.1\r\nHost: 127.0.0.1\r\n"
         b"Content-Type: application/json\r\nContent-Length: 104857600\r\n\r\n"
@@ -272,7 +248,9 @@ def test_a_huge_declared_body_is_refused_before_it_is_sent(served: _Served) -> N
     assert f"larger than {MAX_BODY_BYTES // 1024} KiB".encode() in reply
 
 
-def test_a_streamed_body_is_cut_off_once_over_the_cap(served: _Served, auth: AdminAuth) -> None:
+def test_a_streamed_body_is_cut_off_once_over_the_cap(
+    served: ThreadedUvicorn, auth: AdminAuth
+) -> None:
     with _client(served.url) as c:
         _try_login(c, _login_form(c), PASSWORD)
         csrf = re.search(r'data-csrf="([^"]+)"', c.get("/admin").text).group(1)
@@ -310,7 +288,9 @@ def _post_routes(routes: Any, prefix: str = "") -> Iterator[str]:
             yield prefix + route.path
 
 
-def test_admin_posts_refuse_a_stranger_before_reading_the_body(served: _Served, app: Any) -> None:
+def test_admin_posts_refuse_a_stranger_before_reading_the_body(
+    served: ThreadedUvicorn, app: Any
+) -> None:
     fill = {"study_id": "1", "session_id": "1", "action": "pause"}
     paths = [
         re.sub(r"\{(\w+)(:\w+)?\}", lambda m: fill.get(m.group(1), "x"), p)
@@ -333,7 +313,7 @@ def test_admin_posts_refuse_a_stranger_before_reading_the_body(served: _Served, 
 
 
 # ----------------------------------------------------------------------------- request heads
-def test_a_request_head_that_never_completes_is_closed(served: _Served) -> None:
+def test_a_request_head_that_never_completes_is_closed(served: ThreadedUvicorn) -> None:
     reply = _read_until_closed(_raw(served.port, b"GET /healthz HTTP/1.1\r\nHost: 127.0."))
     assert reply.startswith(b"HTTP/1.1 408 "), reply
     assert _read_until_closed(_raw(served.port, b"")) == b""  # silent: closed, nothing said
@@ -358,7 +338,7 @@ def test_a_websocket_outlives_the_head_deadline(disco: DiscoServer) -> None:
         async for text in ws.iter_text():
             await ws.send_text(text)
 
-    s = _Served(echo, disco.settings)
+    s = _served(echo, disco.settings)
     try:
         with connect(f"ws://127.0.0.1:{s.port}/echo", open_timeout=WAIT_S) as ws:
             ws.send("before")

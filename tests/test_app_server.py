@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import uvicorn
 from fastapi.routing import APIRoute
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
@@ -35,6 +34,7 @@ from study.runner import ScriptedInput
 from study.session.trials import run_next_trial
 from study.store import add_participant, create_study
 from study.testing import LineWorld
+from tests.harness import ThreadedUvicorn
 
 PASSWORD = "correct horse battery"
 WAIT_S = 60.0
@@ -685,30 +685,6 @@ def test_copilot_stats_count_each_plan_once() -> None:
 
 
 # ----------------------------------------------------------------------------- flood
-class _Uvicorn:
-    def __init__(self, app: Any) -> None:
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
-        self.thread = threading.Thread(
-            target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True
-        )
-        self.thread.start()
-        deadline = time.monotonic() + WAIT_S
-        while not self.server.started and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert self.server.started
-
-    @property
-    def port(self) -> int:
-        return int(self.sock.getsockname()[1])
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(10)
-        self.sock.close()
-
-
 GARBAGE = [
     "not json at all",
     '{"seq": 1, "t": NaN, "axes": [NaN, 0], "buttons": [], "device": "gamepad"}',
@@ -727,7 +703,7 @@ def test_garbage_nan_and_floods_leave_the_loop_at_10_hz(tmp_path: Path) -> None:
     server = build_server(_settings(tmp_path, countdown_s=0.1, input_grace_s=30.0))
     study_id = _study(server, time_limit_s=4.0)
     token = add_participant(server.engine, study_id).token
-    http = _Uvicorn(create_app(server))
+    http = ThreadedUvicorn(create_app(server))
     stop = threading.Event()
     sent = [0]
 

@@ -11,8 +11,6 @@ import json
 import os
 import re
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -26,69 +24,23 @@ from study.config import StudyConfig
 from study.db import open_database, transaction
 from study.models import Event, RunnerLease, Trial
 from study.store import add_participant, create_study
+from tests.harness import WAIT_S, ServeChild, free_ports
 
-WAIT_S = 120.0
 BRAKE = [0.0, 0.0, 0.0, 1.0]  # right stick down: the car stays put, the trial cannot end
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class Server:
-    """``python -m app.cli serve --db URL`` on a free port (no demo studies, views on the same
-    port, trial loops on a thread: what is tested here is the database side)."""
-
-    def __init__(self, cwd: Path, url: str) -> None:
-        self.port = _free_port()
-        self.base = f"http://127.0.0.1:{self.port}"
-        env = {k: v for k, v in os.environ.items() if not k.startswith("DISCO_")}
-        env.update(DISCO_ADMIN_PASSWORD="two servers, one database", DISCO_RUNNER_LEASE_S="2")
-        cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port)]
-        cmd += ["--view-port", "0", "--db", url, "--no-demo", "--no-loop-process"]
-        cwd.mkdir(parents=True, exist_ok=True)
-        self.proc = subprocess.Popen(
-            cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-        )
-        self.lines: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip("\n"))
-
-    def ready(self) -> None:
-        deadline = time.monotonic() + WAIT_S
-        while time.monotonic() < deadline:
-            assert self.proc.poll() is None, "\n".join(self.lines)
-            try:
-                if httpx.get(f"{self.base}/healthz", timeout=2).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise AssertionError("server never answered:\n" + "\n".join(self.lines))
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-        try:
-            return self.proc.wait(30)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait()
+def _server(cwd: Path, url: str) -> ServeChild:
+    """``disco serve --db URL`` on a free port (no demo studies, views on the same port, trial
+    loops on a thread: what is tested here is the database side)."""
+    env = {"DISCO_ADMIN_PASSWORD": "two servers, one database", "DISCO_RUNNER_LEASE_S": "2"}
+    args = ("--view-port", "0", "--db", url, "--no-demo", "--no-loop-process")
+    return ServeChild(cwd, free_ports(1)[0], *args, env=env)
 
 
 class Pad:
     """A participant's gamepad on ``/input/{token}``: holds the brake until stopped."""
 
-    def __init__(self, server: Server, token: str) -> None:
+    def __init__(self, server: ServeChild, token: str) -> None:
         self.url = f"ws://127.0.0.1:{server.port}/input/{token}"
         self.stop = threading.Event()
         self.opened = threading.Event()
@@ -110,7 +62,7 @@ class Pad:
             self.opened.set()  # the server went away: that is what the test does to it
 
 
-def _start_trial(server: Server, token: str) -> tuple[Pad, int]:
+def _start_trial(server: ServeChild, token: str) -> tuple[Pad, int]:
     p = f"{server.base}/p/{token}"
     assert httpx.post(f"{p}/consent", data={"agree": "yes"}).status_code in (200, 303)
     assert httpx.post(f"{p}/demographics", data={"age": ""}).status_code in (200, 303)
@@ -128,7 +80,7 @@ def _start_trial(server: Server, token: str) -> tuple[Pad, int]:
     raise AssertionError(f"the trial never ran on {server.base}: {s}")
 
 
-def _lease_of(url_engine: Any, server: Server) -> RunnerLease:
+def _lease_of(url_engine: Any, server: ServeChild) -> RunnerLease:
     with transaction(url_engine) as db:
         q = select(RunnerLease).where(RunnerLease.pid == server.proc.pid)
         return db.scalar(q.where(RunnerLease.kind == "server"))
@@ -152,7 +104,7 @@ def test_two_servers_share_a_study_and_one_recovers_the_others_trial(
     first, second = (add_participant(engine, study_id).token for _ in range(2))
     # The cluster trusts its socket, so a password in the URL is ignored, and must not be shown.
     served = url.replace("postgres@", "postgres:not-for-the-log@")
-    a, b = Server(tmp_path / "a", served), Server(tmp_path / "b", served)
+    a, b = _server(tmp_path / "a", served), _server(tmp_path / "b", served)
     pads: list[Pad] = []
     try:
         a.ready()

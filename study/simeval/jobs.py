@@ -244,65 +244,54 @@ def _run_ray(
     # Ray's driver prints the cluster's error reports (a worker died, ...) to stdout from a
     # thread of its own; they go to stderr, so stdout holds only what the command prints (--json).
     with contextlib.redirect_stdout(sys.stderr):
-        _run_ray_session(ray, jobs, on_result, on_error, on_retry, address, tick)
-
-
-def _run_ray_session(
-    ray: Any,
-    jobs: Sequence[CellJob],
-    on_result: OnResult,
-    on_error: OnError,
-    on_retry: OnRetry,
-    address: str,
-    tick: Callable[[], None],
-) -> None:
-    started_here = not ray.is_initialized()
-    if started_here:
-        _check_reachable(address)
-        try:
-            ray.init(address=address, log_to_driver=False, logging_level="warning")
-        except Exception as exc:  # ConnectionError and Ray's own errors
-            raise SimEvalError(f"cannot connect to Ray at {address}: {_error_text(exc)}") from None
-    try:
-        # Ray's own retries are off: ours are counted and reported (on_retry).
-        remote = ray.remote(num_cpus=1, max_retries=0)(ray_execute)
-        blobs: dict[str, Any] = {}
-        pending: dict[Any, CellJob] = {}
-        tries: dict[str, int] = {}
-
-        def submit(job: CellJob) -> None:
-            ref = None
-            if job.checkpoint is not None:
-                if job.checkpoint not in blobs:
-                    blobs[job.checkpoint] = ray.put(Path(job.checkpoint).read_bytes())
-                ref = blobs[job.checkpoint]
-            tries[job.key] = tries.get(job.key, 0) + 1
-            pending[remote.remote(job, ref)] = job
-
-        for job in jobs:
-            submit(job)
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            for ref in done:
-                job = pending.pop(ref)
-                try:
-                    result = ray.get(ref)
-                except Exception as exc:  # RayTaskError wraps the cell's error
-                    if _worker_died(ray, exc):
-                        if tries[job.key] < RAY_ATTEMPTS:
-                            on_retry(job, tries[job.key] + 1, _error_text(exc))
-                            submit(job)
-                            continue
-                        on_error(job, f"{_error_text(exc)} (tried {RAY_ATTEMPTS} times)")
-                    else:
-                        cause = getattr(exc, "cause", None) or exc
-                        on_error(job, _error_text(cause))
-                else:
-                    on_result(job, result)
-                tick()
-    finally:
+        started_here = not ray.is_initialized()
         if started_here:
-            ray.shutdown()
+            _check_reachable(address)
+            try:
+                ray.init(address=address, log_to_driver=False, logging_level="warning")
+            except Exception as exc:  # ConnectionError and Ray's own errors
+                why = _error_text(exc)
+                raise SimEvalError(f"cannot connect to Ray at {address}: {why}") from None
+        try:
+            # Ray's own retries are off: ours are counted and reported (on_retry).
+            remote = ray.remote(num_cpus=1, max_retries=0)(ray_execute)
+            blobs: dict[str, Any] = {}
+            pending: dict[Any, CellJob] = {}
+            tries: dict[str, int] = {}
+
+            def submit(job: CellJob) -> None:
+                ref = None
+                if job.checkpoint is not None:
+                    if job.checkpoint not in blobs:
+                        blobs[job.checkpoint] = ray.put(Path(job.checkpoint).read_bytes())
+                    ref = blobs[job.checkpoint]
+                tries[job.key] = tries.get(job.key, 0) + 1
+                pending[remote.remote(job, ref)] = job
+
+            for job in jobs:
+                submit(job)
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    job = pending.pop(ref)
+                    try:
+                        result = ray.get(ref)
+                    except Exception as exc:  # RayTaskError wraps the cell's error
+                        if _worker_died(ray, exc):
+                            if tries[job.key] < RAY_ATTEMPTS:
+                                on_retry(job, tries[job.key] + 1, _error_text(exc))
+                                submit(job)
+                                continue
+                            on_error(job, f"{_error_text(exc)} (tried {RAY_ATTEMPTS} times)")
+                        else:
+                            cause = getattr(exc, "cause", None) or exc
+                            on_error(job, _error_text(cause))
+                    else:
+                        on_result(job, result)
+                    tick()
+        finally:
+            if started_here:
+                ray.shutdown()
 
 
 def file_sha256(path: str | Path) -> str:

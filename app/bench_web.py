@@ -27,6 +27,7 @@ What it reports (one JSON object), measured between two reads of the admin API
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import secrets
@@ -37,6 +38,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -441,6 +443,23 @@ def _open_trial(page: Any, link: str) -> None:
     page.wait_for_selector("#hud:not([hidden])", timeout=wait)
 
 
+@contextlib.contextmanager
+def participant_page(link: str) -> Iterator[Any]:
+    """A headless Chromium page (the fake gamepad installed) that has opened the participant
+    ``link``, agreed, read the instructions and pressed Start; closed on exit."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium_path(), args=list(CHROMIUM_ARGS))
+        try:
+            page = browser.new_page(viewport=VIEWPORT)
+            page.add_init_script(FAKE_GAMEPAD)
+            _open_trial(page, link)
+            yield page
+        finally:
+            browser.close()
+
+
 def _wait_running(client: Any, study_id: int, min_frames: int) -> dict[str, Any]:
     deadline = time.monotonic() + WAIT_S
     while time.monotonic() < deadline:
@@ -471,7 +490,6 @@ def bench_web(
     if problems:
         raise BenchError("; ".join(problems))
     import httpx
-    from playwright.sync_api import sync_playwright
 
     def say(msg: str) -> None:
         if progress:
@@ -496,32 +514,23 @@ def bench_web(
                 serve.wait_ready(client)
                 csrf = admin_login(client, serve.password)
                 study_id, link = create_link(client, csrf, time_limit_s, copilot)
-                with sync_playwright() as pw:
-                    browser = pw.chromium.launch(
-                        executable_path=chromium_path(), args=list(CHROMIUM_ARGS)
-                    )
-                    try:
-                        page = browser.new_page(viewport=VIEWPORT)
-                        page.add_init_script(FAKE_GAMEPAD)
-                        say("browser: consent, instructions, start ...")
-                        _open_trial(page, link)
-                        row = _wait_running(client, study_id, min_frames=10)
-                        first = sample_from_row(row, time.monotonic())
-                        last, run, clients = first, row["run"], row.get("viewer_clients")
-                        say(f"measuring for {seconds:g} s ...")
-                        end = first.t + seconds
-                        while time.monotonic() < end:
-                            time.sleep(min(1.0, max(0.0, end - time.monotonic())))
-                            row = live_row(client, study_id) or {}
-                            if (row.get("run") or {}).get("phase") != "running":
-                                break
-                            last = sample_from_row(row, time.monotonic())
-                            run, clients = row["run"], row.get("viewer_clients")
-                        if last.t <= first.t:
-                            raise BenchError("the trial ended before a second sample")
-                        memory.sample()
-                    finally:
-                        browser.close()
+                say("browser: consent, instructions, start ...")
+                with participant_page(link):
+                    row = _wait_running(client, study_id, min_frames=10)
+                    first = sample_from_row(row, time.monotonic())
+                    last, run, clients = first, row["run"], row.get("viewer_clients")
+                    say(f"measuring for {seconds:g} s ...")
+                    end = first.t + seconds
+                    while time.monotonic() < end:
+                        time.sleep(min(1.0, max(0.0, end - time.monotonic())))
+                        row = live_row(client, study_id) or {}
+                        if (row.get("run") or {}).get("phase") != "running":
+                            break
+                        last = sample_from_row(row, time.monotonic())
+                        run, clients = row["run"], row.get("viewer_clients")
+                    if last.t <= first.t:
+                        raise BenchError("the trial ended before a second sample")
+                    memory.sample()
         finally:
             stop_sampling.set()
             sampler.join(5)

@@ -48,19 +48,16 @@ from websockets.exceptions import WebSocketException
 
 from app.bench_clients import POLL_S, CreepPad, Participant, ParticipantError, send_inputs
 from app.bench_web import (
-    CHROMIUM_ARGS,
-    FAKE_GAMEPAD,
     MAX_SECONDS,
-    VIEWPORT,
     WAIT_S,
     BenchError,
     PeakMemory,
     ServeProcess,
-    _open_trial,
     admin_login,
     browser_problems,
     chromium_path,
     create_links,
+    participant_page,
     split_live,
     study_toml,
 )
@@ -355,21 +352,10 @@ class _Chromium:
         self.thread = threading.Thread(target=self._run, daemon=True, name="bench-chromium")
 
     def _run(self) -> None:
-        from playwright.sync_api import sync_playwright
-
         try:
-            with sync_playwright() as pw:
-                browser = pw.chromium.launch(
-                    executable_path=chromium_path(), args=list(CHROMIUM_ARGS)
-                )
-                try:
-                    page = browser.new_page(viewport=VIEWPORT)
-                    page.add_init_script(FAKE_GAMEPAD)
-                    _open_trial(page, self.link)
-                    self.ready.set()
-                    self.stop.wait()
-                finally:
-                    browser.close()
+            with participant_page(self.link):
+                self.ready.set()
+                self.stop.wait()
         except Exception as exc:  # reported by the run, which then stops
             self.error = f"{type(exc).__name__}: {exc}"
             self.ready.set()
@@ -456,6 +442,7 @@ async def _drive(
         end = t0 + seconds
         live = len(codes)
         next_admin = t0 + POLL_ADMIN_S
+        browser_running = chromium is not None  # it ran when the window began (all trials did)
         while time.monotonic() < end:
             # a trial that ends (State-Based may drive to an exit) ends the window: the clients'
             # own status polls say so; the admin list (a read of every session) only for the
@@ -465,7 +452,8 @@ async def _drive(
             if chromium is not None and time.monotonic() >= next_admin:
                 next_admin += POLL_ADMIN_S
                 rows, _, _ = await asyncio.to_thread(_rows, client)
-                running += _running(rows.get(links_code(links, chromium.link)))
+                browser_running = _running(rows.get(links_code(links, chromium.link)))
+            running += browser_running  # as last read, between the rare admin reads
             live = min(live, running)
             if live < len(codes):
                 break

@@ -284,3 +284,20 @@ def test_disco_bench_web_participants_end_to_end() -> None:
     assert {"server", "trial"} <= roles
     trials = [p for p in out["cpu"]["processes"] if p["role"] == "trial"]
     assert {p["participant"] for p in trials} == {s["participant"] for s in out["sessions"]}
+
+
+def test_a_browser_participant_beside_protocol_ones_is_measured_for_the_whole_window(
+    needs_browser: None,
+) -> None:
+    """With ``--browser`` participant 1 is a real Chromium, whose trial the benchmark reads
+    only from the admin list every few seconds: between those reads it still counts as live,
+    so the window runs its full length with both sessions in it."""
+    seconds = 6.0
+    cmd = [sys.executable, "-m", "app.cli", "bench", "web", "--participants", "2", "--browser"]
+    cmd += ["--seconds", str(seconds), "--json"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=480)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout)
+    assert sorted(s["client"] for s in out["sessions"]) == ["chromium", "protocol"]
+    assert out["live_sessions"] == 2
+    assert out["measured_s"] >= seconds - 0.5

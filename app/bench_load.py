@@ -118,12 +118,17 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
-def process_role(pid: int, root: int, trial_pids: dict[int, str]) -> tuple[str, str | None]:
-    """What process ``pid`` of the serve tree is: (role, participant code of its trial)."""
+def process_role(
+    pid: int, root: int, trial_pids: dict[int, str], viewer_pids: dict[int, str] | None = None
+) -> tuple[str, str | None]:
+    """What process ``pid`` of the serve tree is: (role, participant code of its trial or
+    viewer)."""
     if pid == root:
         return "server", None
     if pid in trial_pids:
         return "trial", trial_pids[pid]
+    if viewer_pids and pid in viewer_pids:
+        return "viewer", viewer_pids[pid]
     cmd = _cmdline(pid)
     if "forkserver" in cmd:
         return "fork server", None
@@ -138,12 +143,13 @@ def cpu_report(
     seconds: float,
     root: int,
     trial_pids: dict[int, str],
+    viewer_pids: dict[int, str] | None = None,
 ) -> list[dict[str, Any]]:
     """CPU per process over ``seconds`` (% of one core) for the processes read both times."""
     hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
     out = []
     for pid in sorted(set(before) & set(after)):
-        role, code = process_role(pid, root, trial_pids)
+        role, code = process_role(pid, root, trial_pids, viewer_pids)
         used = (after[pid][0] - before[pid][0]) / hz
         out.append(
             {
@@ -230,6 +236,7 @@ def session_summary(
         "late_frames": _delta(last, first, "run", "late_frames"),
         "plan_latency_p99_ms": stats.get("latency_p99_ms"),
         "scheduling": run.get("loop"),
+        "viewer_pid": last.get("viewer_pid"),
         "trial_jitter_p99_ms": (trial_ticks or {}).get("jitter_p99_ms"),
         "trial_jitter_max_ms": (trial_ticks or {}).get("jitter_max_ms"),
         "trial_control_periods": (trial_ticks or {}).get("n"),
@@ -511,8 +518,9 @@ async def _drive(
         for s in sessions
         if (s.get("scheduling") or {}).get("where") == "process"
     }
+    viewer_pids = {int(s["viewer_pid"]): s["participant"] for s in sessions if s.get("viewer_pid")}
     hz = os.sysconf("SC_CLK_TCK")
-    processes = cpu_report(ticks0, ticks1, window, root, trial_pids)
+    processes = cpu_report(ticks0, ticks1, window, root, trial_pids, viewer_pids)
     busy = machine1[0] - machine0[0]
     total = machine1[1] - machine0[1]
     cpu = {

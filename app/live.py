@@ -5,9 +5,10 @@ started. It owns
 
 * the session's :class:`~app.input.channel.InputChannel` (the ``/input/{token}`` websocket
   writes into it; the control loop reads its newest sample without a lock),
-* one :class:`~app.viewer.server.LiveViewer` (viser on 127.0.0.1, reached through
-  ``/view/{token}/``), built from the task's scene on the first trial and reused for every
-  later one,
+* one viewer (viser on 127.0.0.1, reached through ``/view/{token}/``), built from the task's
+  scene on the first trial and reused for every later one: a
+  :class:`~app.viewer.process.ViewerProcess` of its own beside the trial processes
+  (``loop_process``), else a :class:`~app.viewer.server.LiveViewer` on threads of this one,
 * at most one trial at a time: a thread here that drives it, and (``loop_process``, the
   default) the trial's own process running the control loop (:mod:`study.trial_process`).
 
@@ -50,6 +51,7 @@ from sqlalchemy import select
 from app.admission import Admission
 from app.input.channel import InputChannel
 from app.input.mapping import BrowserInput
+from app.viewer.process import ViewerProcess
 from app.viewer.server import LiveViewer
 from sim.tasks import task_spec
 from study.db import transaction
@@ -215,7 +217,7 @@ class LiveSession:
     task: str
     is_pilot: bool
     channel: InputChannel = field(default_factory=InputChannel)
-    viewer: LiveViewer | None = None
+    viewer: LiveViewer | ViewerProcess | None = None
     run: TrialRun | None = None
     control: TrialControl | None = None
     thread: threading.Thread | None = None
@@ -385,9 +387,12 @@ class LiveManager:
             if idle and live.viewer is not None and not live.busy and not live.channel.connections:
                 self.stop_viewer(live)
 
-    def _ensure_viewer(self, live: LiveSession, env: Any) -> LiveViewer:
+    def _ensure_viewer(self, live: LiveSession, env: Any) -> LiveViewer | ViewerProcess:
         if live.viewer is None or not live.viewer.running:
-            live.viewer = LiveViewer.start(env.scene(), **self.viewer_options)
+            if live.viewer is not None:
+                live.viewer.stop()  # a viewer process that died: free its pipes
+            kind = ViewerProcess if self.loop_process else LiveViewer
+            live.viewer = kind.start(env.scene(), **self.viewer_options)
         return live.viewer
 
     def preview(self, live: LiveSession) -> bool:
@@ -415,7 +420,7 @@ class LiveManager:
             try:
                 env.reset(seed=plan.seeds.env, options={"goal": plan.goal})
                 viewer = self._ensure_viewer(live, env)
-                if viewer.view.marker_geoms():
+                if viewer.has_markers:
                     viewer.set_goal(plan.goal)
                 viewer.update(env.poses())
                 live.preview_key = key
@@ -545,7 +550,7 @@ class LiveManager:
                     if run.viewer_errors == 1:
                         log.exception("viewer update failed (session %s)", live.session_id)
 
-        heading = viewer.view.heading_deg() if viewer is not None else 0.0
+        heading = viewer.heading_deg() if viewer is not None else 0.0
         source = BrowserInput(
             live.channel, live.action_dim, grace_s=self.grace_s, heading_deg=heading
         )
@@ -817,8 +822,9 @@ class LiveManager:
             "input_connections": stats.connections,
             "input_dropped": sum(stats.dropped.values()),
             "input_last_error": stats.last_error,
-            "viewer_clients": len(live.viewer.server.get_clients()) if live.viewer else 0,
-            "viewer_updates": live.viewer.view.updates if live.viewer else 0,
+            "viewer_clients": live.viewer.clients if live.viewer else 0,
+            "viewer_updates": live.viewer.updates if live.viewer else 0,
+            "viewer_pid": live.viewer.pid if live.viewer else None,
             "trials_run": live.trials_run,
             "slot": self.admission.holds(live.session_id),
             "queue_position": self.admission.position(live.session_id),

@@ -24,7 +24,6 @@ import gc
 import logging
 import re
 import socket
-import sys
 import threading
 from collections.abc import Callable
 from contextlib import asynccontextmanager
@@ -55,6 +54,7 @@ from app.http_limits import (
 from app.input.websocket import input_router
 from app.live import LiveManager
 from app.proxy import viser_proxy_router
+from policies.realtime import shorten_switch_interval
 from study.db import database_url, transaction
 from study.errors import (
     AnswerError,
@@ -548,21 +548,6 @@ def warm_up(loop_process: bool = True) -> None:
         threading.Thread(target=start_fork_server, name="fork-server", daemon=True).start()
     else:
         import policies.copilots  # noqa: F401  (torch)
-
-
-SWITCH_INTERVAL_S = 0.0005
-"""How long a thread of the server may hold the interpreter lock while another waits for it
-(``sys.setswitchinterval``; Python's default is 5 ms). The server's threads — every session's
-viewer and trial thread, the event loop with its input sockets, the request pool — do short
-pieces of work between system calls, each of which gives the lock up, so a thread woken by its
-socket should not wait long behind a busy one (docs/architecture.md, "Real-time design"). Only
-with the loops in their own processes: a control loop on a server thread (``--no-loop-process``)
-fares worse with it (docs/history.md, "The live loop")."""
-
-
-def shorten_switch_interval() -> None:
-    """Set this process's interpreter switch interval to :data:`SWITCH_INTERVAL_S`."""
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
 
 
 def freeze_heap() -> None:

@@ -18,6 +18,7 @@ of which plan plays at each frame (:mod:`policies.copilots`).
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -99,6 +100,23 @@ class VirtualClockScheduler:
 
     def close(self) -> None:
         self._pending = []
+
+
+SWITCH_INTERVAL_S = 0.0005
+"""How long a thread may hold the interpreter lock while another waits for it
+(``sys.setswitchinterval``; Python's default is 5 ms), in the processes of a live study that
+shorten it: the web server, whose threads — each session's trial thread, the event loop with
+its input sockets and the proxy, the request pool — do short pieces of work between system
+calls, so a thread woken by its socket should not wait long behind a busy one; and a trial
+process whose loop runs at normal priority, where the frame sender or the planner may be
+preempted by other programs while holding the lock the loop needs when it wakes
+(docs/architecture.md, "Real-time design"). Not for a control loop on a server thread
+(``--no-loop-process``), which fares worse with it (docs/history.md, "The live loop")."""
+
+
+def shorten_switch_interval() -> None:
+    """Set this process's interpreter switch interval to :data:`SWITCH_INTERVAL_S`."""
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
 
 
 def raise_priority(priority: int) -> str:

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from policies.realtime import raise_loop_priority, raise_priority
+from policies.realtime import raise_loop_priority, raise_priority, shorten_switch_interval
 from study.errors import CopilotUnavailableError
 from study.runner import (
     CopilotFrame,
@@ -187,7 +187,8 @@ class _ForwardTicks:
 
 class RealtimeWallClock(WallClock):
     """A wall clock whose first wait raises the calling thread to ``SCHED_FIFO`` (if allowed;
-    else a short slice at normal priority: :func:`~policies.realtime.raise_loop_priority`).
+    else a short slice at normal priority: :func:`~policies.realtime.raise_loop_priority`, and
+    the process's switch interval shortened: :func:`~policies.realtime.shorten_switch_interval`).
 
     The first wait comes after the copilot's reset, so the planner thread and torch's pool
     were started at normal priority; threads started later get normal priority too
@@ -204,6 +205,11 @@ class RealtimeWallClock(WallClock):
     def wait_until(self, t: float) -> None:
         if self.obtained is None:
             self.obtained = raise_loop_priority(self.priority)
+            if not self.obtained.startswith("SCHED_FIFO"):
+                # at normal priority, the sender or the planner holding the interpreter lock
+                # when the loop wakes may have been preempted by other programs: have them
+                # hand it over sooner (docs/architecture.md, "Real-time design")
+                shorten_switch_interval()
         super().wait_until(t)
 
 
@@ -342,13 +348,30 @@ def available() -> bool:
     return "forkserver" in mp.get_all_start_methods()
 
 
+_extra_preload: list[str] = []
+
+
+def _preload_list() -> list[str]:
+    # last: freeze what the imports made, so that children share it (study.fork_freeze)
+    return [*PRELOAD, *_extra_preload, "study.fork_freeze"]
+
+
+def preload(*modules: str) -> None:
+    """Have the fork server import ``modules`` too (for other processes forked from it, e.g.
+    the app's viewer processes); effective only before the fork server starts."""
+    with _ctx_lock:
+        _extra_preload.extend(m for m in modules if m not in _extra_preload)
+        if _ctx is not None:
+            _ctx.set_forkserver_preload(_preload_list())
+
+
 def context() -> Any:
     """The ``forkserver`` context, its server preloaded with the heavy imports (made once)."""
     global _ctx
     with _ctx_lock:
         if _ctx is None:
             ctx = mp.get_context("forkserver")
-            ctx.set_forkserver_preload(PRELOAD)
+            ctx.set_forkserver_preload(_preload_list())
             _ctx = ctx
         return _ctx
 

@@ -37,6 +37,7 @@ from app.server import DiscoServer, ServerSettings, build_server, create_app
 from study.config import StudyConfig
 from study.db import transaction
 from study.models import Participant, Response, StudySession, Trajectory, Trial
+from study.runner import make_trial_env
 from study.store import add_participant, create_study
 from study.trajectory import Frames
 
@@ -309,10 +310,8 @@ def test_block_choice_view_shows_the_robot(app: App, browser: Any, tmp_path: Pat
         page.click("#continue")
         page.wait_for_selector("#goal", timeout=WAIT_MS)
         assert "block" in page.locator(".goal-text").inner_text()
-        page.click("#start")
-        _wait(page, "#hud:not([hidden])", app)
         live = app.server.manager.by_session(_session(app, study_id).id)
-        assert live is not None and live.viewer is not None
+        assert live is not None and live.viewer is not None  # the trial's start, previewed
         # software WebGL compiles shaders and draws (fading in) slowly: poll until the scene
         # shows, both blocks included — the camera beside the arm does not hide either
         deadline = time.monotonic() + WAIT_MS / 1000
@@ -325,10 +324,15 @@ def test_block_choice_view_shows_the_robot(app: App, browser: Any, tmp_path: Pat
         (tmp_path / "block-choice.png").write_bytes(page.locator("#viewer").screenshot())
         assert img.std() > 20, f"the view looks blank (pixel std {img.std():.1f})"
         assert red > 20 and blue > 20, f"block pixels in view: red {red}, blue {blue}"
-        robot = [b for name, b in live.viewer.view.bodies.items() if name.startswith("panda")]
+        # the viewer runs in its own process: move the robot 100 m down through the poses it
+        # is given (the preview's, before Start: no trial frame puts it back), then back
+        plan = app.server.manager.flow.prepare(live.session_id)
+        env = make_trial_env(plan.task, plan.time_limit_s)
+        env.reset(seed=plan.seeds.env, options={"goal": plan.goal})
+        robot = {n: pq for n, pq in env.poses().items() if n.startswith("panda")}
+        env.close()
         assert robot, "no robot bodies in the scene"
-        for b in robot:
-            b.frame.visible = False
+        live.viewer.update({n: (np.asarray(p) - [0, 0, 100], q) for n, (p, q) in robot.items()})
         deadline = time.monotonic() + WAIT_MS / 1000
         while True:
             time.sleep(0.5)
@@ -336,10 +340,11 @@ def test_block_choice_view_shows_the_robot(app: App, browser: Any, tmp_path: Pat
             changed = (np.abs(hidden - img).max(axis=2) > 40).mean()
             if changed > 0.01 or time.monotonic() > deadline:
                 break
-        for b in robot:
-            b.frame.visible = True
         (tmp_path / "block-choice-no-robot.png").write_bytes(page.locator("#viewer").screenshot())
+        live.viewer.update(robot)
         assert changed > 0.01, f"hiding the robot changed only {changed:.2%} of the view"
+        page.click("#start")
+        _wait(page, "#hud:not([hidden])", app)
     finally:
         page.close()
         sid = _session(app, study_id).id

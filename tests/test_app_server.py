@@ -860,17 +860,3 @@ def test_admin_runs_bots_as_a_pilot_and_analyses_their_data(
     assert "Kruskal" in page.text
     md = client.get(f"/admin/studies/{study_id}/analysis?include_pilot=true&download=true")
     assert md.headers["content-disposition"].startswith("attachment")
-
-
-def test_the_server_hands_the_interpreter_lock_over_sooner_than_python_does() -> None:
-    import sys
-
-    from app.server import SWITCH_INTERVAL_S, shorten_switch_interval
-
-    before = sys.getswitchinterval()
-    try:
-        shorten_switch_interval()
-        got = sys.getswitchinterval()
-        assert got == pytest.approx(SWITCH_INTERVAL_S) and got < before
-    finally:
-        sys.setswitchinterval(before)

@@ -220,3 +220,17 @@ def test_a_loop_without_real_time_priority_asks_for_the_shortest_slice() -> None
     else:  # an older kernel (or not Linux): it says it has none, and reads none back
         assert out["got"] == "normal" and out["after"] != LOOP_SLICE_NS
     assert current_slice_ns() != LOOP_SLICE_NS  # per thread: the caller was never touched
+
+
+def test_switch_interval_is_shortened_below_pythons_default() -> None:
+    import sys
+
+    from policies.realtime import SWITCH_INTERVAL_S, shorten_switch_interval
+
+    before = sys.getswitchinterval()
+    try:
+        shorten_switch_interval()
+        got = sys.getswitchinterval()
+        assert got == pytest.approx(SWITCH_INTERVAL_S) and got < before
+    finally:
+        sys.setswitchinterval(before)

@@ -34,6 +34,7 @@ from study.session.trials import run_next_trial
 from study.store import add_participant, create_study
 from study.testing import quick_study
 from study.trial_process import (
+    REALTIME_PRIORITY,
     InputMirror,
     MirroredInput,
     TrialProcess,
@@ -298,3 +299,30 @@ def test_the_seqlock_never_hands_out_half_a_write() -> None:
         writer.join()
         sys.setswitchinterval(before)
     assert seen >= 3000 and len(distinct) >= 50  # the reads overlapped many writes
+
+
+@pytest.mark.parametrize("priority", [0, REALTIME_PRIORITY])
+def test_a_loop_clock_without_sched_fifo_shortens_its_processs_switch_interval(
+    priority: int,
+) -> None:
+    from policies.realtime import SWITCH_INTERVAL_S
+    from study.trial_process import RealtimeWallClock
+
+    before = sys.getswitchinterval()
+    out: dict[str, Any] = {}
+
+    def loop() -> None:  # its own thread: the scheduling it gets ends with it
+        clock = RealtimeWallClock(priority=priority)
+        clock.wait_until(time.monotonic())
+        out["obtained"], out["interval"] = clock.obtained, sys.getswitchinterval()
+
+    try:
+        t = threading.Thread(target=loop)
+        t.start()
+        t.join()
+    finally:
+        sys.setswitchinterval(before)
+    if str(out["obtained"]).startswith("SCHED_FIFO"):  # as root: the loop runs first anyway
+        assert out["interval"] == pytest.approx(before)
+    else:  # 0 asks for none; without root it is refused
+        assert out["interval"] == pytest.approx(SWITCH_INTERVAL_S) and out["interval"] < before

@@ -24,10 +24,13 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from app.proxy import VISER_BUILD, VISER_SUBPROTOCOL, viser_proxy_router
+from app.viewer.process import ViewerProcess, _PoseSlot
 from app.viewer.server import REFUSED_CODE, VIEWER_SECRET_HEADER, LiveViewer
 from sim.tasks import make_env
+from study.trial_process import context
 
 WAIT_S = 20.0  # upper bound for anything to arrive (never an assertion on speed)
+PORTS: dict[str, int] = {}  # token -> viewer port, what the proxy resolves
 
 
 def _free_port() -> int:
@@ -126,13 +129,12 @@ def viewer(env: Any) -> Iterator[LiveViewer]:
 
 @pytest.fixture(scope="module")
 def server(viewer: LiveViewer) -> Iterator[_Server]:
-    dead_port = _free_port()  # nothing listens there
-    ports = {"tok": viewer.port, "dead": dead_port}
+    PORTS.update(tok=viewer.port, dead=_free_port())  # nothing listens on the dead one
 
     def resolve(token: str) -> int | None:
         if token == "boom":
             raise RuntimeError("resolver bug")
-        return ports.get(token)
+        return PORTS.get(token)
 
     app = FastAPI()
     app.include_router(viser_proxy_router(resolve))
@@ -263,3 +265,81 @@ def test_router_rejects_bad_prefix() -> None:
     with pytest.raises(ValueError, match="prefix"):
         viser_proxy_router(lambda t: None, prefix="view/")
     assert viser.__version__ in VISER_SUBPROTOCOL
+
+
+# --- a viewer in its own process (app.viewer.process) -------------------------------------------
+
+
+def _refused_directly(port: int) -> None:
+    with connect(f"ws://127.0.0.1:{port}/", subprotocols=[VISER_SUBPROTOCOL]) as ws:
+        with pytest.raises(ConnectionClosed):
+            while True:
+                ws.recv(timeout=WAIT_S)
+        assert ws.close_code == REFUSED_CODE, ws.close_code
+
+
+def test_a_viewer_process_streams_poses_through_the_proxy_and_only_to_it(
+    server: _Server, env: Any
+) -> None:
+    proc = ViewerProcess.start(env.scene())
+    try:
+        assert proc.running and proc.has_markers and proc.pid is not None
+        PORTS["proc"] = proc.port
+        _refused_directly(proc.port)  # it was given this process's secret, not a new one
+        with connect(
+            server.ws + "/view/proc", subprotocols=[VISER_SUBPROTOCOL], max_size=None
+        ) as ws:
+            _recv_until(ws, lambda m: m.get("name") == "/disco/road")
+            ws.send(_camera_message())
+            _wait(lambda: proc.clients == 1, "the viewer process to count its client")
+            proc.set_goal("left")
+            before = proc.updates
+            env.step(np.array([0.0, 1.0]))
+            proc.update(env.poses())
+            _recv_until(
+                ws,
+                lambda m: m.get("type") == "SetPositionMessage" and m.get("name") == "/disco/car",
+            )
+            _wait(lambda: proc.updates == before + 1, "the update to be counted")
+        _wait(lambda: proc.clients == 0, "the viewer process to drop the client")
+    finally:
+        proc.stop()
+    assert not proc.running
+    proc.update(env.poses())  # a stopped viewer ignores updates and goals, never raises
+    proc.set_goal(None)
+
+
+def test_a_viewer_process_that_died_reads_as_not_running_and_never_raises(env: Any) -> None:
+    proc = ViewerProcess.start(env.scene())
+    try:
+        proc._proc.kill()
+        _wait(lambda: not proc.running, "the dead viewer to read as not running")
+        for _ in range(3):  # a closed pipe is swallowed: the next trial starts a new viewer
+            proc.update(env.poses())
+            proc.set_goal(None)
+    finally:
+        proc.stop()
+
+
+def test_a_viewer_process_exits_when_the_servers_end_of_its_pipes_closes(env: Any) -> None:
+    proc = ViewerProcess.start(env.scene())
+    child = proc._proc
+    proc._conn.close()  # as when the server process dies
+    proc._bell.close()
+    child.join(WAIT_S)
+    assert child.exitcode == 0
+
+
+def test_the_pose_slot_gives_the_newest_batch_once_and_survives_a_writer_that_died() -> None:
+    slot = _PoseSlot(context(), size=64)
+    assert _PoseSlot.read(slot.header, slot.data, 0) == (0, None)  # nothing written yet
+    slot.write(b"first")
+    slot.write(b"second")
+    version, blob = _PoseSlot.read(slot.header, slot.data, 0)
+    assert blob == b"second"
+    assert _PoseSlot.read(slot.header, slot.data, version) == (version, None)  # seen already
+    slot.header[0] += 1  # a writer stopped half-way: odd
+    slot.write(b"third")
+    assert _PoseSlot.read(slot.header, slot.data, version)[1] == b"third"
+    with pytest.raises(ValueError, match="exceeds 64"):
+        slot.write(bytes(65))

@@ -15,6 +15,7 @@ client build, the same files as in the wheel — stay open.
 
 from __future__ import annotations
 
+import os
 import secrets
 from types import TracebackType
 from typing import Any
@@ -34,9 +35,9 @@ def viewer_secret() -> str:
     return _SECRET
 
 
-def _require_secret(server: viser.ViserServer) -> None:
-    """Make ``server`` close every websocket whose handshake lacks the secret header before
-    anything is sent to it, and close any that connected before this check existed."""
+def _require_secret(server: viser.ViserServer, secret: str) -> None:
+    """Make ``server`` close every websocket whose handshake lacks the header with ``secret``
+    before anything is sent to it, and close any that connected before this check existed."""
     infra = server._websock_server
     # client id -> websockets ServerConnection; viser 1.1 fills it before the connect callbacks
     # run and starts streaming only after they all returned
@@ -47,7 +48,7 @@ def _require_secret(server: viser.ViserServer) -> None:
         if connection is None:  # cannot check it: refuse by failing the handler
             raise ConnectionRefusedError("viewer connection without a handshake")
         given = connection.request.headers.get(VIEWER_SECRET_HEADER, "")
-        if not secrets.compare_digest(given.encode(), _SECRET.encode()):
+        if not secrets.compare_digest(given.encode(), secret.encode()):
             await connection.close(REFUSED_CODE, "connect through the study server")
 
     infra.on_client_connect(gate)
@@ -60,6 +61,7 @@ class LiveViewer:
     def __init__(self, server: viser.ViserServer, view: SceneView) -> None:
         self.server = server
         self.view = view
+        self.pid = os.getpid()  # where it runs: this process
         self._stopped = False
 
     @classmethod
@@ -73,18 +75,23 @@ class LiveViewer:
         goal: str | None = None,
         shadows: bool = True,
         show_panel: bool = False,
+        secret: str | None = None,
         **view_kwargs: Any,
     ) -> LiveViewer:
         """Start a server (no share button, no logo) and build ``scene`` in it.
 
         ``shadows=False`` turns off the default lights' shadows (much cheaper for software
-        WebGL); ``show_panel=False`` minimises viser's control panel (participants need none).
+        WebGL); ``show_panel=False`` minimises viser's control panel (participants need none);
+        ``secret`` is the header value its websockets need (default: this process's
+        :func:`viewer_secret`; a viewer in its own process is given the server's).
         """
         if not 0 <= port <= 65535:
             raise ValueError(f"port must be in [0, 65535], got {port}")
         server = viser.ViserServer(host=host, port=port, verbose=False)
         try:
-            _require_secret(server)  # first: nothing of the study is sent before the gate
+            _require_secret(
+                server, secret or _SECRET
+            )  # first: nothing of the study is sent before the gate
             server.gui.configure_theme(
                 dark_mode=dark_mode,
                 show_logo=False,
@@ -116,6 +123,25 @@ class LiveViewer:
     def update(self, poses: Poses) -> int:
         """See :meth:`SceneView.update`."""
         return self.view.update(poses)
+
+    @property
+    def has_markers(self) -> bool:
+        """Whether the scene has goal markers (:meth:`SceneView.marker_geoms`)."""
+        return bool(self.view.marker_geoms())
+
+    def heading_deg(self) -> float:
+        """See :meth:`SceneView.heading_deg`."""
+        return self.view.heading_deg()
+
+    @property
+    def updates(self) -> int:
+        """Pose batches applied so far (:attr:`SceneView.updates`)."""
+        return self.view.updates
+
+    @property
+    def clients(self) -> int:
+        """Browsers connected now."""
+        return len(self.server.get_clients())
 
     def set_goal(self, goal: str | None) -> None:
         """See :meth:`SceneView.set_goal`."""

@@ -83,6 +83,7 @@ the cached step), and every live session's page polls at 4 Hz (docs/performance.
 bench web --participants N``). A pause or an end from another server's admin page shows within
 this."""
 ADMIT_PERIOD_S = 0.25  # how often waiters are checked and free slots given
+VIEWER_RETRY_S = 5.0  # a viewer that died during a trial is restarted at most this often
 
 
 class CopilotStats:
@@ -385,15 +386,29 @@ class LiveManager:
         for live in self.sessions():
             idle = now - live.last_active > self.IDLE_VIEWER_S
             if idle and live.viewer is not None and not live.busy and not live.channel.connections:
-                self.stop_viewer(live)
+                # off the request thread that noticed: a stop waits for the viewer's process
+                threading.Thread(target=self.stop_viewer, args=(live,), daemon=True).start()
 
     def _ensure_viewer(self, live: LiveSession, env: Any) -> LiveViewer | ViewerProcess:
         if live.viewer is None or not live.viewer.running:
-            if live.viewer is not None:
-                live.viewer.stop()  # a viewer process that died: free its pipes
+            old, live.viewer = live.viewer, None
+            if old is not None:
+                old.stop()  # a viewer process that died: free its pipes
             kind = ViewerProcess if self.loop_process else LiveViewer
             live.viewer = kind.start(env.scene(), **self.viewer_options)
         return live.viewer
+
+    def _revive_viewer(self, live: LiveSession, plan: TrialPlan, last: list[float]) -> None:
+        """A session's viewer process died during a trial: start another, showing the trial's
+        scene (the browser's viewer reconnects by itself), at most once per
+        :data:`VIEWER_RETRY_S` (``last`` holds the previous attempt's time)."""
+        now = time.monotonic()
+        if now - last[0] < VIEWER_RETRY_S or self._closing:
+            return
+        last[0] = now
+        log.warning("the viewer of session %s died; starting another", live.session_id)
+        live.preview_key = None
+        self._show_start(live, plan)  # the trial's next frame moves it on from its start
 
     def preview(self, live: LiveSession) -> bool:
         """Show the start of the session's next trial in its viewer (building the viewer if
@@ -520,6 +535,7 @@ class LiveManager:
     ) -> None:
         holder: dict[str, Any] = {}
         viewer = live.viewer
+        revived = [0.0]  # when a dead viewer was last restarted
         slow = 1.5 * plan.control_dt
 
         def factory(task: str) -> Any:
@@ -543,8 +559,14 @@ class LiveManager:
             run.frames += 1
             if viewer is not None:
                 try:
-                    poses = info["poses"] if "poses" in info else holder["env"].poses()
-                    viewer.update(poses)
+                    current = live.viewer  # None: stopped on purpose (the session ended)
+                    if current is not None and not current.running and not control.aborted:
+                        run.viewer_errors += 1  # it died
+                        self._revive_viewer(live, plan, revived)
+                        current = live.viewer
+                    if current is not None and current.running:
+                        poses = info["poses"] if "poses" in info else holder["env"].poses()
+                        current.update(poses)
                 except Exception:
                     run.viewer_errors += 1
                     if run.viewer_errors == 1:
@@ -859,6 +881,10 @@ class LiveManager:
         for live in lives:
             if live.control is not None and live.busy:
                 live.control.abort("server stopped")
+        for live in lives:  # every viewer process is told first, then each is waited for
+            stop_now = getattr(live.viewer, "request_stop", None)
+            if stop_now is not None:
+                stop_now()
         deadline = time.monotonic() + timeout_s
         for live in lives:
             t = live.thread

@@ -61,6 +61,7 @@ log = logging.getLogger(__name__)
 VISER_BUILD = Path(viser.__file__).resolve().parent / "client" / "build"
 VISER_SUBPROTOCOL = f"viser-v{viser.__version__}"
 UPSTREAM_MAX_SIZE = 64 * 2**20  # viser sends meshes in single messages
+MAX_VIEW_CONNECTIONS = 4  # per token: a second tab is fine, a socket flood is not
 _MIME = {
     ".html": "text/html; charset=utf-8",
     ".js": "application/javascript",
@@ -116,13 +117,17 @@ def viser_proxy_router(
     prefix: str = "/view",
     upstream_host: str = "127.0.0.1",
     open_timeout_s: float = 5.0,
+    max_per_token: int = MAX_VIEW_CONNECTIONS,
 ) -> APIRouter:
     """A router serving viser's client under ``{prefix}/{token}/`` and relaying its websocket
-    to the port ``resolve(token)`` returns (``None`` → refused)."""
+    to the port ``resolve(token)`` returns (``None`` → refused); at most ``max_per_token``
+    relayed websockets per token at once (429 beyond: each relays the whole scene through this
+    process's event loop)."""
     if prefix and (not prefix.startswith("/") or prefix.endswith("/")):
         raise ValueError(f"prefix must start with '/' and not end with one, got {prefix!r}")
     build = _ClientBuild(VISER_BUILD)
     router = APIRouter()
+    open_sockets: dict[str, int] = {}  # token -> relayed websockets open now (one event loop)
 
     def lookup(token: str) -> int | None:
         try:
@@ -150,13 +155,25 @@ def viser_proxy_router(
             return PlainTextResponse("unknown or expired session", status_code=403)
         return build.response(path, request.headers.get("accept-encoding", ""))
 
+    async def counted(websocket: WebSocket, token: str) -> None:
+        if open_sockets.get(token, 0) >= max_per_token:
+            await _deny(websocket, 429, f"at most {max_per_token} views of one session at once")
+            return
+        open_sockets[token] = open_sockets.get(token, 0) + 1
+        try:
+            await _relay(websocket, lookup(token), upstream_host, open_timeout_s)
+        finally:
+            open_sockets[token] -= 1
+            if not open_sockets[token]:
+                del open_sockets[token]
+
     async def relay(websocket: WebSocket, token: str) -> None:
-        await _relay(websocket, lookup(token), upstream_host, open_timeout_s)
+        await counted(websocket, token)
 
     router.add_api_websocket_route(prefix + "/{token}", relay)
 
     async def relay_sub(websocket: WebSocket, token: str, path: str) -> None:
-        await _relay(websocket, lookup(token), upstream_host, open_timeout_s)
+        await counted(websocket, token)
 
     router.add_api_websocket_route(prefix + "/{token}/{path:path}", relay_sub)
     return router

@@ -217,7 +217,8 @@ def resolve_max_live(settings: ServerSettings) -> tuple[int, str]:
         return n, f"live participants: at most {n} {many} at once (--max-live); others queue"
     from app.capacity import machine_max_live, machine_resources
 
-    seen = machine_resources()
+    loops_realtime = settings.loop_priority if settings.loop_process else 0
+    seen = machine_resources(loop_priority=loops_realtime)
     n = machine_max_live(seen)
     many = "participant" if n == 1 else "participants"
     return n, (

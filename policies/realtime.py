@@ -132,6 +132,18 @@ def raise_priority(priority: int) -> str:
         return "normal (no permission for SCHED_FIFO)"
 
 
+def realtime_allowed(priority: int) -> bool:
+    """Whether a thread of this process may run under ``SCHED_FIFO`` at ``priority``: tried on a
+    short-lived thread of its own (a thread's scheduling ends with it)."""
+    if priority <= 0:
+        return False
+    got: list[str] = []
+    probe = threading.Thread(target=lambda: got.append(raise_priority(priority)), daemon=True)
+    probe.start()
+    probe.join()
+    return bool(got) and got[0].startswith("SCHED_FIFO")
+
+
 def raise_loop_priority(priority: int) -> str:
     """What a live control loop's thread asks for: ``SCHED_FIFO`` at ``priority`` where allowed
     (:func:`raise_priority`), else normal priority with the kernel's shortest slice

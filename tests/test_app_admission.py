@@ -5,7 +5,9 @@ default of ``--max-live``. The whole flow in a real browser is in tests/test_app
 
 from __future__ import annotations
 
+import os
 import random
+import threading
 from pathlib import Path
 
 import pytest
@@ -23,6 +25,7 @@ from app.capacity import (
     machine_max_live,
     machine_resources,
 )
+from study.trial_process import REALTIME_PRIORITY
 
 
 class Clock:
@@ -198,6 +201,7 @@ def test_the_default_is_the_scarcer_of_cores_and_memory() -> None:
     plenty = 1000 * GIB
     # the 2-core machine of docs/performance.md: the largest N that met its targets every time
     assert machine_max_live(Resources(cores=2.0, memory_bytes=plenty)) == 6
+    assert machine_max_live(Resources(cores=2.0, memory_bytes=plenty, realtime=True)) == 10
     cores = SERVER_CORES + 3 * CORES_PER_SLOT
     assert machine_max_live(Resources(cores=cores, memory_bytes=plenty)) == 3
     mem = SERVER_MEMORY + 2 * MEMORY_PER_SLOT + MEMORY_PER_SLOT // 2
@@ -206,6 +210,23 @@ def test_the_default_is_the_scarcer_of_cores_and_memory() -> None:
     few = SERVER_CORES + (SERVER_MAX_LIVE - 1) * CORES_PER_SLOT
     assert machine_max_live(Resources(cores=few, memory_bytes=None)) == SERVER_MAX_LIVE - 1
     assert machine_max_live(Resources(cores=1.0, memory_bytes=GIB // 8)) == 1  # at least one
+
+
+def test_the_default_knows_whether_the_loops_get_real_time_priority() -> None:
+    from policies.realtime import raise_priority, realtime_allowed
+
+    assert not realtime_allowed(0)  # --loop-priority 0 asks for none
+    got: list[str] = []
+    t = threading.Thread(target=lambda: got.append(raise_priority(REALTIME_PRIORITY)))
+    t.start()
+    t.join()
+    allowed = got[0].startswith("SCHED_FIFO")  # as root or with CAP_SYS_NICE
+    assert realtime_allowed(REALTIME_PRIORITY) == allowed
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the probe left this thread alone
+    seen = machine_resources(loop_priority=REALTIME_PRIORITY)
+    assert seen.realtime == allowed
+    assert ("real-time loops" if allowed else "loops at normal priority") in seen.describe()
+    assert not machine_resources(loop_priority=0).realtime
 
 
 def test_one_server_takes_no_more_than_it_serves() -> None:

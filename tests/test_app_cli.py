@@ -36,9 +36,10 @@ def test_serve_first_and_second_start(tmp_path: Path) -> None:
         assert [task for task, _ in links] == ["intersection", "block-choice", "drawers"]
         assert f"admin: {base}/admin" in out
         # live slots: derived from the machine by default, said in the banner and in /healthz
-        from app.capacity import machine_max_live
+        from app.capacity import machine_max_live, machine_resources
+        from study.trial_process import REALTIME_PRIORITY
 
-        n = machine_max_live()
+        n = machine_max_live(machine_resources(loop_priority=REALTIME_PRIORITY))
         line = first.wait_for(r"^live participants: ")
         assert f"at most {n} participant" in line and "derived from this machine" in line
         assert (

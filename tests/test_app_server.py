@@ -11,6 +11,7 @@ import io
 import json
 import os
 import re
+import signal
 import socket
 import threading
 import time
@@ -26,6 +27,7 @@ from websockets.sync.client import connect
 
 from app.auth import setup_password, verify_password
 from app.server import DiscoServer, ServerSettings, build_server, create_app
+from app.viewer.process import ViewerProcess
 from policies.checkpoint_paths import SHIPPED_DIR
 from study.config import StudyConfig
 from study.db import transaction
@@ -512,6 +514,38 @@ def test_participant_pages_follow_the_session_through_a_trial(
         mine = (DemographicAnswer.session_id == t.session_id, DemographicAnswer.item == "age")
         age = db.scalar(select(DemographicAnswer.value).where(*mine))  # the module shares a db
         assert age == "31"
+
+
+def test_a_viewer_that_dies_during_a_trial_is_replaced_and_the_trial_goes_on(
+    client: TestClient, server: DiscoServer
+) -> None:
+    study_id = _study(server, time_limit_s=8.0)
+    token, p, live = _at_trial(client, server, study_id)
+    client.get(p)  # the trial page shows the trial's start: the viewer process starts
+    first = live.viewer
+    assert isinstance(first, ViewerProcess) and first.running and first.pid != os.getpid()
+    with client.websocket_connect(f"/input/{token}") as ws:
+        brake = {"axes": [0.0, 0.0, 0.0, 1.0]}  # stick down: the car stays in its lane
+        ws.send_text(_frame(0, **brake))
+        assert client.post(f"{p}/api/begin").status_code == 200
+        seq, replaced, deadline = 1, None, time.monotonic() + WAIT_S
+        while time.monotonic() < deadline:
+            ws.send_text(_frame(seq, **brake))
+            seq += 1
+            run = live.run
+            if run is not None and run.phase == "running" and first.running:
+                os.kill(first.pid, signal.SIGKILL)  # as the kernel's OOM killer would
+            current = live.viewer
+            if current is not first and current is not None and current.updates > 0:
+                replaced = current
+                break
+            time.sleep(0.02)
+        assert replaced is not None, "no new viewer took the trial's poses"
+        assert replaced.running and replaced.pid != first.pid and not first.running
+        assert live.run is not None and live.run.viewer_errors >= 1
+        assert live.busy  # the trial went on
+    live.control.abort("test over")  # type: ignore[union-attr]
+    _wait_state(client, token, "trial")
 
 
 def test_admin_sees_live_sessions_and_can_pause_abort_and_end(

@@ -4,6 +4,7 @@ subprotocol, real viser messages both ways (a real uvicorn server, a real viser 
 from __future__ import annotations
 
 import gzip
+import os
 import socket
 import threading
 import time
@@ -23,8 +24,8 @@ from viser import _messages
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
-from app.proxy import VISER_BUILD, VISER_SUBPROTOCOL, viser_proxy_router
-from app.viewer.process import ViewerProcess, _PoseSlot
+from app.proxy import MAX_VIEW_CONNECTIONS, VISER_BUILD, VISER_SUBPROTOCOL, viser_proxy_router
+from app.viewer.process import ViewerProcess, ViewerProcessError, _PoseSlot
 from app.viewer.server import REFUSED_CODE, VIEWER_SECRET_HEADER, LiveViewer
 from sim.tasks import make_env
 from study.trial_process import context
@@ -285,7 +286,7 @@ def test_a_viewer_process_streams_poses_through_the_proxy_and_only_to_it(
     try:
         assert proc.running and proc.has_markers and proc.pid is not None
         PORTS["proc"] = proc.port
-        _refused_directly(proc.port)  # it was given this process's secret, not a new one
+        _refused_directly(proc.port)  # no secret: refused (the proxy's, below, is let in)
         with connect(
             server.ws + "/view/proc", subprotocols=[VISER_SUBPROTOCOL], max_size=None
         ) as ws:
@@ -309,13 +310,15 @@ def test_a_viewer_process_streams_poses_through_the_proxy_and_only_to_it(
     proc.set_goal(None)
 
 
-def test_a_viewer_process_that_died_reads_as_not_running_and_never_raises(env: Any) -> None:
+def test_a_viewer_process_that_died_reads_as_not_running_and_says_so(env: Any) -> None:
     proc = ViewerProcess.start(env.scene())
     try:
         proc._proc.kill()
         _wait(lambda: not proc.running, "the dead viewer to read as not running")
-        for _ in range(3):  # a closed pipe is swallowed: the next trial starts a new viewer
+        # the live manager counts these and starts another viewer (tests/test_app_server.py)
+        with pytest.raises(ViewerProcessError, match="gone"):
             proc.update(env.poses())
+        with pytest.raises(ViewerProcessError, match="gone"):
             proc.set_goal(None)
     finally:
         proc.stop()
@@ -324,10 +327,28 @@ def test_a_viewer_process_that_died_reads_as_not_running_and_never_raises(env: A
 def test_a_viewer_process_exits_when_the_servers_end_of_its_pipes_closes(env: Any) -> None:
     proc = ViewerProcess.start(env.scene())
     child = proc._proc
-    proc._conn.close()  # as when the server process dies
-    proc._bell.close()
-    child.join(WAIT_S)
-    assert child.exitcode == 0
+    try:
+        proc._conn.close()  # as when the server process dies
+        proc._bell.close()
+        child.join(WAIT_S)
+        assert child.exitcode == 0
+    finally:
+        proc._stopped = proc._freed = True  # its pipes are closed already
+
+
+def test_a_viewer_process_that_cannot_start_says_why(env: Any) -> None:
+    with pytest.raises(ViewerProcessError, match="could not start: TypeError"):
+        ViewerProcess.start(env.scene(), no_such_option=1)
+
+
+def test_a_viewer_process_skips_a_bad_batch_and_keeps_running(env: Any) -> None:
+    with ViewerProcess.start(env.scene()) as proc:
+        proc._slot.write(b"not a pickle")  # what a torn read would give it
+        os.write(proc._bell.fileno(), b"\0")
+        _wait(lambda: proc.failures == 1, "the bad batch to be skipped")
+        proc.update(env.poses())
+        _wait(lambda: proc.updates >= 1, "the next good batch to be applied")
+        assert proc.running
 
 
 def test_the_pose_slot_gives_the_newest_batch_once_and_survives_a_writer_that_died() -> None:
@@ -343,3 +364,30 @@ def test_the_pose_slot_gives_the_newest_batch_once_and_survives_a_writer_that_di
     assert _PoseSlot.read(slot.header, slot.data, version)[1] == b"third"
     with pytest.raises(ValueError, match="exceeds 64"):
         slot.write(bytes(65))
+
+
+def test_views_of_one_session_are_capped_and_a_closed_one_frees_its_place(
+    server: _Server,
+) -> None:
+    from contextlib import ExitStack
+
+    def view() -> ClientConnection:
+        return connect(server.ws + "/view/tok", subprotocols=[VISER_SUBPROTOCOL], max_size=None)
+
+    with ExitStack() as stack:
+        first = stack.enter_context(view())
+        for _ in range(MAX_VIEW_CONNECTIONS - 1):
+            stack.enter_context(view())
+        with pytest.raises(InvalidStatus) as over:
+            view()
+        assert over.value.response.status_code == 429
+        first.close()
+        deadline = time.monotonic() + WAIT_S
+        while True:  # the relay notices the close, then the place is free
+            try:
+                with view() as again:
+                    _recv_until(again, lambda m: m.get("name") == "/disco/road")
+                break
+            except InvalidStatus:
+                assert time.monotonic() < deadline, "the closed view's place never freed"
+                time.sleep(0.05)

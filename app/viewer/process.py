@@ -20,7 +20,8 @@ What crosses between the server and the viewer process:
 * **commands** (the goal marker, stop) and the start-up answer (the port, whether the scene has
   goal markers, the view heading) on a small pipe;
 * **counters** the viewer process writes into shared memory (batches applied, browsers
-  connected), which the admin's live list reads without asking.
+  connected, commands or batches that failed and were skipped), which the admin's live list
+  reads without asking.
 
 The viewer's websockets need the server process's secret (:mod:`app.viewer.server`): it is given
 to the child. A viewer process exits when its command pipe closes (the server stopped or died).
@@ -47,6 +48,7 @@ POSES_BYTES = 1 << 16  # room for one pickled pose batch (a task's scene needs a
 READY_TIMEOUT_S = 30.0  # starting viser and building the scene in the child
 STOP_GRACE_S = 3.0  # after "stop", before the child is killed
 COUNTER_PERIOD_S = 0.2  # how often the child refreshes its counters when nothing else happens
+RETRY_S = 0.005  # a batch read while a write was in progress is read again after this
 
 trial_process.preload("app.viewer.server")  # viser, imported once by the fork server
 
@@ -76,9 +78,16 @@ class _PoseSlot:
         h[0] = v + 2
 
     @staticmethod
+    def writing(header: Any) -> bool:
+        """Whether a write is in progress (or its writer stopped half-way)."""
+        return bool(header[0] % 2)
+
+    @staticmethod
     def read(header: Any, data: Any, after: int) -> tuple[int, bytes | None]:
         """``(version, blob)``: the batch if its version is newer than ``after`` (else
-        ``None``); retries while a write is in progress."""
+        ``None``); retries a while if a write is in progress (then ``None``: the caller reads
+        again later). The version check is all the consistency there is (x86's store order
+        keeps it sound; elsewhere a torn batch fails to unpickle and is skipped)."""
         view = memoryview(data).cast("B")
         for _ in range(1000):
             v = header[0]
@@ -107,7 +116,8 @@ def _child(
     counters: Any,
 ) -> None:
     """Start the viewer, answer ``ready``, then apply poses and commands until told to stop
-    or the server's end of the command pipe closes."""
+    or the server's end of a pipe closes. A command or a batch that fails is logged and
+    skipped: the viewer keeps running."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the server's to handle
     try:
         viewer = LiveViewer.start(scene, secret=secret, **options)
@@ -116,30 +126,36 @@ def _child(
         return
     try:
         conn.send(("ready", viewer.port, viewer.has_markers, viewer.heading_deg()))
-        seen = 0
+        seen, pending = 0, False
         while True:
-            ready = wait([conn, bell], timeout=COUNTER_PERIOD_S)
+            ready = wait([conn, bell], timeout=RETRY_S if pending else COUNTER_PERIOD_S)
             if conn in ready:
                 msg = conn.recv()  # EOFError: the server is gone
                 if msg[0] == "stop":
                     return
-                if msg[0] == "goal":
-                    try:
-                        viewer.set_goal(msg[1])
-                    except ValueError:
-                        log.exception("viewer process: goal %r", msg[1])
-            if bell in ready:
-                if not os.read(bell.fileno(), 4096):
-                    return  # the server's end closed
+                _apply(viewer.set_goal, msg[1], counters)
+            if bell in ready and not os.read(bell.fileno(), 4096):
+                return  # the server's end closed
+            if bell in ready or pending:
                 seen, blob = _PoseSlot.read(header, data, seen)
+                pending = blob is None and _PoseSlot.writing(header)
                 if blob is not None:
-                    viewer.update(pickle.loads(blob))
+                    _apply(lambda b: viewer.update(pickle.loads(b)), blob, counters)
             counters[0] = viewer.updates
             counters[1] = viewer.clients
     except (EOFError, OSError):
         pass
     finally:
         viewer.stop()
+
+
+def _apply(fn: Any, arg: Any, counters: Any) -> None:
+    try:
+        fn(arg)
+    except Exception:
+        counters[2] += 1
+        if counters[2] == 1:
+            log.exception("viewer process: a command or pose batch failed")
 
 
 # --- the server's side ------------------------------------------------------------------------
@@ -157,6 +173,7 @@ class ViewerProcess:
         self._counters = counters
         self._lock = threading.Lock()
         self._stopped = False
+        self._freed = False
         self.port = 0
         self.has_markers = False
         self._heading = 0.0
@@ -173,7 +190,7 @@ class ViewerProcess:
         conn, child_conn = ctx.Pipe(duplex=True)
         bell_r, bell_w = ctx.Pipe(duplex=False)
         slot = _PoseSlot(ctx)
-        counters = ctx.RawArray("d", 2)
+        counters = ctx.RawArray("d", 3)  # batches applied, browsers connected, failures
         proc = ctx.Process(
             target=_child,
             args=(scene, options, viewer_secret(), child_conn, bell_r, slot.header, slot.data)
@@ -181,7 +198,12 @@ class ViewerProcess:
             name="viewer",
             daemon=True,
         )
-        proc.start()
+        try:
+            proc.start()
+        except BaseException:
+            for end in (conn, child_conn, bell_r, bell_w):
+                end.close()
+            raise
         child_conn.close()  # the child's ends: its exit is an end of file here
         bell_r.close()
         os.set_blocking(bell_w.fileno(), False)
@@ -207,7 +229,21 @@ class ViewerProcess:
     @property
     def running(self) -> bool:
         """False once stopped or once the child died."""
-        return not self._stopped and self._proc.is_alive()
+        try:
+            return not self._stopped and self._proc.is_alive()
+        except ValueError:  # closed by a concurrent stop()
+            return False
+
+    def request_stop(self) -> None:
+        """Tell the child to stop, without waiting (:meth:`stop` then waits and frees)."""
+        with self._lock:
+            if self._stopped:
+                return
+            self._stopped = True
+            try:
+                self._conn.send(("stop",))
+            except (OSError, ValueError):
+                pass
 
     def update(self, poses: Poses) -> None:
         """Hand ``poses`` to the viewer; never blocks on it (a viewer behind gets the newest)."""
@@ -220,8 +256,8 @@ class ViewerProcess:
                 os.write(self._bell.fileno(), b"\0")
             except BlockingIOError:
                 pass  # rung already and not yet answered: it will read the newest batch
-            except OSError:
-                pass  # the viewer died: ``running`` says so, and the next trial starts one
+            except OSError as exc:  # the viewer died: the caller counts it and starts another
+                raise ViewerProcessError(f"the viewer process is gone ({exc})") from None
 
     def set_goal(self, goal: str | None) -> None:
         """Mark ``goal`` (see :meth:`~app.viewer.scene.SceneView.set_goal`)."""
@@ -229,8 +265,8 @@ class ViewerProcess:
             if not self._stopped:
                 try:
                     self._conn.send(("goal", goal))
-                except OSError:
-                    pass  # the viewer died: ``running`` says so
+                except OSError as exc:
+                    raise ViewerProcessError(f"the viewer process is gone ({exc})") from None
 
     def heading_deg(self) -> float:
         """The view heading the arm's input map follows (fixed for the scene's camera)."""
@@ -247,16 +283,19 @@ class ViewerProcess:
         """Browsers connected to the viewer (as of its last counter refresh)."""
         return int(self._counters[1])
 
+    @property
+    def failures(self) -> int:
+        """Commands and pose batches the viewer skipped because they failed (the first is
+        logged by the viewer process)."""
+        return int(self._counters[2])
+
     def stop(self) -> None:
-        """Stop the viewer and its process (idempotent)."""
+        """Stop the viewer and its process and free the pipes (idempotent)."""
+        self.request_stop()
         with self._lock:
-            if self._stopped:
+            if self._freed:
                 return
-            self._stopped = True
-            try:
-                self._conn.send(("stop",))
-            except (OSError, ValueError):
-                pass
+            self._freed = True
         self._proc.join(STOP_GRACE_S)
         if self._proc.is_alive():
             log.warning("viewer process %s did not exit; killing it", self._proc.pid)
@@ -264,4 +303,11 @@ class ViewerProcess:
             self._proc.join(5)
         self._conn.close()
         self._bell.close()
-        self._proc.close()
+        if self._proc.exitcode is not None:
+            self._proc.close()
+
+    def __enter__(self) -> ViewerProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -20,7 +20,6 @@ proxies) set by :func:`uvicorn_config`.
 
 from __future__ import annotations
 
-import gc
 import logging
 import re
 import socket
@@ -54,7 +53,7 @@ from app.http_limits import (
 from app.input.websocket import input_router
 from app.live import LiveManager
 from app.proxy import viser_proxy_router
-from policies.realtime import shorten_switch_interval
+from policies.realtime import freeze_heap, shorten_switch_interval
 from study.db import database_url, transaction
 from study.errors import (
     AnswerError,
@@ -549,15 +548,6 @@ def warm_up(loop_process: bool = True) -> None:
         threading.Thread(target=start_fork_server, name="fork-server", daemon=True).start()
     else:
         import policies.copilots  # noqa: F401  (torch)
-
-
-def freeze_heap() -> None:
-    """Collect once, then move every object alive now (torch, MuJoCo, viser, the imports) to
-    the collector's permanent generation: a full collection then walks only what trials and
-    requests allocate. Measured with ``disco bench web``: full collections of the warmed-up
-    heap were the worst stalls of the 10 Hz loop (docs/history.md, "The live loop")."""
-    gc.collect()
-    gc.freeze()
 
 
 def display_host(host: str) -> str:

@@ -17,6 +17,7 @@ of which plan plays at each frame (:mod:`policies.copilots`).
 
 from __future__ import annotations
 
+import gc
 import os
 import sys
 import threading
@@ -112,6 +113,18 @@ process whose loop runs at normal priority, where the frame sender or the planne
 preempted by other programs while holding the lock the loop needs when it wakes
 (docs/architecture.md, "Real-time design"). Not for a control loop on a server thread
 (``--no-loop-process``), which fares worse with it (docs/history.md, "The live loop")."""
+
+
+def freeze_heap() -> None:
+    """Collect once, then move every object alive now (torch, MuJoCo, viser, the imports, a
+    built copilot) to the collector's permanent generation: a full collection then walks only
+    what is allocated later. A full collection of a warmed-up heap holds the interpreter lock
+    throughout, and was the worst stall of a 10 Hz loop waiting for it (docs/history.md, "The
+    live loop"). Used by the web server after start-up, by the fork server of the trial and
+    viewer processes (so that children share its pages), and by a trial process once its
+    copilot and simulator are built."""
+    gc.collect()
+    gc.freeze()
 
 
 def shorten_switch_interval() -> None:

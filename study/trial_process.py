@@ -44,7 +44,12 @@ from typing import Any
 
 import numpy as np
 
-from policies.realtime import raise_loop_priority, raise_priority, shorten_switch_interval
+from policies.realtime import (
+    freeze_heap,
+    raise_loop_priority,
+    raise_priority,
+    shorten_switch_interval,
+)
 from study.errors import CopilotUnavailableError
 from study.runner import (
     CopilotFrame,
@@ -279,6 +284,9 @@ def _child(plan: TrialPlan, array: Any, dim: int, conn: Any, go: Any, abort: Any
         has_poses = hasattr(env, "poses")
         if has_poses:
             env.poses()  # builds and caches the scene now, not at frame 0
+        # what the build made (the copilot's network, the simulator) is never garbage: keep a
+        # full collection during the trial from walking it while holding the lock the loop needs
+        freeze_heap()
         out.put(("ready", None))
         message = go.recv()
         if message is None:  # the parent called it off

@@ -27,7 +27,7 @@ from policies.realtime import realtime_allowed
 
 GIB = 1 << 30
 
-CORES_PER_SLOT: float = 0.25
+CORES_PER_SLOT: float = 0.375
 """CPU cores one live slot is given when the control loops run at normal priority (no root, no
 ``CAP_SYS_NICE``, or ``--loop-priority 0``): its trial process (control loop, simulator step,
 copilot plans — DiSCo planning every frame), its viewer process, and its input and polls in the
@@ -35,7 +35,7 @@ server process, with the headroom a 10 Hz loop needs to wake on time among the o
 — more than those use on average, which is why it is calibrated on where the targets held
 rather than summed."""
 
-CORES_PER_SLOT_REALTIME: float = 0.15
+CORES_PER_SLOT_REALTIME: float = 0.1875
 """The same with the loops under ``SCHED_FIFO``: a loop then preempts everything else when it
 wakes, so a slot needs less headroom."""
 
@@ -85,7 +85,7 @@ def machine_max_live(resources: Resources | None = None) -> int:
     r = resources or machine_resources()
     per_slot = CORES_PER_SLOT_REALTIME if r.realtime else CORES_PER_SLOT
     fit = (r.cores - SERVER_CORES) / per_slot
-    n = min(math.floor(fit + 1e-9), SERVER_MAX_LIVE)  # 1.5 / 0.15 is 10, whatever the rounding
+    n = min(math.floor(fit + 1e-9), SERVER_MAX_LIVE)  # a whole number stays whole, rounded
     if r.memory_bytes is not None:
         n = min(n, (r.memory_bytes - SERVER_MEMORY) // MEMORY_PER_SLOT)
     return max(1, int(n))

@@ -200,8 +200,8 @@ def test_never_more_trials_in_flight_than_slots(max_live: int) -> None:
 def test_the_default_is_the_scarcer_of_cores_and_memory() -> None:
     plenty = 1000 * GIB
     # the 2-core machine of docs/performance.md: the largest N that met its targets every time
-    assert machine_max_live(Resources(cores=2.0, memory_bytes=plenty)) == 6
-    assert machine_max_live(Resources(cores=2.0, memory_bytes=plenty, realtime=True)) == 10
+    assert machine_max_live(Resources(cores=2.0, memory_bytes=plenty)) == 4
+    assert machine_max_live(Resources(cores=2.0, memory_bytes=plenty, realtime=True)) == 8
     cores = SERVER_CORES + 3 * CORES_PER_SLOT
     assert machine_max_live(Resources(cores=cores, memory_bytes=plenty)) == 3
     mem = SERVER_MEMORY + 2 * MEMORY_PER_SLOT + MEMORY_PER_SLOT // 2

@@ -193,8 +193,16 @@ class ViewerProcess:
         counters = ctx.RawArray("d", 3)  # batches applied, browsers connected, failures
         proc = ctx.Process(
             target=_child,
-            args=(scene, options, viewer_secret(), child_conn, bell_r, slot.header, slot.data)
-            + (counters,),
+            args=(
+                scene,
+                options,
+                viewer_secret(),
+                child_conn,
+                bell_r,
+                slot.header,
+                slot.data,
+                counters,
+            ),
             name="viewer",
             daemon=True,
         )
@@ -207,7 +215,7 @@ class ViewerProcess:
         child_conn.close()  # the child's ends: its exit is an end of file here
         bell_r.close()
         os.set_blocking(bell_w.fileno(), False)
-        self = cls(proc, conn, bell_w, slot, counters)
+        viewer = cls(proc, conn, bell_w, slot, counters)
         try:
             if not conn.poll(timeout_s):
                 raise ViewerProcessError(f"the viewer process was not ready within {timeout_s:g} s")
@@ -215,16 +223,16 @@ class ViewerProcess:
         except (EOFError, OSError):
             proc.join(2)
             code = proc.exitcode
-            self.stop()
+            viewer.stop()
             raise ViewerProcessError(f"the viewer process exited with code {code}") from None
         except BaseException:
-            self.stop()
+            viewer.stop()
             raise
         if msg[0] != "ready":
-            self.stop()
+            viewer.stop()
             raise ViewerProcessError(f"the viewer could not start: {msg[1]}")
-        _, self.port, self.has_markers, self._heading = msg
-        return self
+        _, viewer.port, viewer.has_markers, viewer._heading = msg
+        return viewer
 
     @property
     def running(self) -> bool:

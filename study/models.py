@@ -326,3 +326,149 @@ class RunnerLease(Base):
     renewed_at: Mapped[datetime] = mapped_column(UTCDateTime)
     expires_at: Mapped[datetime] = mapped_column(UTCDateTime)
     stopped_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+
+
+# ------------------------------------------------------------------ demonstrations and policies
+DEMO_SOURCES: tuple[str, ...] = ("browser", "expert", "import")
+DEMO_EPISODE_STATUSES: tuple[str, ...] = ("kept", "discarded")
+JOB_STATUSES: tuple[str, ...] = ("queued", "running", "completed", "failed", "cancelled")
+EVALUATION_STATUSES: tuple[str, ...] = ("pending", "running", "done", "failed", "skipped")
+
+
+class DemoSet(Base):
+    """A set of demonstrations of one task: recorded in the browser, by the scripted expert, or
+    imported. ``episodes_per_goal`` is the recording target per goal; ``noise`` the std of the
+    Gaussian noise added to the executed action (the stored label stays the demonstrator's);
+    ``seed`` the first start's seed (episode ``n`` of the set starts from ``seed + n``, counted
+    by ``next_seed``, so every attempt has a start of its own)."""
+
+    __tablename__ = "demo_set"
+    __table_args__ = (CheckConstraint(_in("source", DEMO_SOURCES), name="source"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(120), unique=True)
+    task: Mapped[str] = mapped_column(String(40))
+    source: Mapped[str] = mapped_column(String(20), default="browser")
+    episodes_per_goal: Mapped[int] = mapped_column(Integer)
+    time_limit_s: Mapped[float] = mapped_column(Float)
+    noise: Mapped[float] = mapped_column(Float, default=0.0)
+    seed: Mapped[int] = mapped_column(BigInteger, default=0)
+    next_seed: Mapped[int] = mapped_column(Integer, default=0)
+    meta: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    code_version: Mapped[str] = mapped_column(String(80))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Demonstrator(Base):
+    """Someone who records into a demo set through a link: a code and the hash of the token."""
+
+    __tablename__ = "demonstrator"
+    __table_args__ = (UniqueConstraint("set_id", "code"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    set_id: Mapped[int] = mapped_column(ForeignKey("demo_set.id", ondelete="CASCADE"), index=True)
+    code: Mapped[str] = mapped_column(String(40))
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class DemoEpisode(Base):
+    """One recorded episode of a set, committed when it ended (with its frames, in
+    :class:`DemoFrames`). ``status``: ``kept`` (goes into training and exports) or
+    ``discarded``; a successful episode is kept unless the demonstrator discards it."""
+
+    __tablename__ = "demo_episode"
+    __table_args__ = (
+        UniqueConstraint("set_id", "index"),
+        CheckConstraint(_in("status", DEMO_EPISODE_STATUSES), name="status"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    set_id: Mapped[int] = mapped_column(ForeignKey("demo_set.id", ondelete="CASCADE"), index=True)
+    demonstrator_id: Mapped[int | None] = mapped_column(
+        ForeignKey("demonstrator.id", ondelete="SET NULL")
+    )
+    index: Mapped[int] = mapped_column(Integer)
+    goal: Mapped[str] = mapped_column(String(40))
+    seed: Mapped[int] = mapped_column(BigInteger)
+    status: Mapped[str] = mapped_column(String(20))
+    outcome: Mapped[str | None] = mapped_column(String(20))
+    time_s: Mapped[float | None] = mapped_column(Float)
+    n_frames: Mapped[int] = mapped_column(Integer)
+    metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    ended_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class DemoFrames(Base):
+    """All frames of one demo episode as one blob, in a trial trajectory's format
+    (:mod:`study.trajectory`): observation, raw device input, executed action, timing."""
+
+    __tablename__ = "demo_frames"
+
+    episode_id: Mapped[int] = mapped_column(
+        ForeignKey("demo_episode.id", ondelete="CASCADE"), primary_key=True
+    )
+    encoding: Mapped[str] = mapped_column(String(20))
+    n_frames: Mapped[int] = mapped_column(Integer)
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class PolicyCheckpoint(Base):
+    """A registered checkpoint: a policy file in the registry folder (or a shipped one) with
+    where it came from and, once run, its automatic evaluation."""
+
+    __tablename__ = "policy_checkpoint"
+    __table_args__ = (
+        CheckConstraint(_in("evaluation_status", EVALUATION_STATUSES), name="evaluation_status"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(120), unique=True)
+    task: Mapped[str] = mapped_column(String(40))
+    kind: Mapped[str] = mapped_column(String(20))  # diffusion | state-based
+    path: Mapped[str] = mapped_column(Text)
+    sha256: Mapped[str] = mapped_column(String(64), index=True)
+    source: Mapped[str] = mapped_column(String(20))  # shipped | trained | file
+    dataset: Mapped[str | None] = mapped_column(Text)
+    dataset_sha256: Mapped[str | None] = mapped_column(String(64))
+    recipe: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    final_loss: Mapped[float | None] = mapped_column(Float)
+    code_version: Mapped[str | None] = mapped_column(String(80))
+    libraries: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    evaluation_status: Mapped[str] = mapped_column(String(20), default="pending")
+    evaluation: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class TrainingJob(Base):
+    """A training run of a policy on a demo set (or a dataset folder), in its own process.
+
+    ``recipe``: steps, seed, policy kind and config overrides; ``step`` / ``loss_log``: progress
+    (``[[step, loss], …]``); ``state_path``: the resumable state (weights, EMA, optimizer, random
+    state) written every few hundred steps; ``runner``: the lease of the server that runs it."""
+
+    __tablename__ = "training_job"
+    __table_args__ = (CheckConstraint(_in("status", JOB_STATUSES), name="status"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    task: Mapped[str] = mapped_column(String(40))
+    set_id: Mapped[int | None] = mapped_column(ForeignKey("demo_set.id", ondelete="SET NULL"))
+    dataset: Mapped[str] = mapped_column(Text)
+    recipe: Mapped[dict[str, Any]] = mapped_column(JSON)
+    status: Mapped[str] = mapped_column(String(20), default="queued")
+    step: Mapped[int] = mapped_column(Integer, default=0)
+    total_steps: Mapped[int] = mapped_column(Integer)
+    loss_log: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    paused_s: Mapped[float] = mapped_column(Float, default=0.0)
+    error: Mapped[str | None] = mapped_column(Text)
+    state_path: Mapped[str | None] = mapped_column(Text)
+    checkpoint_id: Mapped[int | None] = mapped_column(
+        ForeignKey("policy_checkpoint.id", ondelete="SET NULL")
+    )
+    runner: Mapped[str | None] = mapped_column(String(120))
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime)

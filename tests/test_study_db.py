@@ -30,7 +30,7 @@ from study.db import (
     upgrade,
 )
 from study.errors import DatabaseError
-from study.models import Base, Event, Participant, Study, StudySession, Trial
+from study.models import Base, DemoSet, Event, Participant, Study, StudySession, Trial
 from study.session.flow import Flow
 from study.store import add_participant, create_study
 from study.testing import quick_study
@@ -47,7 +47,14 @@ TABLES = {
     "demographic_answer",
     "event",
     "runner_lease",
+    "demo_set",
+    "demonstrator",
+    "demo_episode",
+    "demo_frames",
+    "policy_checkpoint",
+    "training_job",
 }
+DEMO_TABLES = {t for t in TABLES if t.startswith(("demo_", "demonstrator", "policy_", "training_"))}
 
 
 def _url(tmp_path: Path, name: str = "study.db") -> str:
@@ -72,7 +79,7 @@ def test_each_migration_goes_up_and_down_and_keeps_the_data(db_url: str) -> None
     assert upgrade(engine, "0001") == "0001"
     assert "runner_lease" not in inspect(engine).get_table_names()
     study_id = create_study(engine, quick_study())
-    assert upgrade(engine) == head_revision() == "0002"
+    assert upgrade(engine, "0002") == "0002"
     assert "runner_lease" in inspect(engine).get_table_names()
     assert "ix_trial_status" in {ix["name"] for ix in inspect(engine).get_indexes("trial")}
     assert downgrade(engine, "0001") == "0001"
@@ -80,6 +87,22 @@ def test_each_migration_goes_up_and_down_and_keeps_the_data(db_url: str) -> None
     assert "ix_trial_status" not in {ix["name"] for ix in inspect(engine).get_indexes("trial")}
     with transaction(engine) as db:
         assert db.get(Study, study_id) is not None  # 0002 down kept the 0001 data
+    assert upgrade(engine) == head_revision() == "0003"
+    assert DEMO_TABLES <= set(inspect(engine).get_table_names())
+    with transaction(engine) as db:
+        db.add(
+            DemoSet(
+                name="s",
+                task="block-choice",
+                episodes_per_goal=1,
+                time_limit_s=20.0,
+                code_version="x",
+            )
+        )
+    assert downgrade(engine, "0002") == "0002"
+    assert DEMO_TABLES & set(inspect(engine).get_table_names()) == set()
+    with transaction(engine) as db:
+        assert db.get(Study, study_id) is not None  # 0003 down kept the older data
     assert downgrade(engine, "base") == "base"
     assert upgrade(engine) == head_revision()
     check_database(engine)

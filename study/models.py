@@ -332,6 +332,7 @@ class RunnerLease(Base):
 DEMO_SOURCES: tuple[str, ...] = ("browser", "expert", "import")
 DEMO_EPISODE_STATUSES: tuple[str, ...] = ("kept", "discarded")
 JOB_STATUSES: tuple[str, ...] = ("queued", "running", "completed", "failed", "cancelled")
+JOB_KINDS: tuple[str, ...] = ("train", "evaluate")
 EVALUATION_STATUSES: tuple[str, ...] = ("pending", "running", "done", "failed", "skipped")
 
 
@@ -442,16 +443,21 @@ class PolicyCheckpoint(Base):
 
 
 class TrainingJob(Base):
-    """A training run of a policy on a demo set (or a dataset folder), in its own process.
+    """A background job in its own low-priority process: ``train`` a policy on a demo set (or a
+    dataset folder), or ``evaluate`` a registered checkpoint (``checkpoint_id``).
 
     ``recipe``: steps, seed, policy kind and config overrides; ``step`` / ``loss_log``: progress
     (``[[step, loss], …]``); ``state_path``: the resumable state (weights, EMA, optimizer, random
     state) written every few hundred steps; ``runner``: the lease of the server that runs it."""
 
     __tablename__ = "training_job"
-    __table_args__ = (CheckConstraint(_in("status", JOB_STATUSES), name="status"),)
+    __table_args__ = (
+        CheckConstraint(_in("status", JOB_STATUSES), name="status"),
+        CheckConstraint(_in("kind", JOB_KINDS), name="kind"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(20), default="train")
     task: Mapped[str] = mapped_column(String(40))
     set_id: Mapped[int | None] = mapped_column(ForeignKey("demo_set.id", ondelete="SET NULL"))
     dataset: Mapped[str] = mapped_column(Text)

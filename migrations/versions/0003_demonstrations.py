@@ -72,9 +72,7 @@ def upgrade() -> None:
         sa.Column("metrics", sa.JSON(), nullable=False),
         sa.Column("started_at", sa.DateTime(), nullable=True),
         sa.Column("ended_at", sa.DateTime(), nullable=False),
-        sa.CheckConstraint(
-            "status IN ('kept', 'discarded')", name=op.f("ck_demo_episode_status")
-        ),
+        sa.CheckConstraint("status IN ('kept', 'discarded')", name=op.f("ck_demo_episode_status")),
         sa.ForeignKeyConstraint(
             ["demonstrator_id"],
             ["demonstrator.id"],
@@ -136,6 +134,7 @@ def upgrade() -> None:
     op.create_table(
         "training_job",
         sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("kind", sa.String(length=20), nullable=False),
         sa.Column("task", sa.String(length=40), nullable=False),
         sa.Column("set_id", sa.Integer(), nullable=True),
         sa.Column("dataset", sa.Text(), nullable=False),
@@ -158,6 +157,7 @@ def upgrade() -> None:
             "status IN ('queued', 'running', 'completed', 'failed', 'cancelled')",
             name=op.f("ck_training_job_status"),
         ),
+        sa.CheckConstraint("kind IN ('train', 'evaluate')", name=op.f("ck_training_job_kind")),
         sa.ForeignKeyConstraint(
             ["checkpoint_id"],
             ["policy_checkpoint.id"],

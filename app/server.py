@@ -122,6 +122,7 @@ class DiscoServer:
     templates: Jinja2Templates = field(
         default_factory=lambda: Jinja2Templates(directory=str(TEMPLATES_DIR))
     )
+    demos: Any = None  # app.demo_live.DemoManager: the demonstrators' stations
     jobs: Any = None  # app.admin.bot_jobs.BotJobs
     replays: Any = None  # app.replay.ReplayManager
 
@@ -149,7 +150,24 @@ class DiscoServer:
             port = self.replays.port_for(token)
             if port is not None:
                 return port
-        return self.manager.viewer_port_for(token)
+        port = self.manager.viewer_port_for(token)
+        if port is None and self.demos is not None:
+            port = self.demos.viewer_port_for(token)
+        return port
+
+    def channel_for(self, token: str) -> Any:
+        """The input channel behind ``/input/{token}``: a participant's or a demonstrator's
+        (``None`` refuses the socket)."""
+        channel = self.manager.channel_for(token)
+        if channel is None and self.demos is not None:
+            channel = self.demos.channel_for(token)
+        return channel
+
+    def trials_live(self) -> bool:
+        """A trial or a demonstration episode is counting down or running on this server."""
+        if any(live.busy for live in self.manager.sessions()):
+            return True
+        return self.demos is not None and self.demos.busy()
 
     def view_url(self, request: Request, token: str) -> str:
         """Where the participant page loads the viewer from (the view origin)."""
@@ -196,8 +214,17 @@ def build_server(settings: ServerSettings) -> DiscoServer:
         admission_note=admission_note,
     )
     from app.admin.bot_jobs import BotJobs
+    from app.demo_live import DemoManager
     from app.replay import ReplayManager
 
+    server.demos = DemoManager(
+        engine,
+        admission=manager.admission,
+        countdown_s=settings.countdown_s,
+        grace_s=settings.input_grace_s,
+        loop_process=settings.loop_process,
+        loop_priority=settings.loop_priority,
+    )
     server.jobs = BotJobs(url)
     server.replays = ReplayManager(engine)
     return server
@@ -230,6 +257,7 @@ def resolve_max_live(settings: ServerSettings) -> tuple[int, str]:
 def create_app(server: DiscoServer) -> FastAPI:
     """The FastAPI application over ``server`` (routes, static files, error pages, guards)."""
     from app.admin.routers import admin_api_router, admin_router, auth_router
+    from app.routes_demonstrator import demonstrator_router
     from app.routes_participant import participant_router
 
     @asynccontextmanager
@@ -239,6 +267,8 @@ def create_app(server: DiscoServer) -> FastAPI:
             lease.start(on_renew=server.after_renewal)
         yield
         server.manager.shutdown()
+        if server.demos is not None:
+            server.demos.shutdown()
         if server.jobs is not None:
             server.jobs.shutdown()
         if server.replays is not None:
@@ -260,10 +290,11 @@ def create_app(server: DiscoServer) -> FastAPI:
     )
     app.state.disco = server
     app.include_router(participant_router())
+    app.include_router(demonstrator_router())
     app.include_router(auth_router())
     app.include_router(admin_router())
     app.include_router(admin_api_router())
-    app.include_router(input_router(server.manager.channel_for))
+    app.include_router(input_router(server.channel_for))
     app.include_router(viser_proxy_router(server.view_port_for))
     app.mount("/static", StaticFiles(directory=str(STATIC_DIR)), name="static")
 

@@ -6,7 +6,11 @@ The paper's model, applied each frame in this order:
    ``delay_frames`` frames earlier (the earliest one available during the first frames);
 2. *negation*: then, with probability ``negate_prob``, one element chosen uniformly is negated;
 3. *broken pedal*: then, with probability ``pedal_zero_prob``, element ``pedal_index`` (the
-   throttle of the intersection task) is set to 0.
+   throttle of the intersection task) is set to 0;
+4. *noise*: then, with ``noise_std > 0``, Gaussian noise of that std is added and the result
+   clipped to [-1, 1]. Studies never set it; a demonstration set does (executed-action noise for
+   state diversity, as ``disco demos --noise`` gives the scripted expert), drawn from a stream of
+   its own so the steps above are the same with or without it.
 
 Presets: ``paper`` (0.95 / 3 frames, 0.5, no pedal), ``broken-pedal`` (pedal zeroed with
 p = 0.85 only) and ``none``. The model is stateful (it keeps the last raw actions) and seeded per
@@ -24,6 +28,7 @@ import numpy as np
 CorruptionKind = Literal["none", "paper", "broken-pedal"]
 CORRUPTION_KINDS: tuple[str, ...] = get_args(CorruptionKind)
 _BLOCK = 256  # frames of random numbers drawn at a time per episode
+NOISE_STREAM = 0xD3  # the noise's generator: SeedSequence([seed, NOISE_STREAM])
 
 
 class CorruptionConfigError(ValueError):
@@ -40,6 +45,7 @@ class CorruptionConfig:
     negate_prob: float = 0.5
     pedal_index: int = 1
     pedal_zero_prob: float = 0.0
+    noise_std: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("delay_prob", "negate_prob", "pedal_zero_prob"):
@@ -49,6 +55,10 @@ class CorruptionConfig:
         if self.delay_frames < 0:
             raise CorruptionConfigError(
                 f"corruption.delay_frames must be >= 0, got {self.delay_frames}"
+            )
+        if not 0.0 <= self.noise_std <= 1.0:
+            raise CorruptionConfigError(
+                f"corruption.noise_std must be in [0, 1], got {self.noise_std}"
             )
         if self.pedal_index < 0:
             raise CorruptionConfigError(
@@ -87,6 +97,11 @@ class Corruptor:
         self.dim = dim
         self.n = len(seeds)
         self._rngs = [np.random.default_rng(int(s)) for s in seeds]
+        self._noise_rngs = (
+            [np.random.default_rng(np.random.SeedSequence([int(s), NOISE_STREAM])) for s in seeds]
+            if config.noise_std > 0
+            else []
+        )
         self._history = np.zeros((self.n, config.delay_frames + 1, dim))
         self._frames = 0
         self._draws = np.zeros((self.n, _BLOCK, 4))
@@ -120,4 +135,7 @@ class Corruptor:
         out[rows, which[rows]] *= -1.0
         if cfg.pedal_zero_prob > 0:
             out[u[:, 3] < cfg.pedal_zero_prob, cfg.pedal_index] = 0.0
+        if self._noise_rngs:
+            noise = np.stack([rng.normal(0.0, cfg.noise_std, self.dim) for rng in self._noise_rngs])
+            out = np.clip(out + noise, -1.0, 1.0)
         return out

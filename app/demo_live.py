@@ -98,6 +98,10 @@ class DemoStation:
     control: TrialControl | None = None
     thread: threading.Thread | None = None
     last: LastEpisode | None = None
+    plan: TrialPlan | None = None  # the episode in flight's (or the last one's)
+    # (frame, observation after it) of the episode in flight: what a scripted driver of the
+    # page's fake gamepad acts on (app.bench_demos); one reference, replaced each frame
+    last_obs: tuple[int, Any] | None = None
     preview_key: tuple | None = None
     last_active: float = field(default_factory=time.monotonic)
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -298,7 +302,8 @@ class DemoManager:
                     countdown_until=time.monotonic() + self.countdown_s,
                 )
                 control = TrialControl()
-                station.run, station.control = run, control
+                station.last_obs = None
+                station.run, station.control, station.plan = run, control, plan
                 station.thread = threading.Thread(
                     target=self._thread,
                     args=(station, run, control, plan),
@@ -379,6 +384,7 @@ class DemoManager:
                 run.late_frames += gap > slow
             run.last_frame = now
             run.frames += 1
+            station.last_obs = (frame, obs)
             current = station.viewer
             if viewer is None or current is None or not current.running:
                 return

@@ -68,6 +68,7 @@ class ReplayData:
     poses: list[Poses]
     max_obs_error: float
     diverged_at: int | None  # first frame whose observation differs from the stored one
+    kind: str = "trial"  # trial | demo (then trial_id is the episode's id, study_id the set's)
 
     @property
     def summary(self) -> dict[str, Any]:
@@ -87,6 +88,7 @@ class ReplayData:
             "n_poses": len(self.poses),
             "max_obs_error": self.max_obs_error,
             "diverged_at": self.diverged_at,
+            "kind": self.kind,
         }
 
 
@@ -132,6 +134,42 @@ def load_replay(engine: Engine, trial_id: int, study_id: int | None = None) -> R
         }
         seed = int(t.seed)
         time_limit = float(cfg.time_limit_s or facts["time_limit_s"])
+    return _resimulate(info, frames, seed, time_limit)
+
+
+def load_demo_replay(engine: Engine, episode_id: int, set_id: int | None = None) -> ReplayData:
+    """Read demo episode ``episode_id`` (of set ``set_id`` when given) and re-simulate it, as
+    :func:`load_replay` does a trial (an episode's seed is its plan's, like a trial's)."""
+    from sim.tasks import task_spec
+    from study.demo_sets import episode_frames, set_info
+    from study.models import Demonstrator
+
+    ep, frames = episode_frames(engine, episode_id)
+    if set_id is not None and ep.set_id != set_id:
+        raise NotFoundError(f"episode {episode_id} is not in demo set {set_id}")
+    info_set = set_info(engine, ep.set_id)
+    with transaction(engine) as db:
+        who = db.get(Demonstrator, ep.demonstrator_id) if ep.demonstrator_id else None
+        code = who.code if who is not None else info_set.source
+    info = {
+        "trial_id": ep.id,
+        "study_id": ep.set_id,
+        "task": info_set.task,
+        "goal": ep.goal,
+        "participant": code,
+        "condition": f"demo set {info_set.name}",
+        "is_practice": False,
+        "status": ep.status,
+        "outcome": ep.outcome,
+        "control_dt": float(task_spec(info_set.task).control_dt),
+        "kind": "demo",
+    }
+    return _resimulate(info, frames, int(ep.seed), info_set.time_limit_s)
+
+
+def _resimulate(info: dict[str, Any], frames: Frames, seed: int, time_limit: float) -> ReplayData:
+    """Reset the task's environment with the seed and step it with the stored executed actions,
+    checking every observation against the stored one."""
     env = make_trial_env(info["task"], time_limit)
     try:
         obs, _ = env.reset(seed=trial_seeds(seed).env, options={"goal": info["goal"]})
@@ -149,7 +187,11 @@ def load_replay(engine: Engine, trial_id: int, study_id: int | None = None) -> R
         env.close()
     if diverged is not None:
         log.warning(
-            "replay of trial %s diverges from frame %s (max %.3g)", trial_id, diverged, worst
+            "replay of %s %s diverges from frame %s (max %.3g)",
+            info.get("kind", "trial"),
+            info["trial_id"],
+            diverged,
+            worst,
         )
     return ReplayData(
         **info,
@@ -178,8 +220,9 @@ class Replay:
         d = data
         # the code, label and goal are the study's text, not ours: md_text shows them literally
         # (viser renders raw HTML in markdown)
+        what = "Episode" if d.kind == "demo" else "Trial"
         self.title = gui.add_markdown(
-            f"**Trial {d.trial_id}** · {md_text(d.participant)} · {md_text(d.condition)} · "
+            f"**{what} {d.trial_id}** · {md_text(d.participant)} · {md_text(d.condition)} · "
             f"goal *{md_text(d.goal)}* · {md_text(d.outcome or d.status)}"
         )
         if d.diverged_at is not None:
@@ -299,17 +342,20 @@ class ReplayManager:
     _by_token: dict[str, Replay] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
-    def open(self, trial_id: int, study_id: int | None = None) -> Replay:
-        """The replay of ``trial_id`` (reusing an open one), re-simulated on first use."""
+    def open(self, trial_id: int, study_id: int | None = None, kind: str = "trial") -> Replay:
+        """The replay of ``trial_id`` (reusing an open one), re-simulated on first use.
+        ``kind="demo"``: a demo episode (``study_id``: its set)."""
         self.reap()
+        what = "demo set" if kind == "demo" else "study"
         with self._lock:
             for r in self._by_token.values():
-                if r.data.trial_id == trial_id and r.running:
+                if r.data.kind == kind and r.data.trial_id == trial_id and r.running:
                     if study_id is not None and r.data.study_id != study_id:
-                        raise NotFoundError(f"trial {trial_id} is not in study {study_id}")
+                        raise NotFoundError(f"{kind} {trial_id} is not in {what} {study_id}")
                     r.last_active = time.monotonic()
                     return r
-        replay = Replay.open(load_replay(self.engine, trial_id, study_id), **self.viewer_options)
+        load = load_demo_replay if kind == "demo" else load_replay
+        replay = Replay.open(load(self.engine, trial_id, study_id), **self.viewer_options)
         with self._lock:
             self._by_token[replay.token] = replay
             extra = sorted(self._by_token.values(), key=lambda r: r.last_active)

@@ -130,6 +130,41 @@ def action_for(action_dim: int, sample: InputSample | None, heading_deg: float =
     raise ValueError(f"no input map for a {action_dim}-D action (known: 2 car, 7 arm)")
 
 
+def _undz(a: float, dead: float) -> float:
+    """The stick position that :func:`_dz` maps to ``a`` (0 for 0)."""
+    if a == 0.0:
+        return 0.0
+    return math.copysign(dead + abs(a) * (1.0 - dead), a)
+
+
+def gamepad_state_for(
+    action: np.ndarray, heading_deg: float = 0.0
+) -> tuple[list[float], list[float]]:
+    """The standard-gamepad ``(axes, buttons)`` whose action (:func:`action_for`, with the
+    view heading ``heading_deg`` for the arm) is ``action``: the inverse of the gamepad map,
+    with analogue values on the D-pad and trigger buttons. What a scripted expert's fake
+    gamepad sends to record demonstrations through the browser (``disco bench demos``)."""
+    a = sanitize_action(action, len(np.atleast_1d(action)))
+    d = GAMEPAD_DEADZONE
+    axes = [0.0, 0.0, 0.0, 0.0]
+    buttons = [0.0] * 17
+    if len(a) == 2:
+        axes[0] = -_undz(float(a[0]), d)
+        axes[3] = -_undz(float(a[1]), d)
+        return axes, buttons
+    if len(a) != 7:
+        raise ValueError(f"no gamepad map for a {len(a)}-D action (known: 2 car, 7 arm)")
+    v = view_to_world(a, -heading_deg) if heading_deg else a
+    axes[1] = -_undz(float(v[0]), d)
+    axes[0] = -_undz(float(v[1]), d)
+    axes[3] = -_undz(float(v[2]), d)
+    axes[2] = -_undz(float(v[5]), d)
+    buttons[15], buttons[14] = max(float(v[3]), 0.0), max(-float(v[3]), 0.0)
+    buttons[13], buttons[12] = max(float(v[4]), 0.0), max(-float(v[4]), 0.0)
+    buttons[7], buttons[6] = max(float(v[6]), 0.0), max(-float(v[6]), 0.0)
+    return axes, buttons
+
+
 def held_bits(sample: InputSample | None) -> int:
     """Buttons held (value > 0.5) as a bit mask: bit i = button i."""
     if sample is None:

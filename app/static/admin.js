@@ -1,4 +1,4 @@
-/* disco-study admin pages: copy buttons for participant links; live-session table updates. */
+/* disco-study admin pages: copy buttons for links, confirmations, live-session table updates. */
 (function () {
   "use strict";
 
@@ -26,6 +26,13 @@
       ta.remove();
     }
   }
+
+  // buttons that destroy something ask first (data-confirm holds the question)
+  document.querySelectorAll("button[data-confirm]").forEach(function (btn) {
+    btn.addEventListener("click", function (ev) {
+      if (!window.confirm(btn.dataset.confirm)) ev.preventDefault();
+    });
+  });
 
   // live sessions: refresh the numbers once a second without touching the forms
   const tbody = document.getElementById("live-rows");

@@ -102,7 +102,9 @@ class ExpertPad:
         axes, buttons = gamepad_state_for(action, self._heading)
         state = (tuple(round(a, 4) for a in axes), tuple(round(b, 4) for b in buttons))
         if state != self._state:
-            self.page.evaluate("s => { window.__pad = s; }", {"axes": state[0], "buttons": state[1]})
+            self.page.evaluate(
+                "s => { window.__pad = s; }", {"axes": state[0], "buttons": state[1]}
+            )
             self._state = state
 
     def _begin_episode(self, station: Any) -> None:
@@ -241,9 +243,11 @@ def record_demos_in_browser(
     problems = browser_problems()
     if problems:
         raise BenchDemosError("; ".join(problems))
-    tmp = Path(database_url.removeprefix("sqlite:///")).parent if database_url.startswith(
-        "sqlite:///"
-    ) else Path(".")
+    tmp = (
+        Path(database_url.removeprefix("sqlite:///")).parent
+        if database_url.startswith("sqlite:///")
+        else Path(".")
+    )
     app = InProcessServer(
         database_url=database_url,
         admin_password="bench-demos",
@@ -255,14 +259,22 @@ def record_demos_in_browser(
         engine = app.server.engine
         name = set_name or f"{task}-browser-{int(time.time())}"
         set_id = create_demo_set(
-            engine, name=name, task=task, episodes_per_goal=episodes_per_goal, noise=noise, seed=seed
+            engine,
+            name=name,
+            task=task,
+            episodes_per_goal=episodes_per_goal,
+            noise=noise,
+            seed=seed,
         )
         tokens = [add_demonstrator(engine, set_id).token for _ in range(demonstrators)]
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=chromium_path(), args=list(CHROMIUM_ARGS))
             try:
                 pages = open_pages(browser, app.base, tokens)
-                pads = [ExpertPad(page, token, app.server) for page, token in zip(pages, tokens)]
+                pads = [
+                    ExpertPad(page, token, app.server)
+                    for page, token in zip(pages, tokens, strict=True)
+                ]
                 t0 = time.monotonic()
                 drive(pads, set_id, app.server, timeout_s)
                 wall = time.monotonic() - t0

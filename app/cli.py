@@ -308,6 +308,46 @@ def bench_web(
     _emit(out, as_json)
 
 
+@bench_app.command("demos")
+def bench_demos(
+    task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],
+    episodes_per_goal: Annotated[int, typer.Option(min=1, help="kept episodes per goal")] = 5,
+    demonstrators: Annotated[
+        int, typer.Option(min=1, max=8, help="browser pages recording at once")
+    ] = 2,
+    noise: Annotated[
+        float | None,
+        typer.Option(help="executed-action noise of the set (default: the task's demo_noise)"),
+    ] = None,
+    seed: Annotated[int, typer.Option(help="seed of the set's first start")] = 0,
+    db: Annotated[
+        str, typer.Option("--db", help="SQLAlchemy URL of the database the set is written to")
+    ] = "sqlite:///./bench-demos.db",
+    name: Annotated[str | None, typer.Option(help="the set's name")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Record a demo set through the browser, the scripted expert driving each page's gamepad:
+    the time it takes and what was kept (the set stays in --db for `disco train --demos`)."""
+    _check_task(task)
+    from app.bench_demos import BenchDemosError, record_demos_in_browser
+    from sim.tasks import task_spec
+    from study.demo_sets import DemoSetError
+
+    try:
+        out = record_demos_in_browser(
+            task,
+            episodes_per_goal=episodes_per_goal,
+            demonstrators=demonstrators,
+            noise=task_spec(task).demo_noise if noise is None else noise,
+            seed=seed,
+            database_url=db,
+            set_name=name,
+        )
+    except (BenchDemosError, DemoSetError) as exc:
+        raise CliError(str(exc)) from None
+    _emit(out.as_dict(), as_json)
+
+
 def _checkpoints(diffusion: Path | None, state_based: Path | None) -> dict[str, Any]:
     return {"diffusion": diffusion, "state-based": state_based}
 

@@ -42,14 +42,18 @@ def _number(form: Form, name: str, cast: type, default: Any = None) -> Any:
     try:
         return cast(raw)
     except ValueError:
-        raise HTTPException(400, f"{name.replace('_', ' ')} must be a number, got {raw!r}") from None
+        raise HTTPException(
+            400, f"{name.replace('_', ' ')} must be a number, got {raw!r}"
+        ) from None
 
 
 def demos_router() -> APIRouter:
     """The demo set pages (``/admin/demos/...``; the guard is the including router's)."""
     router = APIRouter(prefix="/admin/demos")
 
-    def page(request: Request, admin: Any, values: dict, error: str = "", code: int = 200) -> Response:
+    def page(
+        request: Request, admin: Any, values: dict, error: str = "", code: int = 200
+    ) -> Response:
         return render(
             request,
             "admin_demos.html",
@@ -67,7 +71,9 @@ def demos_router() -> APIRouter:
         return page(request, admin, dict(NEW_SET_DEFAULTS))
 
     @router.post("")
-    def create(request: Request, admin: Admin, form: Annotated[Form, Depends(read_form)]) -> Response:
+    def create(
+        request: Request, admin: Admin, form: Annotated[Form, Depends(read_form)]
+    ) -> Response:
         check_csrf(request, admin, form)
         task = form.get("task", "")
         try:
@@ -192,7 +198,9 @@ def demos_router() -> APIRouter:
         return Response(
             buf.getvalue(),
             media_type="application/zip",
-            headers={"content-disposition": f'attachment; filename="demo-set-{set_id}-lerobot.zip"'},
+            headers={
+                "content-disposition": f'attachment; filename="demo-set-{set_id}-lerobot.zip"'
+            },
         )
 
     return router

@@ -2,5 +2,6 @@
 
 :mod:`core.kinds` holds the names of the kinds every layer talks about (copilots, seedings,
 clocks), each defined once; :mod:`core.settings` reads every
-``DISCO_*`` environment variable. Neither imports anything heavy.
+``DISCO_*`` environment variable; :mod:`core.hashing` defines the content hashes provenance
+records store. None of them imports anything heavy.
 """

@@ -25,9 +25,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from core.hashing import file_sha256
 from policies.checkpoint import default_checkpoint_path, load_checkpoint
 from policies.diffusion.modeling import DiffusionPolicy
-from policies.training import file_sha256, window_indices
+from policies.training import window_indices
 from sim.demos import Demos, load_demos
 from sim.panda.base import PandaConfig
 from sim.panda.block_choice import BLOCK_CHOICE_OBS_FIELDS

@@ -23,6 +23,7 @@ from typing import Any
 from analysis import compare_groups
 from analysis.csvsafe import safe_text
 from analysis.stats import PAIR_TEST_DESCRIPTIONS, check_alpha, check_test
+from core.hashing import file_sha256
 from study.pilots import PilotConfig
 from study.simeval.conditions import (
     Condition,
@@ -34,7 +35,7 @@ from study.simeval.conditions import (
     task_measures,
 )
 from study.simeval.errors import SimEvalError
-from study.simeval.jobs import CellJob, file_sha256, run_jobs, snapshot
+from study.simeval.jobs import CellJob, run_jobs, snapshot
 
 #: Column title and desirable direction of each measure (None: no better direction).
 MEASURES: dict[str, tuple[str, str | None]] = {

@@ -294,15 +294,6 @@ def _run_ray(
                 ray.shutdown()
 
 
-def file_sha256(path: str | Path) -> str:
-    """sha256 of a file (hex)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def snapshot(paths: dict[str, str], folder: str | Path) -> dict[str, str]:
     """Copy each checkpoint into ``folder`` (kept if already there with the same content).
 

@@ -33,6 +33,7 @@ from typing import Any
 
 from analysis import compare_groups
 from analysis.csvsafe import safe_text
+from core.hashing import file_sha256
 from core.kinds import SEEDINGS
 from policies.copilots import CopilotConfig
 from sim.tasks import task_spec
@@ -47,7 +48,7 @@ from study.simeval.conditions import (
     task_measures,
 )
 from study.simeval.errors import SimEvalError
-from study.simeval.jobs import CellJob, file_sha256, run_jobs, snapshot
+from study.simeval.jobs import CellJob, run_jobs, snapshot
 
 MANIFEST = "sweep.json"
 CELLS = "cells.csv"

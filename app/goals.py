@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from app.viewer.scene import GOAL_RGB
+from sim.instructions import goal_phrase
 
 
 @dataclass(frozen=True)
@@ -40,40 +41,20 @@ SPEAKER = "#26262e"
 
 
 def goal_prompt(task: str, goal: str) -> GoalPrompt:
-    """The instruction for ``goal`` of ``task``; an unknown pair gets a neutral sentence."""
+    """The instruction for ``goal`` of ``task`` (the words: :mod:`sim.instructions`); an
+    unknown pair gets a neutral sentence."""
+    phrase = goal_phrase(task, goal)
+    if phrase is None:
+        return GoalPrompt("Goal: ", goal, "", "inherit")
+    before, word, after = phrase
     if task == "intersection":
-        where = " at the intersection"
-        detail = "Your exit is marked in green in the view."
-        words = {
-            "left": ("Turn ", "LEFT", where),
-            "right": ("Turn ", "RIGHT", where),
-            "straight": ("Go ", "STRAIGHT", " across the intersection"),
-            "u-turn": ("Make a ", "U-TURN", where),
-        }
-        if goal in words:
-            b, w, a = words[goal]
-            return GoalPrompt(b, w, a, GREEN, detail)
-    if task == "block-choice" and goal in ("red", "blue"):
-        return GoalPrompt(
-            "Pick up the ",
-            f"{goal.upper()} block",
-            "",
-            RED if goal == "red" else BLUE,
-            "Lift it clear of the table; do not lift the other block.",
-        )
-    if task == "drawers" and "->" in goal:
-        obj, _, drawer = goal.partition("->")
-        names = {"bar": ("yellow BAR", BAR), "speaker": ("black SPEAKER (the cylinder)", SPEAKER)}
-        if obj in names and drawer in ("left", "right"):
-            word, color = names[obj]
-            return GoalPrompt(
-                "Put the ",
-                word,
-                f" into the {drawer.upper()} drawer",
-                color,
-                "Open the drawer, place the object inside and let go.",
-            )
-    return GoalPrompt("Goal: ", goal, "", "inherit")
+        return GoalPrompt(before, word, after, GREEN, "Your exit is marked in green in the view.")
+    if task == "block-choice":
+        detail = "Lift it clear of the table; do not lift the other block."
+        return GoalPrompt(before, word, after, RED if goal == "red" else BLUE, detail)
+    color = BAR if goal.startswith("bar") else SPEAKER
+    detail = "Open the drawer, place the object inside and let go."
+    return GoalPrompt(before, word, after, color, detail)
 
 
 def device_kind(task: str) -> str:

@@ -10,7 +10,19 @@ Diffusion Policy's replay buffer:
 - ``goals``: str ``(E,)``; ``seeds``: int64 ``(E,)``; ``outcomes``: str ``(E,)``;
 - ``meta``: a 0-d string array holding JSON: ``format`` (``"disco-demos/1"``), ``task``,
   ``obs_fields``, ``action_fields``, ``seed``, ``episodes``, ``noise``, ``code_version``,
-  ``created``.
+  ``created``;
+- optional ``extra.<name>``: the per-frame extras (:attr:`Demos.extras`), ``(T_total,)`` or
+  ``(T_total, k)``, numeric or bool, in their own dtype. Readers of ``disco-demos/1`` that
+  predate extras ignore these arrays, so the format name is unchanged, and files without them
+  load with no extras.
+
+Extras are named as LeRobot features (:mod:`sim.lerobot` writes each as one): ``action.executed``
+(the action actually executed — the label plus the executed-action noise, so it differs from
+``actions`` when that noise is on; the recorder and sets made by people both carry it),
+``disco.t_s`` (loop time since the episode started, s), ``disco.input_seq`` and
+``disco.input_t`` (the input sample a frame used and its source's timestamp).
+
+:func:`load_any` reads either format: a file is this one, a directory a LeRobot dataset.
 """
 
 from __future__ import annotations
@@ -23,15 +35,51 @@ from pathlib import Path
 import numpy as np
 
 FORMAT = "disco-demos/1"
+EXTRA_PREFIX = "extra."
+#: The extra every recorded set carries: the executed action (see the module docstring).
+EXECUTED = "action.executed"
+#: Feature names an extra may not take: the observation, the label, and LeRobot's own columns.
+RESERVED_NAMES = frozenset(
+    {
+        "observation.state",
+        "action",
+        "timestamp",
+        "frame_index",
+        "episode_index",
+        "index",
+        "task_index",
+    }
+)
 
 
 class DemoFileError(ValueError):
     """A demo file that is missing, truncated, or not in this format."""
 
 
+def extras_problem(extras: dict[str, np.ndarray], n_frames: int) -> str | None:
+    """What makes ``extras`` unfit for a set of ``n_frames`` frames, or None if nothing.
+
+    Each extra needs a name that is a usable LeRobot feature name (not empty, no ``/``, not one
+    of :data:`RESERVED_NAMES`) and a numeric or bool array of ``n_frames`` rows, 1-D or 2-D.
+    """
+    for name, value in extras.items():
+        if not name or "/" in name or name in RESERVED_NAMES:
+            return f"extra name {name!r} is empty, holds '/', or is reserved"
+        arr = np.asarray(value)
+        if arr.dtype.kind not in "biuf":
+            return f"extra {name!r} has dtype {arr.dtype}, not a number or bool"
+        if arr.ndim not in (1, 2) or arr.shape[0] != n_frames:
+            return f"extra {name!r} has shape {arr.shape}, want ({n_frames},) or ({n_frames}, k)"
+    return None
+
+
 @dataclass
 class Demos:
-    """Episodes of (observation, action) pairs plus how they were made."""
+    """Episodes of (observation, action) pairs plus how they were made.
+
+    ``extras``: further per-frame arrays by name, in frame order like ``obs`` (see the module
+    docstring for the names in use).
+    """
 
     obs: np.ndarray
     actions: np.ndarray
@@ -40,6 +88,7 @@ class Demos:
     seeds: np.ndarray
     outcomes: np.ndarray
     meta: dict = field(default_factory=dict)
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def n_episodes(self) -> int:
@@ -52,9 +101,14 @@ class Demos:
         return self.obs[start:end], self.actions[start:end]
 
     def save(self, path: str | Path) -> Path:
+        """Write the set as one ``.npz`` file (the module docstring's layout); returns ``path``."""
+        problem = extras_problem(self.extras, len(self.obs))
+        if problem:
+            raise ValueError(f"cannot save demos to {path}: {problem}")
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"format": FORMAT, **self.meta}
+        extras = {EXTRA_PREFIX + k: np.asarray(v) for k, v in self.extras.items()}
         with path.open("wb") as fh:
             np.savez_compressed(
                 fh,
@@ -65,6 +119,7 @@ class Demos:
                 seeds=np.asarray(self.seeds, dtype=np.int64),
                 outcomes=np.asarray(self.outcomes, dtype=str),
                 meta=np.asarray(json.dumps(meta)),
+                **extras,
             )
         return path
 
@@ -76,8 +131,14 @@ class Demos:
         seeds: list[int],
         outcomes: list[str],
         meta: dict,
+        extras: list[dict[str, np.ndarray]] | None = None,
     ) -> Demos:
+        """One set from per-episode ``(obs, actions)`` pairs and, optionally, per-episode
+        extras (the same names in every episode)."""
         lengths = [len(o) for o, _ in episodes]
+        names = list(extras[0]) if extras else []
+        if extras and any(list(e) != names for e in extras):
+            raise ValueError("every episode's extras need the same names")
         return cls(
             obs=np.concatenate([o for o, _ in episodes]).astype(np.float32),
             actions=np.concatenate([a for _, a in episodes]).astype(np.float32),
@@ -86,6 +147,7 @@ class Demos:
             seeds=np.asarray(seeds, dtype=np.int64),
             outcomes=np.asarray(outcomes, dtype=str),
             meta=meta,
+            extras={k: np.concatenate([np.asarray(e[k]) for e in extras]) for k in names},
         )
 
 
@@ -117,6 +179,7 @@ def load_demos(path: str | Path) -> Demos:
         seeds=arrays["seeds"],
         outcomes=arrays["outcomes"],
         meta=meta,
+        extras={k[len(EXTRA_PREFIX) :]: v for k, v in arrays.items() if k.startswith(EXTRA_PREFIX)},
     )
     n = len(demos.obs)
     ends = demos.episode_ends
@@ -132,4 +195,26 @@ def load_demos(path: str | Path) -> Demos:
         raise DemoFileError(f"demo file {path} is inconsistent (array lengths do not match)")
     if not (np.isfinite(demos.obs).all() and np.isfinite(demos.actions).all()):
         raise DemoFileError(f"demo file {path} contains NaN or inf")
+    problem = extras_problem(demos.extras, n)
+    if problem:
+        raise DemoFileError(f"demo file {path} is inconsistent: {problem}")
+    return demos
+
+
+def load_any(path: str | Path, task: str | None = None) -> Demos:
+    """Read a demo set: a directory as a LeRobot dataset (:func:`sim.lerobot.read_lerobot`), a
+    file as this module's ``.npz``.
+
+    ``task``: the task the set must hold; a set that names another raises
+    :class:`DemoFileError`. A foreign LeRobot dataset names none, so it needs ``task``.
+    """
+    path = Path(path)
+    if path.is_dir():
+        from sim.lerobot import read_lerobot  # pyarrow only for datasets that need it
+
+        return read_lerobot(path, task)
+    demos = load_demos(path)
+    held = demos.meta.get("task")
+    if task is not None and held is not None and held != task:
+        raise DemoFileError(f"demo file {path} holds task {held!r}, not {task!r}")
     return demos

@@ -2,7 +2,9 @@
 
 Each episode runs the task's scripted expert towards a goal; goals cycle so they are balanced.
 With ``noise > 0`` the *executed* action is the expert's plus Gaussian noise (clipped to
-[-1, 1]) for state diversity, while the recorded label stays the expert's action. Only
+[-1, 1]) for state diversity, while the recorded label stays the expert's action; the executed
+action is kept too, as the extra ``action.executed`` (:mod:`sim.demos`), so expert sets have
+the columns sets made by people have. Only
 successful episodes are kept: a failed attempt is replaced by a new one with the next seed, and
 the number of attempts is stored in the metadata.
 """
@@ -14,7 +16,7 @@ from datetime import UTC, datetime
 import numpy as np
 from tqdm import tqdm
 
-from sim.demos import Demos
+from sim.demos import EXECUTED, Demos
 from sim.tasks import balanced_goals, make_env, make_expert, task_spec
 from sim.version import code_version, library_versions
 
@@ -44,6 +46,7 @@ def record_demos(
     expert = make_expert(task)
     noise_rng = np.random.default_rng(np.random.SeedSequence([seed, 0xD3]))
     kept: list[tuple[np.ndarray, np.ndarray]] = []
+    executed_kept: list[dict[str, np.ndarray]] = []
     goals_out: list[str] = []
     seeds_out: list[int] = []
     outcomes: list[str] = []
@@ -63,7 +66,7 @@ def record_demos(
                 attempts += 1
                 obs, _ = env.reset(seed=ep_seed, options={"goal": goal})
                 expert.reset(goal, obs)
-                obs_list, act_list = [], []
+                obs_list, act_list, exec_list = [], [], []
                 info: dict = {}
                 for _ in range(spec.max_frames + 1):
                     label = np.asarray(expert.act(obs), dtype=np.float64)
@@ -72,11 +75,13 @@ def record_demos(
                         executed = np.clip(label + noise_rng.normal(0.0, noise, label.shape), -1, 1)
                     obs_list.append(np.asarray(obs, dtype=np.float32))
                     act_list.append(label.astype(np.float32))
+                    exec_list.append(np.asarray(executed, dtype=np.float32))
                     obs, _, terminated, truncated, info = env.step(executed)
                     if terminated or truncated:
                         break
                 if info.get("outcome") == "success":
                     kept.append((np.stack(obs_list), np.stack(act_list)))
+                    executed_kept.append({EXECUTED: np.stack(exec_list)})
                     goals_out.append(goal)
                     seeds_out.append(ep_seed)
                     outcomes.append("success")
@@ -97,4 +102,4 @@ def record_demos(
         "libraries": library_versions(),
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
     }
-    return Demos.from_episodes(kept, goals_out, seeds_out, outcomes, meta)
+    return Demos.from_episodes(kept, goals_out, seeds_out, outcomes, meta, executed_kept)

@@ -98,7 +98,8 @@ class TaskSpec:
     surrogate pilot pushes the motion axes relative to the expert; ``eval_batch``: episodes the
     simulated evaluation steps together at most; ``measures``: the per-repeat measures it
     reports (keys of ``study.evaluation.ConditionResult.rates()``); ``plot``: the trajectory
-    plots' layout.
+    plots' layout; ``robot_type``: what a LeRobot dataset of the task names its robot
+    (``meta/info.json``'s ``robot_type``).
     """
 
     name: str
@@ -116,6 +117,7 @@ class TaskSpec:
     eval_batch: int
     measures: tuple[str, ...]
     plot: PlotDefaults
+    robot_type: str
     state_based_gamma: float = STATE_BASED_GAMMA
     demo_noise: float = 0.0
 
@@ -168,6 +170,7 @@ def _intersection() -> TaskSpec:
         eval_batch=500,
         measures=("success_rate", "crash_rate", "wrong_rate", "timeout_rate", "mean_time_s"),
         plot=PlotDefaults(goal="left", columns=3, panel_in=4.2),  # the paper's Fig. 3b: left
+        robot_type="kinematic_bicycle",
     )
 
 
@@ -180,6 +183,7 @@ _ARM_PILOT_GAIN = 0.4
 # The arm tasks hold one MuJoCo model per episode, so they batch one repeat at a time.
 _ARM_EVAL_BATCH = 50
 _ARM_PLOT = PlotDefaults(goal=None, columns=4, panel_in=3.6)
+_ARM_ROBOT = "franka_panda"
 
 
 def _block_choice() -> TaskSpec:
@@ -201,6 +205,7 @@ def _block_choice() -> TaskSpec:
         eval_batch=_ARM_EVAL_BATCH,
         measures=_ARM_MEASURES,
         plot=_ARM_PLOT,
+        robot_type=_ARM_ROBOT,
     )
 
 
@@ -223,6 +228,7 @@ def _drawers() -> TaskSpec:
         eval_batch=_ARM_EVAL_BATCH,
         measures=(*_ARM_MEASURES, "correct_drawer_rate", "correct_object_rate"),
         plot=_ARM_PLOT,
+        robot_type=_ARM_ROBOT,
     )
 
 

@@ -12,7 +12,9 @@ import sys
 from pathlib import Path
 from typing import Annotated, Any
 
+import click
 import typer
+from typer.core import TyperGroup
 
 from app.admission import IDLE_RELEASE_S
 from core.kinds import COPILOT_KINDS, PILOT_KINDS, SEEDINGS, choices
@@ -62,14 +64,48 @@ def _check_task(task: str) -> str:
     return task
 
 
-@app.command()
-def demos(
+class DemosGroup(TyperGroup):
+    """``disco demos``: subcommands, and ``disco demos TASK ...`` as the ``record`` command.
+
+    An argument list that does not start with a subcommand's name (or ``--help``) is the
+    ``record`` command's, so the recording keeps the form it has always had.
+    """
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        if args and args[0] not in self.commands and args[0] not in ctx.help_option_names:
+            from sim.tasks import TASK_NAMES
+
+            if not args[0].startswith("-") and args[0] not in TASK_NAMES:
+                raise CliError(
+                    f"unknown task or command {args[0]!r}; tasks: {list(TASK_NAMES)}, "
+                    f"commands: {sorted(self.commands)}"
+                )
+            args = ["record", *args]
+        return super().parse_args(ctx, args)
+
+
+demos_app = typer.Typer(
+    cls=DemosGroup,
+    help="Record demonstrations: disco demos TASK [--episodes N] [--format npz|lerobot] "
+    "[--out PATH], short for disco demos record TASK ... (whose --help lists every option).",
+    no_args_is_help=True,
+    subcommand_metavar="TASK [OPTIONS] | COMMAND [ARGS]...",
+)
+app.add_typer(demos_app, name="demos")
+DEMO_FORMATS = ("npz", "lerobot")
+
+
+@demos_app.command("record")
+def demos_record(
     task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],
     episodes: Annotated[
         int | None, typer.Option(help="default: the task's demo_episodes (sim/tasks.py)")
     ] = None,
     seed: Annotated[int, typer.Option(help="seed of the first episode")] = 0,
-    out: Annotated[Path | None, typer.Option(help="output .npz (default demos/TASK.npz)")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="output .npz file, or LeRobot directory (default demos/TASK[.npz])"),
+    ] = None,
     noise: Annotated[
         float | None,
         typer.Option(
@@ -77,19 +113,44 @@ def demos(
             "task's demo_noise)"
         ),
     ] = None,
+    format_: Annotated[
+        str,
+        typer.Option("--format", help="npz (one file) | lerobot (a LeRobotDataset v3.0 directory)"),
+    ] = "npz",
 ) -> None:
-    """Record scripted-expert demonstrations (goals balanced) into one .npz file."""
+    """Record scripted-expert demonstrations (goals balanced) into one .npz file or a LeRobot
+    dataset."""
     _check_task(task)
+    if format_ not in DEMO_FORMATS:
+        raise CliError(f"unknown format {format_!r}; expected one of {list(DEMO_FORMATS)}")
     from sim.recording import record_demos
 
-    path = out or Path("demos") / f"{task}.npz"
-    _check_writable(path)
+    lerobot = format_ == "lerobot"
+    path = out or Path("demos") / (task if lerobot else f"{task}.npz")
+    if lerobot:
+        _check_empty_dir(path)
+    else:
+        _check_writable(path)
     result = record_demos(task, episodes=episodes, seed=seed, noise=noise)
-    result.save(path)
+    if lerobot:
+        from sim.lerobot import write_lerobot
+
+        write_lerobot(result, path)
+    else:
+        result.save(path)
     typer.echo(
         f"wrote {result.n_episodes} episodes ({len(result.obs)} frames, "
         f"{result.meta['attempts']} attempts) to {path}"
     )
+
+
+def _check_empty_dir(path: Path) -> None:
+    """``path`` can become a dataset directory: missing (its parent writable) or empty."""
+    if path.exists() and not path.is_dir():
+        raise CliError(f"{path} exists and is not a directory")
+    if path.is_dir() and any(path.iterdir()):
+        raise CliError(f"{path} is not empty: a LeRobot dataset goes into a new or empty directory")
+    _check_writable(path / "x")
 
 
 def _check_writable(path: Path) -> None:
@@ -167,7 +228,13 @@ def evaluate(
 def train(
     task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],
     policy: Annotated[str, typer.Option(help="diffusion | state-based")] = "diffusion",
-    demos: Annotated[Path | None, typer.Option(help="demo file (default demos/TASK.npz)")] = None,
+    demos: Annotated[
+        Path | None,
+        typer.Option(
+            help="demo .npz file or LeRobot dataset directory (default demos/TASK.npz, else "
+            "demos/TASK)"
+        ),
+    ] = None,
     steps: Annotated[int, typer.Option(help="optimizer steps")] = 20000,
     seed: Annotated[int, typer.Option()] = 0,
     out: Annotated[
@@ -184,7 +251,7 @@ def train(
     from policies.checkpoint import SHIPPED_DIR
     from policies.training import train_task
 
-    demos_path = demos or Path("demos") / f"{task}.npz"
+    demos_path = demos or _default_demos(task)
     target = out or SHIPPED_DIR
     if target.suffix != ".pt":
         _check_writable(target / "x.pt")
@@ -201,6 +268,12 @@ def train(
         threads=threads,
     )
     typer.echo(f"wrote {path}")
+
+
+def _default_demos(task: str) -> Path:
+    """``demos/TASK.npz``, or the LeRobot directory ``demos/TASK`` where only that exists."""
+    npz, folder = Path("demos") / f"{task}.npz", Path("demos") / task
+    return folder if folder.is_dir() and not npz.exists() else npz
 
 
 def _parse_overrides(items: list[str]) -> dict[str, Any]:

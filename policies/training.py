@@ -25,11 +25,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from core.hashing import dataset_sha256
 from policies.checkpoint import Checkpoint, save_checkpoint
 from policies.diffusion.configuration import POLICY_KINDS, DiffusionConfig
 from policies.diffusion.modeling import DiffusionModel
 from policies.normalize import Normalizer
-from sim.demos import Demos, load_demos
+from sim.demos import Demos, load_any
 from sim.version import code_version, library_versions
 
 
@@ -114,14 +115,6 @@ def _sha256_arrays(demos: Demos) -> str:
     return h.hexdigest()
 
 
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with Path(path).open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 # -------------------------------------------------------------------------------------- training
 def train(
     demos: Demos,
@@ -135,11 +128,14 @@ def train(
     threads: int | None = None,
     demo_sha256: str | None = None,
     task: str | None = None,
+    demo_path: str | Path | None = None,
 ) -> Checkpoint:
     """Train a policy on ``demos`` for ``steps`` optimizer steps; returns its checkpoint.
 
     ``config`` defaults to :meth:`DiffusionConfig.for_kind` with the demos' dimensions.
-    Everything random (init, batches, noise levels, noise) follows ``seed``.
+    Everything random (init, batches, noise levels, noise) follows ``seed``. ``demo_path`` /
+    ``demo_sha256``: where the demos came from and their :func:`core.hashing.dataset_sha256`,
+    for the provenance.
     """
     if steps < 1:
         raise TrainingError(f"steps must be >= 1, got {steps}")
@@ -200,6 +196,7 @@ def train(
     bar.close()
     provenance: dict[str, Any] = {
         "task": task if task is not None else demos.meta.get("task"),
+        "demo_path": None if demo_path is None else str(Path(demo_path).resolve()),
         "demo_sha256": demo_sha256,
         "demo_arrays_sha256": _sha256_arrays(demos),
         "demo_episodes": demos.n_episodes,
@@ -226,18 +223,17 @@ def train_task(
     progress: bool = True,
     threads: int | None = None,
 ) -> Path:
-    """Train ``policy`` ("diffusion" or "state-based") for ``task`` from a demo file.
+    """Train ``policy`` ("diffusion" or "state-based") for ``task`` from a demo set.
 
-    Dimensions come from the demo file; ``overrides`` change config fields (e.g.
+    ``demos_path``: a ``.npz`` demo file or a LeRobot dataset directory
+    (:func:`sim.demos.load_any`); a set of another task raises :class:`sim.demos.DemoFileError`.
+    Dimensions come from the demos; ``overrides`` change config fields (e.g.
     ``{"down_dims": (32, 64)}``). ``out`` is a file, or a directory that gets
     ``<task>-<policy>.pt``. Returns the path written.
     """
     if policy not in POLICY_KINDS:
         raise TrainingError(f"unknown policy {policy!r}; expected one of {list(POLICY_KINDS)}")
-    demos = load_demos(demos_path)
-    file_task = demos.meta.get("task")
-    if file_task is not None and file_task != task:
-        raise TrainingError(f"demo file {demos_path} holds task {file_task!r}, not {task!r}")
+    demos = load_any(demos_path, task)
     config = DiffusionConfig.for_kind(
         policy, int(demos.obs.shape[1]), int(demos.actions.shape[1]), **(overrides or {})
     )
@@ -248,8 +244,9 @@ def train_task(
         seed,
         progress=progress,
         threads=threads,
-        demo_sha256=file_sha256(demos_path),
+        demo_sha256=dataset_sha256(demos_path),
         task=task,
+        demo_path=demos_path,
     )
     out = Path(out)
     if out.is_dir() or out.suffix == "":

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from core.hashing import file_sha256
 from policies.checkpoint import (
     FORMAT,
     Checkpoint,
@@ -22,12 +23,12 @@ from policies.synthetic import synthetic_demos
 from policies.training import (
     TrainingError,
     ema_decay,
-    file_sha256,
     lr_lambda,
     train,
     train_task,
     window_indices,
 )
+from sim.demos import DemoFileError
 
 OBS_DIM, ACT_DIM = 4, 2
 
@@ -270,7 +271,8 @@ def test_train_task_writes_a_checkpoint_from_a_demo_file(tmp_path: Path) -> None
     ck = load_checkpoint(out, kind="state-based", task="block-choice", obs_dim=OBS_DIM)
     assert ck.provenance["demo_sha256"] == file_sha256(demos_path)
     assert ck.provenance["steps"] == 2 and ck.config.down_dims == (16,)
-    with pytest.raises(TrainingError, match="holds task 'block-choice'"):
+    assert ck.provenance["demo_path"] == str(demos_path.resolve())
+    with pytest.raises(DemoFileError, match="holds task 'block-choice'"):
         train_task("drawers", "diffusion", demos_path, 1, 0, tmp_path / "x.pt", progress=False)
     with pytest.raises(TrainingError, match="unknown policy"):
         train_task("block-choice", "gpt", demos_path, 1, 0, tmp_path / "x.pt", progress=False)

@@ -91,7 +91,7 @@ class ExpertPad:
     server: Any  # app.server.DiscoServer
     episodes: int = 0  # episodes this page started
     finished: bool = False  # the set told it there is nothing left to record
-    _run: Any = None
+    _plan: Any = None
     _frame: int = -1
     _expert: Any = None
     _env: Any = None
@@ -113,7 +113,7 @@ class ExpertPad:
         from sim.tasks import make_env, make_expert
         from study.runner import trial_seeds
 
-        plan = station.plan
+        plan = self._plan
         if self._env is None:
             self._env = make_env(plan.task)
             self._expert = make_expert(plan.task)
@@ -132,8 +132,9 @@ class ExpertPad:
         if station is None or self.finished:
             return
         run = station.run
-        if run is not None and run is not self._run and station.plan is not None:
-            self._run = run
+        plan = station.plan  # set before the run it belongs to (DemoManager.begin)
+        if run is not None and plan is not None and plan is not self._plan:
+            self._plan = plan
             self._begin_episode(station)
         busy = run is not None and run.phase in ("countdown", "starting", "running")
         if busy:

@@ -117,14 +117,39 @@ def demos_record(
         str,
         typer.Option("--format", help="npz (one file) | lerobot (a LeRobotDataset v3.0 directory)"),
     ] = "npz",
+    set_: Annotated[
+        str | None,
+        typer.Option(
+            "--set",
+            help="write into a new demo set of this name in the database (--db) instead of a file",
+        ),
+    ] = None,
+    db: Annotated[
+        str | None,
+        typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
+    ] = None,
 ) -> None:
-    """Record scripted-expert demonstrations (goals balanced) into one .npz file or a LeRobot
-    dataset."""
+    """Record scripted-expert demonstrations (goals balanced) into one .npz file, a LeRobot
+    dataset, or a demo set in the database (--set)."""
     _check_task(task)
     if format_ not in DEMO_FORMATS:
         raise CliError(f"unknown format {format_!r}; expected one of {list(DEMO_FORMATS)}")
     from sim.recording import record_demos
 
+    if set_ is not None:
+        if out is not None:
+            raise CliError("give --set or --out, not both")
+        from study.db import open_database
+        from study.demo_sets import import_demos
+
+        engine = open_database(db)
+        result = record_demos(task, episodes=episodes, seed=seed, noise=noise)
+        set_id = import_demos(engine, result, set_, source="expert")
+        typer.echo(
+            f"wrote {result.n_episodes} episodes ({len(result.obs)} frames, "
+            f"{result.meta['attempts']} attempts) to demo set {set_id} ({set_})"
+        )
+        return
     lerobot = format_ == "lerobot"
     path = out or Path("demos") / (task if lerobot else f"{task}.npz")
     if lerobot:
@@ -142,6 +167,81 @@ def demos_record(
         f"wrote {result.n_episodes} episodes ({len(result.obs)} frames, "
         f"{result.meta['attempts']} attempts) to {path}"
     )
+
+
+@demos_app.command("list")
+def demos_list(
+    db: Annotated[
+        str | None,
+        typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
+    ] = None,
+) -> None:
+    """The demo sets in the database with their progress (one JSON object per line)."""
+    from study.db import open_database
+    from study.demo_sets import list_sets
+
+    for info in list_sets(open_database(db)):
+        typer.echo(json.dumps(info.as_dict()))
+
+
+@demos_app.command("export")
+def demos_export(
+    set_ref: Annotated[str, typer.Argument(metavar="SET", help="the demo set's id or name")],
+    out: Annotated[Path, typer.Option(help="the .npz file, or the LeRobot dataset directory")],
+    format_: Annotated[
+        str,
+        typer.Option("--format", help="lerobot (a LeRobotDataset v3.0 directory) | npz"),
+    ] = "lerobot",
+    db: Annotated[
+        str | None,
+        typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
+    ] = None,
+) -> None:
+    """Write a demo set's kept episodes as a LeRobot dataset or one .npz file."""
+    if format_ not in DEMO_FORMATS:
+        raise CliError(f"unknown format {format_!r}; expected one of {list(DEMO_FORMATS)}")
+    from study.db import open_database
+    from study.demo_sets import resolve_set, set_to_demos
+
+    engine = open_database(db)
+    demos = set_to_demos(engine, resolve_set(engine, set_ref))
+    if format_ == "lerobot":
+        from sim.lerobot import write_lerobot
+
+        _check_empty_dir(out)
+        write_lerobot(demos, out)
+    else:
+        _check_writable(out)
+        demos.save(out)
+    typer.echo(f"wrote {demos.n_episodes} episodes ({len(demos.obs)} frames) to {out}")
+
+
+@demos_app.command("import")
+def demos_import(
+    path: Annotated[Path, typer.Argument(help="a LeRobot dataset directory or a .npz file")],
+    name: Annotated[
+        str | None, typer.Option(help="the new set's name (default: the path's)")
+    ] = None,
+    task: Annotated[
+        str | None, typer.Option(help="the task (needed for a dataset that does not say)")
+    ] = None,
+    db: Annotated[
+        str | None,
+        typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
+    ] = None,
+) -> None:
+    """Bring demonstrations in as a new demo set (every episode kept)."""
+    if task is not None:
+        _check_task(task)
+    from sim.demos import load_any
+    from study.db import open_database
+    from study.demo_sets import import_demos
+
+    demos = load_any(path, task)
+    engine = open_database(db)
+    set_name = name or path.resolve().name.removesuffix(".npz")
+    set_id = import_demos(engine, demos, set_name)
+    typer.echo(json.dumps({"set_id": set_id, "name": set_name, "episodes": demos.n_episodes}))
 
 
 def _check_empty_dir(path: Path) -> None:

@@ -303,7 +303,8 @@ class DemoManager:
                 )
                 control = TrialControl()
                 station.last_obs = None
-                station.run, station.control, station.plan = run, control, plan
+                station.plan = plan  # before the run: whoever sees the new run reads its plan
+                station.control, station.run = control, run
                 station.thread = threading.Thread(
                     target=self._thread,
                     args=(station, run, control, plan),

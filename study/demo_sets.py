@@ -191,6 +191,32 @@ def create_demo_set(
     meta: dict[str, Any] | None = None,
 ) -> int:
     """A new, empty set; returns its id. ``time_limit_s`` None: the task's."""
+    with transaction(engine) as db:
+        return _new_set(
+            db,
+            name=name,
+            task=task,
+            episodes_per_goal=episodes_per_goal,
+            time_limit_s=time_limit_s,
+            noise=noise,
+            seed=seed,
+            source=source,
+            meta=meta,
+        )
+
+
+def _new_set(
+    db: Any,
+    *,
+    name: str,
+    task: str,
+    episodes_per_goal: int,
+    time_limit_s: float | None,
+    noise: float,
+    seed: int,
+    source: str,
+    meta: dict[str, Any] | None,
+) -> int:
     spec = task_spec(task)
     name = (name or "").strip()
     if not name or len(name) > 120:
@@ -206,25 +232,24 @@ def create_demo_set(
         raise DemoSetError(f"unknown source {source!r}; expected one of {list(DEMO_SOURCES)}")
     if not 0 <= int(seed) < 2**62:
         raise DemoSetError("the seed must be a non-negative integer below 2^62")
-    with transaction(engine) as db:
-        if db.scalar(select(DemoSet.id).where(DemoSet.name == name)) is not None:
-            raise DemoSetError(f"a demo set named {name!r} exists already")
-        row = DemoSet(
-            name=name,
-            task=task,
-            source=source,
-            episodes_per_goal=int(episodes_per_goal),
-            time_limit_s=limit,
-            noise=float(noise),
-            seed=int(seed),
-            next_seed=0,
-            meta=dict(meta or {}),
-            code_version=code_version(),
-        )
-        db.add(row)
-        db.flush()
-        db.add(Event(actor="admin", kind="demo-set-created", detail={"set_id": row.id}))
-        return int(row.id)
+    if db.scalar(select(DemoSet.id).where(DemoSet.name == name)) is not None:
+        raise DemoSetError(f"a demo set named {name!r} exists already")
+    row = DemoSet(
+        name=name,
+        task=task,
+        source=source,
+        episodes_per_goal=int(episodes_per_goal),
+        time_limit_s=limit,
+        noise=float(noise),
+        seed=int(seed),
+        next_seed=0,
+        meta=dict(meta or {}),
+        code_version=code_version(),
+    )
+    db.add(row)
+    db.flush()
+    db.add(Event(actor="admin", kind="demo-set-created", detail={"set_id": row.id}))
+    return int(row.id)
 
 
 def resolve_set(engine: Engine, ref: str | int) -> int:
@@ -388,38 +413,52 @@ def commit_episode(
 ) -> int:
     """Store one ended episode with its frames in one transaction; returns its id. ``keep``
     None: kept when the outcome is ``success``."""
-    m = {k: _plain(v) for k, v in (metrics or {}).items()}
-    status = "kept" if (outcome == "success" if keep is None else keep) else "discarded"
     with transaction(engine) as db:
         s = db.get(DemoSet, set_id, with_for_update=True)
         if s is None:
             raise NotFoundError(f"no demo set {set_id}")
-        task_spec(s.task).check_goal(goal)
-        index = db.scalar(
-            select(func.coalesce(func.max(DemoEpisode.index), -1)).where(
-                DemoEpisode.set_id == set_id
-            )
+        return _add_episode(
+            db, s, goal, seed, frames, outcome, metrics, demonstrator_id, started_at, keep
         )
-        ep = DemoEpisode(
-            set_id=set_id,
-            demonstrator_id=demonstrator_id,
-            index=int(index) + 1,
-            goal=goal,
-            seed=int(seed),
-            status=status,
-            outcome=outcome,
-            time_s=None if m.get("time_s") is None else float(m["time_s"]),
-            n_frames=frames.n,
-            metrics=m,
-            started_at=started_at,
-            ended_at=utcnow(),
-        )
-        db.add(ep)
-        db.flush()
-        db.add(
-            DemoFrames(episode_id=ep.id, encoding=ENCODING, n_frames=frames.n, data=frames.encode())
-        )
-        return int(ep.id)
+
+
+def _add_episode(
+    db: Any,
+    s: DemoSet,
+    goal: str,
+    seed: int,
+    frames: Frames,
+    outcome: str | None,
+    metrics: dict[str, Any] | None,
+    demonstrator_id: int | None,
+    started_at: datetime | None,
+    keep: bool | None,
+) -> int:
+    if goal not in task_spec(s.task).goals:
+        raise DemoSetError(f"unknown goal {goal!r} for task {s.task}")
+    m = {k: _plain(v) for k, v in (metrics or {}).items()}
+    status = "kept" if (outcome == "success" if keep is None else keep) else "discarded"
+    index = db.scalar(
+        select(func.coalesce(func.max(DemoEpisode.index), -1)).where(DemoEpisode.set_id == s.id)
+    )
+    ep = DemoEpisode(
+        set_id=s.id,
+        demonstrator_id=demonstrator_id,
+        index=int(index) + 1,
+        goal=goal,
+        seed=int(seed),
+        status=status,
+        outcome=outcome,
+        time_s=None if m.get("time_s") is None else float(m["time_s"]),
+        n_frames=frames.n,
+        metrics=m,
+        started_at=started_at,
+        ended_at=utcnow(),
+    )
+    db.add(ep)
+    db.flush()
+    db.add(DemoFrames(episode_id=ep.id, encoding=ENCODING, n_frames=frames.n, data=frames.encode()))
+    return int(ep.id)
 
 
 def list_episodes(engine: Engine, set_id: int, limit: int = 2000) -> list[EpisodeRow]:
@@ -559,8 +598,7 @@ def set_to_demos(engine: Engine, set_id: int, *, only_kept: bool = True) -> Demo
         EXTRA_INPUT_SEQ: np.concatenate([f.input_seq for f in frames]).astype(np.int64),
         EXTRA_INPUT_T: np.concatenate([f.input_t for f in frames]).astype(np.float64),
     }
-    if hasattr(demos, "extras"):
-        demos.extras = extras
+    demos.extras = extras
     return demos
 
 
@@ -572,9 +610,10 @@ def import_demos(
     source: str = "import",
     episodes_per_goal: int | None = None,
 ) -> int:
-    """A new set holding ``demos``' episodes (all kept, as they were chosen already); returns
-    its id. The task comes from ``demos.meta["task"]``; the frames' raw and executed actions are
-    the label and the ``action.executed`` extra (the label where there is none)."""
+    """A new set holding ``demos``' episodes (all kept, as they were chosen already), written in
+    one transaction (a failure leaves no set behind); returns its id. The task comes from
+    ``demos.meta["task"]``; each frame's raw action is the label and its executed action the
+    ``action.executed`` extra (the label where there is none)."""
     task = demos.meta.get("task")
     if not task:
         raise DemoSetError("the demonstrations do not say their task")
@@ -584,56 +623,58 @@ def import_demos(
             f"the demonstrations have obs {demos.obs.shape[1]} / action {demos.actions.shape[1]} "
             f"dimensions; task {task} has {spec.obs_dim} / {spec.action_dim}"
         )
-    for g in set(map(str, demos.goals)):
-        spec.check_goal(g)
+    unknown = sorted(set(map(str, demos.goals)) - set(spec.goals))
+    if unknown:
+        raise DemoSetError(f"goals {unknown} are not goals of task {task} ({list(spec.goals)})")
     per_goal = Counter(map(str, demos.goals))
     target = episodes_per_goal or max(1, max(per_goal.values()))
-    set_id = create_demo_set(
-        engine,
-        name=name,
-        task=str(task),
-        episodes_per_goal=target,
-        noise=float(demos.meta.get("noise") or 0.0),
-        seed=int(demos.meta.get("seed") or 0),
-        source=source,
-        meta={k: v for k, v in demos.meta.items() if _jsonable(v)},
-    )
-    extras = getattr(demos, "extras", None) or {}
+    extras = demos.extras or {}
     executed_all = extras.get(EXTRA_EXECUTED)
-    start = 0
-    for i, end in enumerate(np.asarray(demos.episode_ends, dtype=np.int64)):
-        end = int(end)
-        obs = np.asarray(demos.obs[start:end], dtype=np.float64)
-        label = np.asarray(demos.actions[start:end], dtype=np.float64)
-        executed = (
-            label if executed_all is None else np.asarray(executed_all[start:end], dtype=np.float64)
+    t_all = extras.get(EXTRA_T)
+    with transaction(engine) as db:
+        set_id = _new_set(
+            db,
+            name=name,
+            task=str(task),
+            episodes_per_goal=target,
+            time_limit_s=None,
+            noise=float(demos.meta.get("noise") or 0.0),
+            seed=int(demos.meta.get("seed") or 0),
+            source=source,
+            meta={k: v for k, v in demos.meta.items() if _jsonable(v)},
         )
-        n = end - start
-        t = extras.get(EXTRA_T)
-        frames = Frames(
-            t=np.arange(n) * spec.control_dt if t is None else np.asarray(t[start:end], float),
-            input_seq=np.arange(n, dtype=np.int64),
-            input_t=np.full(n, np.nan),
-            keys=np.zeros(n, dtype=np.int64),
-            raw=label,
-            corrupted=executed,
-            executed=executed,
-            obs=obs,
-            latency_ms=np.full(n, np.nan),
-            stutter=np.zeros(n, dtype=bool),
-        )
-        outcome = str(demos.outcomes[i]) if len(demos.outcomes) > i else None
-        commit_episode(
-            engine,
-            set_id,
-            goal=str(demos.goals[i]),
-            seed=int(demos.seeds[i]) if len(demos.seeds) > i else i,
-            frames=frames,
-            outcome=outcome or None,
-            keep=True,
-        )
-        start = end
-    return set_id
+        s = db.get(DemoSet, set_id)
+        start = 0
+        for i, end in enumerate(np.asarray(demos.episode_ends, dtype=np.int64)):
+            end = int(end)
+            n = end - start
+            label = np.asarray(demos.actions[start:end], dtype=np.float64)
+            executed = (
+                label
+                if executed_all is None
+                else np.asarray(executed_all[start:end], dtype=np.float64)
+            )
+            t = np.arange(n) * spec.control_dt if t_all is None else t_all[start:end]
+            frames = Frames(
+                t=np.asarray(t, dtype=np.float64),
+                input_seq=np.arange(n, dtype=np.int64),
+                input_t=np.full(n, np.nan),
+                keys=np.zeros(n, dtype=np.int64),
+                raw=label,
+                corrupted=executed,
+                executed=executed,
+                obs=np.asarray(demos.obs[start:end], dtype=np.float64),
+                latency_ms=np.full(n, np.nan),
+                stutter=np.zeros(n, dtype=bool),
+            )
+            outcome = str(demos.outcomes[i]) if len(demos.outcomes) > i else ""
+            seed = int(demos.seeds[i]) if len(demos.seeds) > i else i
+            _add_episode(
+                db, s, str(demos.goals[i]), seed, frames, outcome or None, None, None, None, True
+            )
+            start = end
+        s.next_seed = len(demos.episode_ends)
+        return set_id
 
 
 def _plain(v: Any) -> Any:

@@ -149,7 +149,10 @@ class ExpertPad:
             if self.page.locator("#complete").is_visible():
                 self.finished = True
             return
-        start.click(timeout=10_000)
+        try:
+            start.click(timeout=5_000)
+        except Exception:  # it went away meanwhile (another page filled the set): look again
+            return
         self.episodes += 1
         deadline = time.monotonic() + 10.0
         while station.run is run and time.monotonic() < deadline:  # the click's POST answered?

@@ -69,6 +69,7 @@ log = logging.getLogger(__name__)
 
 DEMO_LABEL = "Demonstration"
 INFO_CACHE_S = 0.5  # progress polls within this reuse the last database read
+OUTCOME_SHOWN_S = 1.5  # an episode's end stays in the view this long before the next start
 
 
 @dataclass
@@ -367,6 +368,10 @@ class DemoManager:
             station.preview_key = None
             self._info.pop(station.set_id, None)
             self.admission.finished(station.key)
+        # after the outcome has been on screen a moment, the view shows the next start
+        time.sleep(OUTCOME_SHOWN_S)
+        if not station.busy and not self._closing:
+            self.preview(station)
 
     def _run(
         self, station: DemoStation, run: TrialRun, control: TrialControl, plan: TrialPlan

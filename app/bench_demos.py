@@ -90,8 +90,10 @@ class ExpertPad:
     token: str
     server: Any  # app.server.DiscoServer
     episodes: int = 0  # episodes this page started
+    late_frames: int = 0  # control periods over 1.5 × dt after the previous one, all episodes
     finished: bool = False  # the set told it there is nothing left to record
     _plan: Any = None
+    _last_run: Any = None
     _frame: int = -1
     _expert: Any = None
     _env: Any = None
@@ -134,6 +136,7 @@ class ExpertPad:
         run = station.run
         plan = station.plan  # set before the run it belongs to (DemoManager.begin)
         if run is not None and plan is not None and plan is not self._plan:
+            self._count(run)
             self._plan = plan
             self._begin_episode(station)
         busy = run is not None and run.phase in ("countdown", "starting", "running")
@@ -164,7 +167,14 @@ class ExpertPad:
                 return  # no free slot now: the next step tries again
             time.sleep(0.02)
 
+    def _count(self, run: Any) -> None:
+        """Add the previous episode's late periods (its run is over once a new one began)."""
+        if self._last_run is not None and self._last_run is not run:
+            self.late_frames += int(self._last_run.late_frames)
+        self._last_run = run
+
     def close(self) -> None:
+        self._count(None)
         if self._env is not None:
             self._env.close()
 
@@ -192,7 +202,7 @@ class DemoRecording:
     wall_s: float
     episode_s_mean: float | None
     frames_kept: int
-    late_frames: int = 0
+    late_frames: int = 0  # control periods that came over 1.5 × dt late, every episode
     per_goal: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -303,6 +313,7 @@ def record_demos_in_browser(
             wall_s=round(wall, 1),
             episode_s_mean=round(sum(times) / len(times), 2) if times else None,
             frames_kept=info.frames,
+            late_frames=sum(p.late_frames for p in pads),
             per_goal=dict(info.kept),
         )
     finally:

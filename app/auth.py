@@ -39,7 +39,7 @@ from pathlib import Path
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError, VerifyMismatchError
 
-from core.settings import env_name, get_settings
+from core.settings import env_name, file_beside_database, get_settings
 
 PASSWORD_ENV = env_name("admin_password")
 ADMIN_FILE_ENV = env_name("admin_file")
@@ -59,12 +59,7 @@ def admin_file_for(database_url: str) -> Path:
     configured = get_settings().admin_file
     if configured is not None:
         return configured
-    prefix = "sqlite:///"
-    if database_url.startswith(prefix):
-        db_path = database_url[len(prefix) :].split("?", 1)[0]
-        if db_path and db_path != ":memory:":
-            return Path(db_path).expanduser().resolve().parent / ADMIN_FILE_NAME
-    return Path.cwd() / ADMIN_FILE_NAME
+    return file_beside_database(database_url, ADMIN_FILE_NAME)
 
 
 @dataclass(frozen=True)

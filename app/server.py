@@ -10,8 +10,8 @@
 
 :func:`build_server` opens (and upgrades) the database, registers the server's lease (renewed
 while the app runs; see :mod:`study.session.owners`: several servers may share one database),
-records trials a crashed process left ``running`` as aborted (they are re-run), and resolves the
-admin password;
+records trials a crashed process left ``running`` as aborted (they are re-run), registers the
+shipped checkpoints (:mod:`study.registry`), and resolves the admin password;
 :func:`create_demo_studies` makes one demo study per task on a first start; :func:`serve` binds
 both ports and runs until interrupted, stopping live trials cleanly (recorded as aborted), with
 the limits of :mod:`app.http_limits` (body size, request-head and keep-alive timeouts, trusted
@@ -165,9 +165,11 @@ class DiscoServer:
 
 
 def build_server(settings: ServerSettings) -> DiscoServer:
-    """Open and upgrade the database, recover interrupted trials, set up the admin password."""
+    """Open and upgrade the database, recover interrupted trials, register the shipped
+    checkpoints, set up the admin password."""
     url = database_url(settings.database_url)
     engine, flow, recovered = server_start(url)
+    register_shipped_checkpoints(engine)
     warm_up(settings.loop_process and trial_process_available())
     admin_file = settings.admin_file or admin_file_for(url)
     password = setup_password(admin_file, settings.admin_password)
@@ -201,6 +203,18 @@ def build_server(settings: ServerSettings) -> DiscoServer:
     server.jobs = BotJobs(url)
     server.replays = ReplayManager(engine)
     return server
+
+
+def register_shipped_checkpoints(engine: Engine) -> None:
+    """Register the shipped checkpoints (:func:`study.registry.register_shipped`: one SHA-256
+    per file once they are; torch is imported only to read a file not registered yet). A
+    failure is logged and the server starts anyway: studies then name paths, as before."""
+    from study.registry import register_shipped
+
+    try:
+        register_shipped(engine)
+    except StudyError as exc:
+        log.warning("the shipped checkpoints could not be registered: %s", exc)
 
 
 def resolve_max_live(settings: ServerSettings) -> tuple[int, str]:

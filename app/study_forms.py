@@ -9,6 +9,11 @@ demographics, consent, goals, ...) it also fills the TOML box with the whole con
 The copilot parameter fields may be left blank: the condition then gets the task's preset
 (:mod:`sim.tasks`, filled in when the study is resolved). :func:`form_context` gives the page
 every task's preset, shown as the fields' placeholders for the chosen task.
+
+Each copilot condition's checkpoint is a choice among the registered checkpoints of its policy
+kind (:mod:`study.registry`; ``static/study_form.js`` shows those of the chosen task), posted as
+``registry:NAME``; left at the default the condition runs the task's default checkpoint, as a
+config without ``checkpoint`` does. A path can still be given in the TOML box.
 """
 
 from __future__ import annotations
@@ -16,14 +21,19 @@ from __future__ import annotations
 import json
 import re
 import tomllib
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from app.web import Form
 from core.kinds import SEEDINGS
+from policies.checkpoint_paths import REGISTRY_PREFIX, policy_kind_for, registry_name
 from sim.tasks import TASK_NAMES
 from study.config import ORDER_SCHEMES, StudyConfig, task_facts, task_preset
 from study.corruption import CORRUPTION_KINDS
 from study.errors import StudyConfigError
+from study.registry import CheckpointInfo
+from study.registry_configs import finders, resolve_with
 
 
 def _number(form: Form, name: str, kind: type = float, optional: bool = False) -> Any:
@@ -63,18 +73,31 @@ def config_from_form(form: Form) -> StudyConfig:
         conditions.append({"label": "No Copilot", "copilot": "none"})
     if form.get("c_sb"):
         sb = {"label": "State-Based Copilot", "copilot": "state-based"}
-        conditions.append(sb | _given(form, {"gamma": "sb_gamma"}))
+        conditions.append(sb | _given(form, {"gamma": "sb_gamma"}) | _checkpoint(form, "sb"))
     if form.get("c_disco"):
         disco = {"label": "DiSCo", "copilot": "disco"}
         names = {"gamma": "disco_gamma", "rho": "disco_rho", "beta": "disco_beta"}
         disco |= _given(form, names)
         if form.get("disco_seeding", "").strip():
             disco["seeding"] = form["disco_seeding"].strip()
-        conditions.append(disco)
+        conditions.append(disco | _checkpoint(form, "disco"))
     if not conditions:
         raise StudyConfigError("choose at least one condition")
     data["conditions"] = conditions
     return StudyConfig.parse(data, source="study form")
+
+
+def _checkpoint(form: Form, prefix: str) -> dict[str, str]:
+    """The condition's ``checkpoint`` from its choice (``registry:NAME``; blank: the default)."""
+    chosen = form.get(f"{prefix}_checkpoint", "").strip()
+    if not chosen:
+        return {}
+    if registry_name(chosen) is None:
+        raise StudyConfigError(
+            f"{prefix}_checkpoint: choose a registered checkpoint (registry:NAME), got "
+            f"{chosen!r}; a path can be given in the TOML box"
+        )
+    return {"checkpoint": chosen}
 
 
 def _given(form: Form, names: dict[str, str]) -> dict[str, float]:
@@ -106,11 +129,47 @@ def preset_fields(task: str) -> dict[str, str]:
     return out
 
 
-def form_context() -> dict[str, Any]:
-    """What the study form's template needs besides the values: the choices of each select and
-    every task's preset (rendered into the page; ``static/study_form.js`` shows the chosen
-    task's as the placeholders)."""
-    presets = {task: preset_fields(task) for task in TASK_NAMES}
+# the checkpoint choice of each copilot condition: (field, copilot)
+_CHECKPOINT_FIELDS: tuple[tuple[str, str], ...] = (
+    ("sb_checkpoint", "state-based"),
+    ("disco_checkpoint", "disco"),
+)
+
+
+def default_checkpoints(task: str) -> dict[str, str]:
+    """The file each copilot condition's checkpoint choice defaults to (shown in its blank
+    option): ``{"sb_checkpoint": "TASK-state-based.pt", "disco_checkpoint": ...}``."""
+    return {name: f"{task}-{policy_kind_for(copilot)}.pt" for name, copilot in _CHECKPOINT_FIELDS}
+
+
+def checkpoint_options(registered: Sequence[CheckpointInfo]) -> dict[str, list[dict[str, str]]]:
+    """The choices of each checkpoint field: ``{field: [{value, task, label}, …]}``, every
+    registered checkpoint of the field's policy kind (all tasks: the page shows the chosen
+    task's), each labelled with its source, final loss and evaluation."""
+    out: dict[str, list[dict[str, str]]] = {name: [] for name, _ in _CHECKPOINT_FIELDS}
+    for name, copilot in _CHECKPOINT_FIELDS:
+        for c in registered:
+            if c.kind != policy_kind_for(copilot):
+                continue
+            loss = "" if c.final_loss is None else f", loss {c.final_loss:.3g}"
+            summary = c.summary
+            evaluated = "" if summary is None else f", {c.evaluation_line()}"
+            out[name].append(
+                {
+                    "value": f"{REGISTRY_PREFIX}{c.name}",
+                    "task": c.task,
+                    "label": f"{c.name} ({c.source}{loss}{evaluated})",
+                }
+            )
+    return out
+
+
+def form_context(registered: Sequence[CheckpointInfo] = ()) -> dict[str, Any]:
+    """What the study form's template needs besides the values: the choices of each select,
+    every task's preset and default checkpoints (rendered into the page;
+    ``static/study_form.js`` shows the chosen task's as the placeholders and hides the other
+    tasks' checkpoints), and the checkpoint choices from ``registered``."""
+    presets = {task: preset_fields(task) | default_checkpoints(task) for task in TASK_NAMES}
     return {
         "tasks": TASK_NAMES,
         "presets": presets,
@@ -118,6 +177,7 @@ def form_context() -> dict[str, Any]:
         "seedings": SEEDINGS,
         "corruptions": CORRUPTION_KINDS,
         "order_schemes": ORDER_SCHEMES,
+        "checkpoint_options": checkpoint_options(registered),
     }
 
 
@@ -138,6 +198,9 @@ NEW_STUDY_DEFAULTS = {
     "disco_rho": "",
     "disco_beta": "",
     "disco_seeding": "",
+    # blank: the task's default checkpoint
+    "sb_checkpoint": "",
+    "disco_checkpoint": "",
     "toml": "",
 }
 
@@ -147,8 +210,9 @@ def _num(x: float | int) -> str:
     return format(x, ".15g")
 
 
-def form_values(cfg: StudyConfig) -> dict[str, str]:
-    """The form fields that show ``cfg`` (best effort; see :func:`edit_form_values`)."""
+def form_values(cfg: StudyConfig, registered: Sequence[CheckpointInfo] = ()) -> dict[str, str]:
+    """The form fields that show ``cfg`` (best effort; see :func:`edit_form_values`); a
+    condition's checkpoint shows as its entry in ``registered`` (same file and SHA-256)."""
     values = {**NEW_STUDY_DEFAULTS, "c_none": "", "c_sb": "", "c_disco": "", "toml": ""}
     default_limit = task_facts(cfg.task)["time_limit_s"]
     limit = cfg.time_limit_s
@@ -162,11 +226,16 @@ def form_values(cfg: StudyConfig) -> dict[str, str]:
         order_scheme=cfg.order_scheme,
     )
     preset = preset_fields(cfg.task)
+    _, by_path = finders(registered)
     for c in cfg.conditions:
         if c.copilot == "none":
             values["c_none"] = "1"
             continue
         values["c_sb" if c.copilot == "state-based" else "c_disco"] = "1"
+        entry = by_path(str(Path(c.checkpoint).resolve())) if c.checkpoint else None
+        if entry is not None and c.checkpoint_sha256 in (None, entry.sha256):
+            field = "sb_checkpoint" if c.copilot == "state-based" else "disco_checkpoint"
+            values[field] = f"{REGISTRY_PREFIX}{entry.name}"
         for name, copilot, param in _PARAM_FIELDS:
             value = getattr(c, param) if copilot == c.copilot else None
             if value is None:
@@ -176,17 +245,24 @@ def form_values(cfg: StudyConfig) -> dict[str, str]:
     return values
 
 
-def edit_form_values(stored: StudyConfig) -> tuple[dict[str, str], bool]:
+def edit_form_values(
+    stored: StudyConfig,
+    registered: Sequence[CheckpointInfo] = (),
+    roots: Sequence[Path] | None = None,
+) -> tuple[dict[str, str], bool]:
     """The edit form for a stored (resolved) config: ``(values, needs_toml)``.
 
     The fields are filled from ``stored``; if reading them back (:func:`config_from_form`, with
-    the stored seed) does not give exactly ``stored``, the form cannot show everything and the
-    TOML box is filled with the whole config (``needs_toml`` True): it is used on save.
+    the stored seed, its registered checkpoints resolved against ``registered`` and its paths
+    checked against the checkpoint folders ``roots``) does not give exactly ``stored``, the form
+    cannot show everything and the TOML box is filled with the whole config (``needs_toml``
+    True): it is used on save.
     """
-    values = form_values(stored)
+    values = form_values(stored, registered)
     try:
         again = config_from_form(Form(list(values.items())))
-        again = again.model_copy(update={"seed": stored.seed}).resolved()
+        again = resolve_with(again, *finders(registered), verify_files=False)
+        again = again.model_copy(update={"seed": stored.seed}).resolved(roots)
         same = again.snapshot() == stored.snapshot()
     except StudyConfigError:
         same = False

@@ -19,6 +19,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 ENV_PREFIX = "DISCO_"
 DEFAULT_DATABASE_URL = "sqlite:///./disco.db"
 DEFAULT_CHROMIUM = "/usr/bin/chromium"
+REGISTRY_DIR_NAME = "disco-checkpoints"
 
 FusedKernels = Literal["native", "portable", "off"]
 _FUSED_WORDS: dict[str, FusedKernels] = {
@@ -66,6 +67,13 @@ class Settings(BaseSettings):
         description=(
             "Folder of <task>-<diffusion|state-based>.pt checkpoints used instead of the "
             "shipped ones."
+        ),
+    )
+    registry_dir: Path | None = Field(
+        default=None,
+        description=(
+            "The folder of registered checkpoint files (default: disco-checkpoints/ beside a "
+            "SQLite database file, else in the working directory)."
         ),
     )
     fused_kernels: FusedKernels = Field(
@@ -151,6 +159,33 @@ def _error(exc: ValidationError) -> SettingsError:
         msg = str(err["msg"]).removeprefix("Value error, ")
         parts.append(f"{name}={err.get('input')!r}: {msg}")
     return SettingsError("; ".join(parts))
+
+
+def file_beside_database(database_url: str, name: str) -> Path:
+    """``name`` in the folder of the SQLite database file of ``database_url``; in the working
+    directory for any other database (PostgreSQL, an in-memory SQLite).
+
+    Files that belong to one database — the admin password hash, the registered checkpoints —
+    live beside its file, so two databases in two folders never share them."""
+    prefix = "sqlite:///"
+    if database_url.startswith(prefix):
+        db_path = database_url[len(prefix) :].split("?", 1)[0]
+        if db_path and db_path != ":memory:":
+            return Path(db_path).expanduser().resolve().parent / name
+    return Path.cwd() / name
+
+
+def registry_dir_for(database_url: str | None = None, settings: Settings | None = None) -> Path:
+    """The folder of registered checkpoint files of the database at ``database_url`` (default:
+    the settings' ``database_url``): ``$DISCO_REGISTRY_DIR`` when set, else
+    ``disco-checkpoints/`` beside a SQLite database file, else in the working directory.
+
+    The one place that default is decided: the registry copies files there, and the checkpoint
+    folders a study may name (``policies.checkpoint_paths.checkpoint_roots``) include it."""
+    settings = settings or get_settings()
+    if settings.registry_dir is not None:
+        return settings.registry_dir.expanduser().resolve()
+    return file_beside_database(database_url or settings.database_url, REGISTRY_DIR_NAME)
 
 
 def get_settings(environ: Mapping[str, str] | None = None) -> Settings:

@@ -4,21 +4,37 @@ A study condition names its policy file (``checkpoint = "..."``), and the admin 
 whether that file is ready. A path that could point anywhere would let whoever writes a study
 config probe the server's file system (``/etc/passwd`` shown as "ready") or load a file from
 anywhere. So a condition's checkpoint must lie inside one of the *checkpoint folders*
-(:func:`checkpoint_roots`): the shipped ``policies/checkpoints/`` and ``$DISCO_CHECKPOINT_DIR``
-when set. :func:`confine_checkpoint` is the one check, against any list of folders, made after
-symbolic links and ``..`` are resolved; outside them it raises :class:`CheckpointError` and
-says nothing about the file (not whether it exists).
+(:func:`checkpoint_roots`): the shipped ``policies/checkpoints/``, ``$DISCO_CHECKPOINT_DIR``
+when set, and the checkpoint registry's folder (``$DISCO_REGISTRY_DIR``, else
+``disco-checkpoints/`` beside a SQLite database: :func:`core.settings.registry_dir_for`).
+:func:`confine_checkpoint` is the one check, against any list of folders, made after symbolic
+links and ``..`` are resolved; outside them it raises :class:`CheckpointError` and says nothing
+about the file (not whether it exists).
+
+The registry folder's default depends on the database, which this layer does not know: code
+that holds a database passes its folder (``checkpoint_roots(registry_dir)``; the study layer's
+:func:`study.registry.engine_checkpoint_roots`); without one the folder of the settings'
+``$DISCO_DATABASE_URL`` is used. A condition may also name a registered checkpoint as
+``registry:NAME`` (:data:`REGISTRY_PREFIX`); the study layer resolves that to the file's path
+and SHA-256 when the study is stored, and :func:`check_sha256` holds the file to it.
 """
 
 from __future__ import annotations
 
+import hashlib
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
-from core.settings import env_name, get_settings
+from core.settings import env_name, get_settings, registry_dir_for
 
 CHECKPOINT_DIR_ENV = env_name("checkpoint_dir")
+REGISTRY_DIR_ENV = env_name("registry_dir")
 SHIPPED_DIR = Path(__file__).resolve().parent / "checkpoints"
+REGISTRY_PREFIX = "registry:"
+CHECKPOINT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,119}$")
+"""A registered checkpoint's name: letters, digits, ``.``, ``_``, ``-`` (1–120, not starting
+with a dot or dash), so ``registry:NAME`` and ``NAME.pt`` are safe everywhere."""
 
 
 class CheckpointError(ValueError):
@@ -26,14 +42,52 @@ class CheckpointError(ValueError):
     not fit what the caller needs."""
 
 
-def checkpoint_roots() -> tuple[Path, ...]:
-    """The folders a study's checkpoint may be in: the shipped one, then
-    ``$DISCO_CHECKPOINT_DIR`` when set (read now, through :mod:`core.settings`)."""
+def checkpoint_roots(registry_dir: Path | None = None) -> tuple[Path, ...]:
+    """The folders a study's checkpoint may be in: the shipped one, ``$DISCO_CHECKPOINT_DIR``
+    when set, then the registry folder — ``registry_dir`` when given (the folder of the
+    database in use), else :func:`core.settings.registry_dir_for` of the settings (read now)."""
+    settings = get_settings()
     roots = [SHIPPED_DIR]
-    extra = get_settings().checkpoint_dir
-    if extra is not None:
-        roots.append(extra)
+    if settings.checkpoint_dir is not None:
+        roots.append(settings.checkpoint_dir)
+    roots.append(registry_dir if registry_dir is not None else registry_dir_for(None, settings))
     return tuple(roots)
+
+
+def registry_name(checkpoint: str | None) -> str | None:
+    """``NAME`` of a condition's ``checkpoint = "registry:NAME"``; None for a path (or None)."""
+    if checkpoint is None or not checkpoint.startswith(REGISTRY_PREFIX):
+        return None
+    return checkpoint[len(REGISTRY_PREFIX) :]
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of the file at ``path`` (hex), read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def check_sha256(path: Path, expected: str | None) -> Path:
+    """``path`` when its content has SHA-256 ``expected`` (None: no check).
+
+    A study stores the SHA-256 of a registered checkpoint with its path, so its trials run the
+    weights it was created with; a file replaced since raises :class:`CheckpointError`."""
+    if expected is None:
+        return path
+    try:
+        got = file_sha256(path)
+    except OSError as exc:
+        raise CheckpointError(f"checkpoint {path} cannot be read: {exc.strerror}") from None
+    if got != expected:
+        raise CheckpointError(
+            f"checkpoint {path} has changed since the study stored it (SHA-256 {got[:12]}…, "
+            f"the study's {expected[:12]}…): restore that file, or register the new one and "
+            "create a new study"
+        )
+    return path
 
 
 def confine_checkpoint(path: str | Path, roots: Sequence[Path]) -> Path:
@@ -47,7 +101,8 @@ def confine_checkpoint(path: str | Path, roots: Sequence[Path]) -> Path:
     relative = "" if Path(path).is_absolute() else f" (from the working directory {Path.cwd()})"
     refused = CheckpointError(
         f"checkpoint {str(path)!r}{relative} is outside the checkpoint folders ({folders}): "
-        f"put the file in one of them, or point {CHECKPOINT_DIR_ENV} at its folder"
+        f"put the file in one of them (or register it: disco checkpoints register), or point "
+        f"{CHECKPOINT_DIR_ENV} at its folder"
     )
     try:
         resolved = Path(path).resolve()

@@ -1,4 +1,5 @@
-"""The study core's CLI commands (``disco db``, ``disco study``, ``disco bots``, ``disco export``).
+"""The study core's CLI commands (``disco db``, ``disco study``, ``disco bots``, ``disco export``,
+``disco checkpoints``: :mod:`study.registry_cli`).
 
 They are plain typer commands; :func:`register` adds them to the ``disco`` app. ``python -m
 study.cli`` runs them on their own (what the crash test starts as a subprocess). Every command
@@ -35,11 +36,18 @@ def db_upgrade(
     db: DbOption = None,
     revision: Annotated[str, typer.Option(help="target revision")] = "head",
 ) -> None:
-    """Migrate the database to the newest schema (creates it if missing)."""
-    from study.db import make_engine, upgrade
+    """Migrate the database to the newest schema (creates it if missing); at the newest, the
+    shipped checkpoints are registered too (``disco checkpoints list``)."""
+    from study.db import head_revision, make_engine, upgrade
 
     engine = make_engine(db)
-    _print({"revision": upgrade(engine, revision)})
+    reached = upgrade(engine, revision)
+    out: dict[str, Any] = {"revision": reached}
+    if reached == head_revision():
+        from study.registry import register_shipped
+
+        out["shipped_checkpoints"] = len(register_shipped(engine))
+    _print(out)
 
 
 @db_app.command("downgrade")
@@ -239,8 +247,11 @@ def export_command(
 
 def register(app: typer.Typer) -> None:
     """Add the study core's commands to the ``disco`` app."""
+    from study.registry_cli import checkpoints_app
+
     app.add_typer(db_app, name="db")
     app.add_typer(study_app, name="study")
+    app.add_typer(checkpoints_app, name="checkpoints")
     app.command("bots")(bots_command)
     app.command("export")(export_command)
 

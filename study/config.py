@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import secrets
 import tomllib
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal, get_args
 
@@ -37,9 +38,12 @@ ORDER_SCHEMES: tuple[str, ...] = get_args(OrderScheme)
 # study is resolved (:func:`task_preset`).
 _PARAMS: dict[str, tuple[str, ...]] = {
     "none": (),
-    "state-based": ("gamma", "checkpoint"),
-    "disco": ("gamma", "rho", "beta", "seeding", "replan_interval", "checkpoint"),
-}
+    "state-based": ("gamma", "checkpoint", "checkpoint_sha256"),
+    "disco": (
+        "gamma", "rho", "beta", "seeding", "replan_interval", "checkpoint", "checkpoint_sha256"
+    ),
+}  # fmt: skip
+_FILE_PARAMS = ("checkpoint", "checkpoint_sha256")  # which file, not how the copilot acts
 _ALL_PARAMS: tuple[str, ...] = _PARAMS["disco"]
 assert set(_PARAMS) == set(COPILOT_KINDS)
 
@@ -91,13 +95,21 @@ class ConditionConfig(BaseModel):
     replan_interval: int | None = Field(default=None, ge=1)
     """Frames between DiSCo plan requests (``disco``): 1 plans every frame."""
     checkpoint: str | None = Field(default=None, min_length=1)
-    """The policy file (``state-based``, ``disco``). It must lie inside a checkpoint folder —
-    the shipped ``policies/checkpoints/`` or ``$DISCO_CHECKPOINT_DIR`` — once symbolic links and
-    ``..`` are resolved; a study naming another file is refused. A relative path is resolved
-    from the working directory of the ``disco`` process that runs the trials (``disco serve``,
-    ``disco bots``), not from the config file's folder. Left out: ``<task>-diffusion.pt``
-    (DiSCo) or ``<task>-state-based.pt`` in ``$DISCO_CHECKPOINT_DIR``, else in the shipped
-    ``policies/checkpoints/``."""
+    """The policy file (``state-based``, ``disco``): ``"registry:NAME"`` names a registered
+    checkpoint (``disco checkpoints list``; DiSCo needs a diffusion one, State-Based a
+    state-based one, of the study's task), stored as its file's path with its SHA-256.
+    Otherwise a path, which must lie inside a checkpoint folder — the shipped
+    ``policies/checkpoints/``, ``$DISCO_CHECKPOINT_DIR`` or the registry folder — once symbolic
+    links and ``..`` are resolved; a study naming another file is refused. A relative path is
+    resolved from the working directory of the ``disco`` process that runs the trials (``disco
+    serve``, ``disco bots``), not from the config file's folder. Left out:
+    ``<task>-diffusion.pt`` (DiSCo) or ``<task>-state-based.pt`` in ``$DISCO_CHECKPOINT_DIR``,
+    else in the shipped ``policies/checkpoints/``."""
+    checkpoint_sha256: str | None = Field(default=None, pattern=r"^[0-9a-f]{64}$")
+    """The SHA-256 (64 lower-case hex digits) the checkpoint file must have (``state-based``,
+    ``disco``): filled in when the study is stored if ``checkpoint`` is a registered one (by
+    name or by its path); a trial whose file differs does not start. Left out (and not
+    registered): not checked."""
 
     @model_validator(mode="before")
     @classmethod
@@ -112,10 +124,26 @@ class ConditionConfig(BaseModel):
                 raise ValueError(f"{name} does not apply to copilot {kind!r}")
         return data
 
+    @field_validator("checkpoint")
+    @classmethod
+    def _registry_name(cls, checkpoint: str | None) -> str | None:
+        from policies.checkpoint_paths import CHECKPOINT_NAME, registry_name
+
+        name = registry_name(checkpoint)
+        if name is not None and not CHECKPOINT_NAME.match(name):
+            raise ValueError(
+                f"registry:NAME needs a registered checkpoint's name (letters, digits, '.', "
+                f"'_', '-'), got {checkpoint!r}"
+            )
+        return checkpoint
+
     def copilot_params(self) -> dict[str, Any]:
-        """The parameters that apply to this copilot kind (without the checkpoint); None where
-        left out (the task's preset, filled in by :meth:`StudyConfig.resolved`)."""
-        return {name: getattr(self, name) for name in _PARAMS[self.copilot] if name != "checkpoint"}
+        """The parameters that apply to this copilot kind (without the checkpoint and its
+        SHA-256); None where left out (the task's preset, filled in by
+        :meth:`StudyConfig.resolved`)."""
+        return {
+            name: getattr(self, name) for name in _PARAMS[self.copilot] if name not in _FILE_PARAMS
+        }
 
     def with_task_preset(self, task: str) -> ConditionConfig:
         """A copy with every parameter left out set to ``task``'s preset (:func:`task_preset`)."""
@@ -328,10 +356,13 @@ class StudyConfig(BaseModel):
         except ValidationError as exc:
             raise StudyConfigError(f"invalid {source}: {format_validation_error(exc)}") from None
 
-    def resolved(self) -> StudyConfig:
+    def resolved(self, roots: Sequence[Path] | None = None) -> StudyConfig:
         """A copy with the task-dependent defaults and the seed filled in (the stored snapshot):
         time limit, goals, and the task's copilot preset for every parameter a condition (or the
-        practice condition) leaves out."""
+        practice condition) leaves out. ``roots``: the checkpoint folders (default:
+        :func:`policies.checkpoint_paths.checkpoint_roots`); a ``registry:NAME`` checkpoint is
+        left as it is (:func:`study.registry_configs.resolve_study_checkpoints` replaces it with the
+        database at hand)."""
         facts = task_facts(self.task)
         update: dict[str, Any] = {
             "conditions": tuple(c.with_task_preset(self.task) for c in self.conditions),
@@ -346,7 +377,7 @@ class StudyConfig(BaseModel):
         if self.seed is None:
             update["seed"] = secrets.randbits(62)
         out = self.model_copy(update=update)
-        problems = out.checkpoint_problems()
+        problems = out.checkpoint_problems(roots)
         if problems:
             raise StudyConfigError("invalid study config: " + "; ".join(problems))
         try:
@@ -357,24 +388,50 @@ class StudyConfig(BaseModel):
             raise StudyConfigError(f"invalid study config: {exc}") from None
         return out
 
-    def checkpoint_problems(self) -> list[str]:
-        """``conditions[i].checkpoint: why`` for each given checkpoint outside the checkpoint
-        folders (:func:`policies.checkpoint_paths.checkpoint_roots`); nothing is said about the
-        file itself. A study is created only without any (:meth:`resolved` checks)."""
-        from policies.checkpoint_paths import CheckpointError, checkpoint_roots, confine_checkpoint
+    def checkpoint_problems(self, roots: Sequence[Path] | None = None) -> list[str]:
+        """``conditions[i].checkpoint: why`` for each given checkpoint path outside the
+        checkpoint folders ``roots`` (default:
+        :func:`policies.checkpoint_paths.checkpoint_roots`); nothing is said about the file
+        itself, and a ``registry:NAME`` is no path (the database resolves it). A study is
+        created only without any (:meth:`resolved` checks)."""
+        from policies.checkpoint_paths import (
+            CheckpointError,
+            checkpoint_roots,
+            confine_checkpoint,
+            registry_name,
+        )
 
-        named = [(f"conditions[{i}]", c) for i, c in enumerate(self.conditions)]
-        named.append(("practice.condition", self.practice.condition))
-        roots = checkpoint_roots()
+        roots = checkpoint_roots() if roots is None else roots
         problems = []
-        for where, cond in named:
-            if cond.checkpoint is None:
+        for where, cond in self.named_conditions():
+            if cond.checkpoint is None or registry_name(cond.checkpoint) is not None:
                 continue
             try:
                 confine_checkpoint(cond.checkpoint, roots)
             except CheckpointError as exc:
                 problems.append(f"{where}.checkpoint: {exc}")
         return problems
+
+    def named_conditions(self) -> list[tuple[str, ConditionConfig]]:
+        """``[("conditions[0]", c0), …, ("practice.condition", practice)]``: every condition
+        with the field path an error message names it by."""
+        named = [(f"conditions[{i}]", c) for i, c in enumerate(self.conditions)]
+        named.append(("practice.condition", self.practice.condition))
+        return named
+
+    def with_conditions(
+        self, change: Callable[[str, ConditionConfig], ConditionConfig]
+    ) -> StudyConfig:
+        """A copy with every condition (the practice one too) replaced by ``change(where, c)``
+        (``where`` as in :meth:`named_conditions`)."""
+        conditions = tuple(change(f"conditions[{i}]", c) for i, c in enumerate(self.conditions))
+        practice = change("practice.condition", self.practice.condition)
+        return self.model_copy(
+            update={
+                "conditions": conditions,
+                "practice": self.practice.model_copy(update={"condition": practice}),
+            }
+        )
 
     def snapshot(self) -> dict[str, Any]:
         """JSON-ready dict of this config (store :meth:`resolved` 's)."""

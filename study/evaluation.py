@@ -8,6 +8,7 @@ through the task's goals so each repeat is balanced. The result dict records eve
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -86,10 +87,13 @@ def run_episodes(
     copilot_seed: int = 0,
     record_positions: bool = False,
     progress: bool = False,
+    on_frame: Callable[[], None] | None = None,
 ) -> tuple[list[EpisodeRecord], dict[str, Any]]:
     """Run one batch of episodes to the end; one copilot call per frame for the whole batch.
 
     Returns the episode records and the copilot's counters / latencies for the batch.
+    ``on_frame()`` is called before each frame (a background evaluation may wait there: the
+    copilots' virtual clock counts frames, not seconds, so waiting changes nothing).
     """
     batch = make_batch(task, len(seeds), record_positions=record_positions)
     obs = batch.reset(goals, seeds)
@@ -104,6 +108,8 @@ def run_episodes(
     for _ in range(max_frames):
         if batch.done.all():
             break
+        if on_frame is not None:
+            on_frame()
         _, user = pilots.act(obs)
         action, info = copilot.step(obs, user, active=~batch.done)
         obs = batch.step(action)
@@ -137,10 +143,16 @@ def evaluate(
     copilot: CopilotConfig | None = None,
     checkpoint: str | Path | None = None,
     progress: bool = False,
+    before_repeat: Callable[[int], None] | None = None,
+    between_frames: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """Evaluate one condition: ``repeats`` × ``episodes`` episodes; returns the summary dict.
 
     ``copilot`` defaults to No Copilot; ``checkpoint`` defaults to the shipped one for the task.
+    ``before_repeat(r)`` is called before repeat ``r`` runs and ``between_frames()`` before each
+    of its frames (a background evaluation waits there while live trials need the CPU); each
+    repeat's episodes are seeded on their own and the copilot's clock counts frames, so a wait
+    does not change any result.
     """
     spec = task_spec(task)
     if episodes < 1 or repeats < 1:
@@ -153,10 +165,19 @@ def evaluate(
     copilot_stats: list[dict[str, Any]] = []
     try:
         for r in tqdm(range(repeats), desc="repeats", disable=not progress or repeats == 1):
+            if before_repeat is not None:
+                before_repeat(r)
             seeds = episode_seeds(seed, r, episodes)
             goals = balanced_goals(task, episodes, offset=r)
             records, stats = run_episodes(
-                task, pilot_cfg, engine, goals, seeds, copilot_seed=seeds[0], progress=progress
+                task,
+                pilot_cfg,
+                engine,
+                goals,
+                seeds,
+                copilot_seed=seeds[0],
+                progress=progress,
+                on_frame=between_frames,
             )
             all_records.extend(records)
             copilot_stats.append(stats)

@@ -26,7 +26,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, is_dataclass
 from dataclasses import replace as dc_replace
 from pathlib import Path
@@ -81,6 +81,9 @@ class TrialPlan:
     time_limit_s: float
     control_dt: float
     is_practice: bool = False
+    checkpoint_roots: tuple[Path, ...] | None = None
+    """The checkpoint folders of the database the plan came from (its registry folder among
+    them: :func:`study.registry.engine_checkpoint_roots`); None: the settings' folders."""
 
     @property
     def max_frames(self) -> int:
@@ -235,20 +238,35 @@ class Copilot(Protocol):
     ) -> tuple[np.ndarray, dict[str, Any]]: ...
 
 
-def checkpoint_path(condition: ConditionConfig, task: str) -> Path:
+def checkpoint_path(
+    condition: ConditionConfig, task: str, roots: Sequence[Path] | None = None
+) -> Path:
     """The policy file of a copilot condition: its ``checkpoint`` (resolved, and only inside
-    the checkpoint folders: :func:`policies.checkpoint_paths.confine_checkpoint`, else
+    the checkpoint folders ``roots``, default
+    :func:`policies.checkpoint_paths.checkpoint_roots`:
+    :func:`policies.checkpoint_paths.confine_checkpoint`, else
     :class:`~policies.checkpoint_paths.CheckpointError`), else the default location
-    (:func:`policies.checkpoint_paths.default_checkpoint_path`)."""
+    (:func:`policies.checkpoint_paths.default_checkpoint_path`). A ``registry:NAME`` left in a
+    condition (a config that was never stored) is a :class:`CheckpointError` too: only the
+    database can say which file it is."""
     from policies.checkpoint_paths import (
+        CheckpointError,
         checkpoint_roots,
         confine_checkpoint,
         default_checkpoint_path,
         policy_kind_for,
+        registry_name,
     )
 
+    if registry_name(condition.checkpoint) is not None:
+        raise CheckpointError(
+            f"checkpoint {condition.checkpoint!r} names a registered checkpoint, which is "
+            "resolved to its file when the study is created in a database"
+        )
     if condition.checkpoint:
-        return confine_checkpoint(condition.checkpoint, checkpoint_roots())
+        return confine_checkpoint(
+            condition.checkpoint, checkpoint_roots() if roots is None else roots
+        )
     return default_checkpoint_path(task, policy_kind_for(condition.copilot))
 
 
@@ -306,9 +324,17 @@ def copilot_config(
     return CopilotConfig.preset(task, condition.copilot, seed=seed, clock=clock, **params)
 
 
-def make_copilot(condition: ConditionConfig, task: str, seed: int, clock: str) -> Copilot:
+def make_copilot(
+    condition: ConditionConfig,
+    task: str,
+    seed: int,
+    clock: str,
+    roots: Sequence[Path] | None = None,
+) -> Copilot:
     """The condition's copilot, from the one copilot factory (``policies.copilots``), with its
-    checkpoint. Anything missing raises :class:`CopilotUnavailableError` naming the condition."""
+    checkpoint (:func:`checkpoint_path` in ``roots``; holding the condition's
+    ``checkpoint_sha256``, when it has one). Anything missing raises
+    :class:`CopilotUnavailableError` naming the condition."""
     try:
         from policies.copilots import make_copilot as factory
     except ImportError as exc:
@@ -316,7 +342,13 @@ def make_copilot(condition: ConditionConfig, task: str, seed: int, clock: str) -
             f"copilot {condition.copilot!r} (condition {condition.label!r}) is not available: {exc}"
         ) from None
     try:
-        path = checkpoint_path(condition, task) if condition.copilot != "none" else None
+        path = None
+        if condition.copilot != "none":
+            from policies.checkpoint_paths import check_sha256
+
+            path = check_sha256(
+                checkpoint_path(condition, task, roots), condition.checkpoint_sha256
+            )
         config = copilot_config(condition, task, seed, clock)
         return _AdaptedCopilot(factory(config, path, task=task))
     except ValueError as exc:  # CopilotConfigError, CheckpointError
@@ -535,7 +567,9 @@ def run_trial(
     loop's thread (``copilot``: a :class:`CopilotFrame`); keep it cheap."""
     clock = clock or VirtualClock()
     control = control or TrialControl()
-    copilot = copilot or make_copilot(plan.condition, plan.task, plan.seeds.copilot, clock.kind)
+    copilot = copilot or make_copilot(
+        plan.condition, plan.task, plan.seeds.copilot, clock.kind, plan.checkpoint_roots
+    )
     env = env_factory(plan.task)
     try:
         return _loop(plan, source, clock, copilot, control, env, on_frame)

@@ -41,9 +41,19 @@ def _condition_row(index: int, cond: ConditionConfig, practice: bool) -> Conditi
     )
 
 
+def _resolve_checkpoints(engine: Engine, config: StudyConfig) -> StudyConfig:
+    from study.registry_configs import resolve_study_checkpoints
+
+    return resolve_study_checkpoints(engine, config)
+
+
 def create_study(engine: Engine, config: StudyConfig, actor: str = "admin") -> int:
-    """Store a new study (its resolved config and conditions); returns its id."""
-    resolved = config.resolved()
+    """Store a new study (its resolved config and conditions); returns its id. A condition's
+    ``registry:NAME`` checkpoint is stored as that file's path and SHA-256
+    (:func:`study.registry_configs.resolve_study_checkpoints`)."""
+    from study.registry import engine_checkpoint_roots
+
+    resolved = _resolve_checkpoints(engine, config).resolved(engine_checkpoint_roots(engine))
     facts = task_facts(resolved.task)
     with transaction(engine) as db:
         study = Study(
@@ -75,13 +85,18 @@ def update_study(
     Before any participant opened their link (no session) every field may change and the
     conditions are rebuilt. Once a session exists its planned trials, seeds and data depend on
     the config, so only :data:`EDITABLE_WITH_SESSIONS` may change; anything else raises
-    :class:`StateError` naming the fields and nothing is written.
+    :class:`StateError` naming the fields and nothing is written. Registered checkpoints are
+    resolved as by :func:`create_study`.
     """
+    from study.registry import engine_checkpoint_roots
+
+    config = _resolve_checkpoints(engine, config)  # before the write lock: it reads the registry
+    roots = engine_checkpoint_roots(engine)
     with transaction(engine) as db:
         study = get_study(db, study_id, lock=True)
         if config.seed is None:
             config = config.model_copy(update={"seed": int(study.seed)})
-        resolved = config.resolved()
+        resolved = config.resolved(roots)
         new = resolved.snapshot()
         old = dict(study.config)
         changed = sorted(k for k in set(new) | set(old) if new.get(k) != old.get(k))

@@ -276,7 +276,9 @@ def _child(plan: TrialPlan, array: Any, dim: int, conn: Any, go: Any, abort: Any
     out = _Outbox(conn)
     try:
         try:
-            copilot = make_copilot(plan.condition, plan.task, plan.seeds.copilot, "wall")
+            copilot = make_copilot(
+                plan.condition, plan.task, plan.seeds.copilot, "wall", plan.checkpoint_roots
+            )
         except CopilotUnavailableError as exc:
             out.put(("unavailable", str(exc)))
             return

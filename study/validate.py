@@ -102,6 +102,7 @@ def check_study_config(path: str | Path, *, checkpoints: bool = True) -> Validat
         return report
     report.config = cfg
     report.warnings += _warnings(cfg)
+    report.warnings += _registered(cfg)
     if checkpoints:
         _check_checkpoints(cfg, report)
     return report
@@ -154,10 +155,21 @@ def _warnings(cfg: StudyConfig) -> list[str]:
     return out
 
 
+def _registered(cfg: StudyConfig) -> list[str]:
+    """A note for each ``registry:NAME`` checkpoint: only the database can say which file it
+    is, so it is checked when the study is created, not here."""
+    from policies.checkpoint_paths import registry_name
+
+    return [
+        f"{where}.checkpoint: {c.checkpoint!r} is checked when the study is created (its task "
+        "and kind, from the database's registry); this check opens no database"
+        for where, c in _copilot_conditions(cfg)
+        if registry_name(c.checkpoint) is not None
+    ]
+
+
 def _copilot_conditions(cfg: StudyConfig) -> list[tuple[str, ConditionConfig]]:
-    named = [(f"conditions[{i}]", c) for i, c in enumerate(cfg.conditions)]
-    named.append(("practice.condition", cfg.practice.condition))
-    return [(where, c) for where, c in named if c.copilot != "none"]
+    return [(where, c) for where, c in cfg.named_conditions() if c.copilot != "none"]
 
 
 def _check_checkpoints(cfg: StudyConfig, report: ValidationReport) -> None:
@@ -166,12 +178,15 @@ def _check_checkpoints(cfg: StudyConfig, report: ValidationReport) -> None:
     if not conditions:
         return
     from policies.checkpoint import CheckpointError, load_checkpoint, policy_kind_for
+    from policies.checkpoint_paths import registry_name
     from policies.copilots import BatchCopilot, CopilotConfig
     from study.runner import checkpoint_path
 
     facts = task_facts(cfg.task)
     loaded: dict[tuple[Path, str], Any] = {}
     for where, cond in conditions:
+        if registry_name(cond.checkpoint) is not None:
+            continue  # a warning says so (_registered)
         kind = policy_kind_for(cond.copilot)
         given = "" if cond.checkpoint else " (left out: the default)"
         try:

@@ -153,14 +153,19 @@ def test_a_study_with_a_checkpoint_outside_the_folders_is_refused_when_resolved(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.delenv("DISCO_CHECKPOINT_DIR", raising=False)
+    registry = tmp_path / "registry"
+    monkeypatch.setenv("DISCO_REGISTRY_DIR", str(registry))
     for bad in ("/etc/passwd", "/etc/no-such-file", f"{CKPT}/../../../etc/passwd"):
         cfg = _with_checkpoint(bad)  # a stored study with one still loads ...
         with pytest.raises(StudyConfigError, match=r"conditions\[1\]\.checkpoint: checkpoint '"):
             cfg.resolved()  # ... but no study is created or changed with one
         assert cfg.checkpoint_problems() == [
             f"conditions[1].checkpoint: checkpoint {bad!r} is outside the checkpoint folders "
-            f"({CKPT}): put the file in one of them, or point DISCO_CHECKPOINT_DIR at its folder"
+            f"({CKPT}, {registry}): put the file in one of them (or register it: disco "
+            "checkpoints register), or point DISCO_CHECKPOINT_DIR at its folder"
         ]
+    assert _with_checkpoint(str(registry / "mine.pt")).checkpoint_problems() == []
+    assert _with_checkpoint("registry:mine").checkpoint_problems() == []  # the database's
     assert _with_checkpoint(str(CKPT / "epsilon" / "drawers-diffusion.pt")).resolved()
     mine = tmp_path / "mine"
     mine.mkdir()

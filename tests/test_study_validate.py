@@ -212,7 +212,8 @@ def test_a_checkpoint_outside_the_checkpoint_folders_is_refused_unlooked_at(
             assert code == 2, out
             (line,) = _problems(out, path)
             assert line.startswith(f"conditions[0].checkpoint: checkpoint {checkpoint!r}"), line
-            assert f"is outside the checkpoint folders ({CKPT}, {folder})" in line, line
+            registry = tmp_path / "disco-checkpoints"  # the registry's, from the cwd
+            assert f"is outside the checkpoint folders ({CKPT}, {folder}, {registry})" in line
             messages.append(line.replace(repr(checkpoint), "X"))
         assert len(set(messages[:5])) == 1, messages  # there or not: the same message
 

@@ -12,13 +12,15 @@ hashes are stored —, the trials that ran with a Replay link each, the long-tab
 analysis, pilot bots); a trial replay (:mod:`app.replay`, a viser view with Play / Pause and a
 frame slider); live sessions (step, trial, condition, input rate, loop rate, late control
 periods, copilot plan latency — newest, p50 / p99 — and stutters; pause / resume, abort the
-trial with a reason, end the session).
+trial with a reason, end the session); the checkpoint registry (each task's registered
+checkpoints with their evaluation; register a file, queue an evaluation, delete:
+:mod:`study.registry`).
 The live rows of the API also carry the counters ``disco bench web`` reads (accepted input
 messages, viewer pose updates, the control loop's tick jitter).
 
 * :mod:`app.admin.routers` — the three routers the app includes (login, pages, API);
 * :mod:`app.admin.routes_auth`, :mod:`app.admin.routes_studies`, :mod:`app.admin.routes_live`,
-  :mod:`app.admin.routes_api` — the routes, per resource;
+  :mod:`app.admin.routes_checkpoints`, :mod:`app.admin.routes_api` — the routes, per resource;
 * :mod:`app.admin.deps` — the session guard and the CSRF check the routes depend on;
 * :mod:`app.admin.queries` — the database reads behind the pages (no request in sight);
 * :mod:`app.admin.live_table` — the live sessions' rows and their table cells;

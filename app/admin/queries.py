@@ -3,6 +3,7 @@ session) returning rows as dicts, so the routes stay free of queries."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine, func, select
@@ -10,6 +11,7 @@ from sqlalchemy import Engine, func, select
 from study.config import StudyConfig
 from study.db import transaction
 from study.models import Condition, Participant, Study, StudySession, Trajectory, Trial
+from study.registry import engine_checkpoint_roots
 from study.store import get_study, study_config
 
 MAX_TRIALS_LISTED = 500
@@ -46,8 +48,8 @@ def studies_overview(engine: Engine) -> list[dict[str, Any]]:
         return out
 
 
-def _condition_rows(study: Study) -> list[dict[str, Any]]:
-    from policies.checkpoint_paths import CheckpointError
+def _condition_rows(study: Study, roots: tuple[Path, ...]) -> list[dict[str, Any]]:
+    from policies.checkpoint_paths import CheckpointError, check_sha256
     from study.config import ConditionConfig
     from study.runner import checkpoint_path
 
@@ -57,7 +59,9 @@ def _condition_rows(study: Study) -> list[dict[str, Any]]:
         problem = ""
         if cond.copilot != "none":
             try:  # a file outside the checkpoint folders is refused unlooked-at
-                path = checkpoint_path(cond, study.task)
+                path = checkpoint_path(cond, study.task, roots)
+                if path.is_file():
+                    check_sha256(path, cond.checkpoint_sha256)
             except CheckpointError as exc:
                 problem = f"{exc}: trials of this condition cannot run"
             else:
@@ -148,7 +152,7 @@ def study_detail(engine: Engine, study_id: int) -> dict[str, Any]:
             "created_at": study.created_at.isoformat(timespec="seconds"),
             "code_version": study.code_version,
             "config": study.config,
-            "conditions": _condition_rows(study),
+            "conditions": _condition_rows(study, engine_checkpoint_roots(engine)),
             "participants": participants,
         }
 

@@ -9,6 +9,7 @@ from fastapi import APIRouter, Depends
 from app.admin.deps import require_admin
 from app.admin.routes_api import admin_api_router
 from app.admin.routes_auth import auth_router, logout_router
+from app.admin.routes_checkpoints import checkpoints_router
 from app.admin.routes_live import live_router
 from app.admin.routes_studies import studies_router
 
@@ -23,4 +24,5 @@ def admin_router() -> APIRouter:
     router.include_router(logout_router())
     router.include_router(studies_router())
     router.include_router(live_router())
+    router.include_router(checkpoints_router())
     return router

@@ -15,6 +15,7 @@ from app.auth import AdminSession
 from app.study_forms import NEW_STUDY_DEFAULTS, config_from_form, edit_form_values, form_context
 from app.web import Form, RowId, read_form, redirect, render
 from study.errors import StateError, StudyConfigError
+from study.registry import engine_checkpoint_roots, list_checkpoints
 from study.store import add_participant, create_study, update_study
 
 MAX_PARTICIPANTS_PER_REQUEST = 200
@@ -202,7 +203,7 @@ def _new_study_page(
         status_code=status_code or (400 if error else 200),
         admin=admin,
         values=values,
-        **form_context(),
+        **form_context(list_checkpoints(server_of(request).engine)),
         error=error,
         **edit,
     )
@@ -216,10 +217,12 @@ def _edit_page(
     error: str = "",
     status_code: int | None = None,
 ) -> Response:
-    stored, sessions = study_for_edit(server_of(request).engine, study_id)
+    engine = server_of(request).engine
+    stored, sessions = study_for_edit(engine, study_id)
     needs_toml = False
     if values is None:
-        values, needs_toml = edit_form_values(stored)
+        registered = list_checkpoints(engine)
+        values, needs_toml = edit_form_values(stored, registered, engine_checkpoint_roots(engine))
     return _new_study_page(
         request,
         admin,

@@ -1,4 +1,5 @@
-/* disco-study admin study form: the copilot parameter fields show the chosen task's preset. */
+/* disco-study admin study form: the copilot parameter fields show the chosen task's preset,
+   and each checkpoint choice offers only the chosen task's registered checkpoints. */
 (function () {
   "use strict";
 
@@ -14,10 +15,19 @@
       if (!field) return;
       if (field.tagName === "SELECT") {
         const blank = field.querySelector("option[value='']");
-        if (blank) blank.textContent = "preset (" + preset[name] + ")";
+        const word = field.dataset.blank || "preset";
+        if (blank) blank.textContent = word + " (" + preset[name] + ")";
       } else {
         field.placeholder = preset[name];
       }
+    });
+    form.querySelectorAll("select.checkpoint").forEach(function (select) {
+      select.querySelectorAll("option[data-task]").forEach(function (option) {
+        const fits = option.dataset.task === task.value;
+        option.hidden = !fits;
+        option.disabled = !fits;
+        if (!fits && option.selected) select.value = "";
+      });
     });
   }
   task.addEventListener("change", show);

@@ -53,6 +53,7 @@ from study.models import (
 )
 from study.order import plan_sequence
 from study.questionnaires import ECE, ITEMS_BY_KEY, TLX, check_answers, check_demographics
+from study.registry import engine_checkpoint_roots
 from study.runner import TrialPlan, TrialResult
 from study.session.owners import Lease, database_now, orphan_reason, runner_id
 from study.session.seeds import derive_order_seed, main_trial_seed, practice_trial_seed
@@ -442,6 +443,7 @@ class Flow:
             time_limit_s=float(cfg.time_limit_s or study.task_facts["time_limit_s"]),
             control_dt=float(study.task_facts["control_dt"]),
             is_practice=is_practice,
+            checkpoint_roots=engine_checkpoint_roots(self.engine),
         )
 
     def prepare(self, session_id: int) -> TrialPlan:

@@ -65,7 +65,9 @@ def run_next_trial(
         proc.wait_ready()  # CopilotUnavailableError before anything is written
         copilot = None
     else:
-        copilot = make_copilot(plan.condition, plan.task, plan.seeds.copilot, clock.kind)
+        copilot = make_copilot(
+            plan.condition, plan.task, plan.seeds.copilot, clock.kind, plan.checkpoint_roots
+        )
     try:
         plan = flow.start(session_id, plan)
     except BaseException:

@@ -95,3 +95,12 @@ def test_named_files_exist(page: Path) -> None:
         if any(part.isupper() for part in re.split(r"[-./]", name)):
             continue  # a pattern such as policies/checkpoints/TASK-diffusion.pt
         assert (ROOT / name).exists(), f"{page.name} names {name}, which does not exist"
+
+
+def test_every_setting_is_in_the_experimenters_table() -> None:
+    """Each ``DISCO_*`` variable (a field of core/settings.py) has its row in the table."""
+    from core.settings import Settings, env_name
+
+    text = (DOCS / "experimenter.md").read_text(encoding="utf-8")
+    rows = set(re.findall(r"^\s*\| `(DISCO_[A-Z_]+)` \|", text, re.MULTILINE))
+    assert rows == {env_name(field) for field in Settings.model_fields}

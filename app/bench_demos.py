@@ -36,6 +36,7 @@ PAD_SCRIPT = """
   }];
 })();
 """
+CLICK_RETRY_S = 1.0  # a Start the server refused is pressed again after this
 WAIT_S = 180.0  # start-up bound on a busy 2-core machine (never a speed check)
 
 
@@ -89,7 +90,7 @@ class ExpertPad:
     page: Any
     token: str
     server: Any  # app.server.DiscoServer
-    episodes: int = 0  # episodes this page started
+    episodes: int = 0  # episodes started on this page
     late_frames: int = 0  # control periods over 1.5 × dt after the previous one, all episodes
     finished: bool = False  # the set told it there is nothing left to record
     _plan: Any = None
@@ -99,6 +100,7 @@ class ExpertPad:
     _env: Any = None
     _heading: float = 0.0
     _state: tuple | None = None
+    _next_click: float = 0.0
 
     def _set(self, action: Any) -> None:
         axes, buttons = gamepad_state_for(action, self._heading)
@@ -138,6 +140,7 @@ class ExpertPad:
         if run is not None and plan is not None and plan is not self._plan:
             self._count(run)
             self._plan = plan
+            self.episodes += 1
             self._begin_episode(station)
         busy = run is not None and run.phase in ("countdown", "starting", "running")
         if busy:
@@ -148,24 +151,24 @@ class ExpertPad:
             return
         self._set(np.zeros(station_dim(station)))  # hands off between episodes
         start = self.page.locator("#start")
-        if station.busy or not start.is_visible() or not start.is_enabled():
-            if self.page.locator("#complete").is_visible():
-                self.finished = True
+        if self.page.locator("#complete").is_visible():
+            self.finished = True
+            return
+        now = time.monotonic()
+        if (
+            station.busy
+            or now < self._next_click
+            or not start.is_visible()
+            or not start.is_enabled()
+        ):
             return
         try:
             start.click(timeout=5_000)
         except Exception:  # it went away meanwhile (another page filled the set): look again
             return
-        self.episodes += 1
-        deadline = time.monotonic() + 10.0
-        while station.run is run and time.monotonic() < deadline:  # the click's POST answered?
-            if self.page.locator("#complete").is_visible():
-                self.finished = True
-                return
-            msg = self.page.locator("#message")
-            if msg.is_visible() and "live place" in (msg.text_content() or ""):
-                return  # no free slot now: the next step tries again
-            time.sleep(0.02)
+        # never wait here: the other pages' episodes need their actions every frame. A click
+        # the server refused (no free slot, every goal in flight elsewhere) is tried again later.
+        self._next_click = now + CLICK_RETRY_S
 
     def _count(self, run: Any) -> None:
         """Add the previous episode's late periods (its run is over once a new one began)."""
@@ -236,6 +239,23 @@ def drive(pads: list[ExpertPad], set_id: int, server: Any, timeout_s: float) -> 
     raise BenchDemosError(f"the set was not complete after {timeout_s:.0f} s")
 
 
+def _open_set(engine: Any, name: str, task: str, per_goal: int, noise: float, seed: int) -> int:
+    """The set named ``name``: a new one, or the existing one to carry on recording into (it
+    must be of ``task``; its own target, noise and seed stand)."""
+    from study.demo_sets import create_demo_set, resolve_set, set_info
+    from study.errors import NotFoundError
+
+    try:
+        set_id = resolve_set(engine, name)
+    except NotFoundError:
+        return create_demo_set(
+            engine, name=name, task=task, episodes_per_goal=per_goal, noise=noise, seed=seed
+        )
+    if set_info(engine, set_id).task != task:
+        raise BenchDemosError(f"demo set {name!r} is of another task")
+    return set_id
+
+
 def record_demos_in_browser(
     task: str,
     *,
@@ -248,11 +268,12 @@ def record_demos_in_browser(
     timeout_s: float = 7200.0,
     countdown_s: float = 1.0,
 ) -> DemoRecording:
-    """Create a set and record it through ``demonstrators`` browser pages driven by the expert."""
+    """Record a set through ``demonstrators`` browser pages driven by the expert (a new set, or
+    carry on with the set named ``set_name`` until it is complete)."""
     from playwright.sync_api import sync_playwright
 
     from app.bench_web import CHROMIUM_ARGS, browser_problems, chromium_path
-    from study.demo_sets import add_demonstrator, create_demo_set, list_episodes, set_info
+    from study.demo_sets import add_demonstrator, list_episodes, set_info
 
     problems = browser_problems()
     if problems:
@@ -272,14 +293,7 @@ def record_demos_in_browser(
     try:
         engine = app.server.engine
         name = set_name or f"{task}-browser-{int(time.time())}"
-        set_id = create_demo_set(
-            engine,
-            name=name,
-            task=task,
-            episodes_per_goal=episodes_per_goal,
-            noise=noise,
-            seed=seed,
-        )
+        set_id = _open_set(engine, name, task, episodes_per_goal, noise, seed)
         tokens = [add_demonstrator(engine, set_id).token for _ in range(demonstrators)]
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=chromium_path(), args=list(CHROMIUM_ARGS))
@@ -305,8 +319,8 @@ def record_demos_in_browser(
             set_name=name,
             database_url=database_url,
             demonstrators=demonstrators,
-            episodes_per_goal=episodes_per_goal,
-            noise=noise,
+            episodes_per_goal=info.episodes_per_goal,
+            noise=info.noise,
             started_episodes=sum(p.episodes for p in pads),
             kept=info.n_kept,
             discarded=sum(info.discarded.values()),

@@ -502,10 +502,15 @@ def bench_demos(
     """Record a demo set through the browser, the scripted expert driving each page's gamepad:
     the time it takes and what was kept (the set stays in --db for `disco train --demos`)."""
     _check_task(task)
+    import os
+
     from app.bench_demos import BenchDemosError, record_demos_in_browser
     from sim.tasks import task_spec
     from study.demo_sets import DemoSetError
 
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)  # the viewers' banners (and anything else the run prints) go to stderr
     try:
         out = record_demos_in_browser(
             task,
@@ -518,6 +523,10 @@ def bench_demos(
         )
     except (BenchDemosError, DemoSetError) as exc:
         raise CliError(str(exc)) from None
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
     _emit(out.as_dict(), as_json)
 
 

@@ -612,8 +612,9 @@ def import_demos(
 ) -> int:
     """A new set holding ``demos``' episodes (all kept, as they were chosen already), written in
     one transaction (a failure leaves no set behind); returns its id. The task comes from
-    ``demos.meta["task"]``; each frame's raw action is the label and its executed action the
-    ``action.executed`` extra (the label where there is none)."""
+    ``demos.meta["task"]``; each frame's raw action is the label, its executed action the
+    ``action.executed`` extra (the label where there is none), and its loop time and input
+    sequence / stamp the ``disco.*`` extras where the demos have them."""
     task = demos.meta.get("task")
     if not task:
         raise DemoSetError("the demonstrations do not say their task")
@@ -631,6 +632,8 @@ def import_demos(
     extras = demos.extras or {}
     executed_all = extras.get(EXTRA_EXECUTED)
     t_all = extras.get(EXTRA_T)
+    seq_all = extras.get(EXTRA_INPUT_SEQ)
+    input_t_all = extras.get(EXTRA_INPUT_T)
     with transaction(engine) as db:
         set_id = _new_set(
             db,
@@ -657,8 +660,12 @@ def import_demos(
             t = np.arange(n) * spec.control_dt if t_all is None else t_all[start:end]
             frames = Frames(
                 t=np.asarray(t, dtype=np.float64),
-                input_seq=np.arange(n, dtype=np.int64),
-                input_t=np.full(n, np.nan),
+                input_seq=np.arange(n, dtype=np.int64)
+                if seq_all is None
+                else np.asarray(seq_all[start:end], dtype=np.int64),
+                input_t=np.full(n, np.nan)
+                if input_t_all is None
+                else np.asarray(input_t_all[start:end], dtype=np.float64),
                 keys=np.zeros(n, dtype=np.int64),
                 raw=label,
                 corrupted=executed,

@@ -200,9 +200,8 @@ def test_expert_set_export_import_round_trip(tmp_path: Path) -> None:
         np.testing.assert_array_equal(other.episode_ends, first.episode_ends)
         np.testing.assert_array_equal(other.goals, first.goals)
         np.testing.assert_array_equal(other.seeds, first.seeds)
-        np.testing.assert_array_equal(
-            other.extras["action.executed"], first.extras["action.executed"]
-        )
+        for name in first.extras:
+            np.testing.assert_array_equal(other.extras[name], first.extras[name])
     assert not np.array_equal(first.extras["action.executed"], first.actions)  # noise: differ
     assert set_info(engine, resolve_set(engine, "expert")).source == "expert"
     r = _disco(tmp_path, "demos", "list", "--db", db)

@@ -9,8 +9,8 @@ from fastapi import APIRouter, Depends
 from app.admin.deps import require_admin
 from app.admin.routes_api import admin_api_router
 from app.admin.routes_auth import auth_router, logout_router
-from app.admin.routes_demos import demos_router
 from app.admin.routes_checkpoints import checkpoints_router
+from app.admin.routes_demos import demos_router
 from app.admin.routes_live import live_router
 from app.admin.routes_studies import studies_router
 

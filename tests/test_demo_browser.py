@@ -15,6 +15,7 @@ Bounds are generous waits, never speed checks.
 from __future__ import annotations
 
 import re
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -105,3 +106,62 @@ def test_a_demonstrator_fills_a_set_through_the_page(
         assert client.get(f"/d/{link.token}x").status_code == 404
         r = client.post(f"/d/{link.token}/api/begin")
         assert r.status_code == 409 and "every episode" in r.json()["detail"]
+    _train_register_and_use(app, set_id)
+
+
+def _train_register_and_use(app: InProcessServer, set_id: int) -> None:
+    """From the recorded set: a tiny training job through the admin's form (run by the server's
+    job supervisor, in its own low-priority process), its checkpoint registered, a study whose
+    DiSCo condition names it (``registry:NAME``), and one bot session of that study."""
+    from study.bots import run_bots
+    from study.registry import get_checkpoint
+    from study.store import study_config
+    from study.training_jobs import get_job
+
+    engine = app.server.engine
+    with httpx.Client(base_url=app.base, timeout=60) as client:
+        csrf = admin_login(client, "demo-browser-pw")
+        r = client.post(
+            "/admin/training",
+            data={
+                "csrf": csrf,
+                "set_id": str(set_id),
+                "policy": "diffusion",
+                "steps": "40",
+                "seed": "0",
+                "prediction_type": "epsilon",
+                "size": "custom",
+                "widths": "8,16",
+            },
+        )
+        assert r.status_code == 303, r.text
+        job_id = int(r.headers["location"].rsplit("job-", 1)[1])
+        deadline = time.monotonic() + 600
+        while time.monotonic() < deadline:
+            job = get_job(engine, job_id)
+            if job.status in ("completed", "failed", "cancelled"):
+                break
+            time.sleep(0.5)
+        assert job.status == "completed", job
+        entry = get_checkpoint(engine, job.checkpoint_id)
+        assert entry.task == "intersection" and entry.source == "trained"
+        assert entry.dataset and "crossing" in entry.dataset
+        toml = (
+            'task = "intersection"\nname = "from demos"\ntrials_per_condition = 1\n'
+            "time_limit_s = 8\ndemographics = []\n[practice]\nduration_s = 0\n"
+            '[[conditions]]\nlabel = "No Copilot"\n'
+            f'[[conditions]]\nlabel = "DiSCo"\ncopilot = "disco"\ncheckpoint = "registry:{entry.name}"\n'
+        )
+        r = client.post("/admin/studies", data={"csrf": csrf, "toml": toml})
+        assert r.status_code == 303, r.text
+        study_id = int(r.headers["location"].rstrip("/").rsplit("/", 1)[1])
+    from study.db import transaction
+    from study.store import get_study
+
+    with transaction(engine) as db:
+        cfg = study_config(get_study(db, study_id))
+    disco = next(c for c in cfg.conditions if c.copilot == "disco")
+    assert Path(disco.checkpoint).name == Path(entry.path).name
+    assert disco.checkpoint_sha256 == entry.sha256
+    report = run_bots(engine, study_id, participants=1)
+    assert list(report.states.values()) == ["done"] and report.trials_run == 2, report

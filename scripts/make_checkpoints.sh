@@ -8,23 +8,12 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 DISCO=${DISCO:-.venv/bin/disco}
 PYTHON=${PYTHON:-.venv/bin/python}
-declare -A EPISODES=([intersection]=400 [block-choice]=4800 [drawers]=960)
-# Executed-action noise of the demos (DART-style state diversity; labels stay the expert's):
-# 0.25 on the intersection and Block Choice, where the corrupted pilot drives far from the
-# expert's path (with 0.1, DiSCo at beta = 0 often crashed in corrupted intersection episodes
-# and stalled on Block Choice; figures in docs/results.md and docs/history.md).
-declare -A NOISE=([intersection]=0.25 [block-choice]=0.25 [drawers]=0.1)
-declare -A DIFFUSION_STEPS=([intersection]=8000 [block-choice]=40000 [drawers]=10000)
-# The arm tasks' diffusion networks predict the clean window x0 instead of the noise: with the
-# epsilon target their autonomous policies stayed far below the bars; with x0, six / three times
-# the demos and (Block Choice) 40,000 steps they meet them (figures in docs/results.md). The intersection keeps the paper's epsilon.
-declare -A DIFFUSION_SET=([intersection]="" [block-choice]="prediction_type=sample" [drawers]="prediction_type=sample")
-STATE_STEPS=${STATE_STEPS:-4000}
-# The arm tasks' epsilon alternatives (policies/checkpoints/epsilon/): the diffusion checkpoints
-# shipped before x0, on fewer demos; DiSCo repairs a corrupted pilot more with them and their
-# autonomous policies miss the bars (docs/copilots.md, "The ε alternatives"; docs/results.md).
-declare -A EPSILON_EPISODES=([block-choice]=800 [drawers]=320)
-declare -A EPSILON_STEPS=([block-choice]=20000 [drawers]=10000)
+# The recipe (demo episodes and noise, steps, config overrides, the epsilon alternatives) has one
+# home, the tasks' TrainingRecipe in sim/tasks.py (why each value: the comments there); this
+# evaluates it as the bash tables EPISODES, NOISE, DIFFUSION_STEPS, DIFFUSION_SET, STATE_STEPS
+# (overridable from the environment), EPSILON_EPISODES and EPSILON_STEPS.
+recipe=$("$PYTHON" -c 'from sim.tasks import recipe_shell; print(recipe_shell())')
+eval "$recipe"
 
 # demos TASK EPISODES PATH: record the demos unless PATH holds a file of this recipe already.
 demos() {
@@ -52,7 +41,7 @@ for task in block-choice drawers; do
 done
 for task in intersection block-choice drawers; do
   extra=()
-  if [ -n "${DIFFUSION_SET[$task]}" ]; then extra=(--set "${DIFFUSION_SET[$task]}"); fi
+  for kv in ${DIFFUSION_SET[$task]}; do extra+=(--set "$kv"); done
   "$DISCO" train "$task" --policy diffusion --demos "demos/$task.npz" \
     --steps "${DIFFUSION_STEPS[$task]}" --seed 0 --threads 1 "${extra[@]}" --out policies/checkpoints/
   "$DISCO" train "$task" --policy state-based --demos "demos/$task.npz" --steps "$STATE_STEPS" \

@@ -7,7 +7,9 @@ Every per-task setting lives in the task's :class:`TaskSpec` too, and nowhere el
 presets (:class:`DiscoPreset`, the State-Based Copilot's γ) that a study condition, ``disco
 evaluate`` and ``disco compare`` fall back to, the DiSCo conditions ``disco compare`` runs, the
 demo defaults of ``disco demos``, the surrogate pilots' gain, the simulated evaluation's batch
-size and measures, and the trajectory plots' layout.
+size and measures, the trajectory plots' layout, and the training recipe of the shipped
+checkpoints (:class:`TrainingRecipe`: what ``scripts/make_checkpoints.sh`` runs and what a
+training job starts from).
 """
 
 from __future__ import annotations
@@ -74,6 +76,71 @@ INTERSECTION_DISCO = DiscoPreset(gamma=0.3, rho=0.5, beta=0.0, seeding="user")
 STATE_BASED_GAMMA = 0.3
 
 
+#: Optimizer steps of every task's State-Based network in the shipped recipe.
+STATE_BASED_STEPS = 4000
+
+
+@dataclass(frozen=True)
+class TrainingRecipe:
+    """How a task's shipped checkpoints are made, and what a training job of the task starts
+    from (``scripts/make_checkpoints.sh`` evaluates :func:`recipe_shell`, so the two cannot
+    drift apart; a test checks the shipped checkpoints' provenance against it).
+
+    ``episodes`` / ``noise``: the expert demos (``disco demos --episodes --noise --seed 0``);
+    ``diffusion_steps`` / ``diffusion_overrides``: the DiSCo network's optimizer steps and the
+    config fields (:class:`policies.diffusion.DiffusionConfig`) it changes from the defaults;
+    ``state_based_steps``: the State-Based network's steps (no overrides); ``epsilon_episodes`` /
+    ``epsilon_steps``: the arm tasks' ε alternatives (``policies/checkpoints/epsilon/``), None
+    where a task has none. Every shipped network is trained with seed 0 on one thread.
+    """
+
+    episodes: int
+    noise: float
+    diffusion_steps: int
+    diffusion_overrides: tuple[tuple[str, Any], ...] = ()
+    state_based_steps: int = STATE_BASED_STEPS
+    epsilon_episodes: int | None = None
+    epsilon_steps: int | None = None
+
+    def steps(self, policy: str) -> int:
+        """The shipped optimizer steps of ``policy`` (``diffusion`` or ``state-based``)."""
+        return self.state_based_steps if policy == "state-based" else self.diffusion_steps
+
+    def overrides(self, policy: str) -> dict[str, Any]:
+        """The config fields the shipped ``policy`` network changes from the defaults."""
+        return {} if policy == "state-based" else dict(self.diffusion_overrides)
+
+
+# Executed-action noise of the demos (DART-style state diversity; labels stay the expert's):
+# 0.25 on the intersection and Block Choice, where the corrupted pilot drives far from the
+# expert's path (with 0.1, DiSCo at beta = 0 often crashed in corrupted intersection episodes and
+# stalled on Block Choice; figures in docs/results.md and docs/history.md).
+# The arm tasks' diffusion networks predict the clean window x0 instead of the noise: with the
+# epsilon target their autonomous policies stayed far below the bars; with x0, six / three times
+# the demos and (Block Choice) 40,000 steps they meet them (figures in docs/results.md). The
+# intersection keeps the paper's epsilon. The arm tasks' epsilon alternatives are the diffusion
+# checkpoints shipped before x0, on fewer demos: DiSCo repairs a corrupted pilot more with them
+# and their autonomous policies miss the bars (docs/copilots.md, "The ε alternatives").
+_X0 = (("prediction_type", "sample"),)
+INTERSECTION_RECIPE = TrainingRecipe(episodes=400, noise=0.25, diffusion_steps=8000)
+BLOCK_CHOICE_RECIPE = TrainingRecipe(
+    episodes=4800,
+    noise=0.25,
+    diffusion_steps=40000,
+    diffusion_overrides=_X0,
+    epsilon_episodes=800,
+    epsilon_steps=20000,
+)
+DRAWERS_RECIPE = TrainingRecipe(
+    episodes=960,
+    noise=0.1,
+    diffusion_steps=10000,
+    diffusion_overrides=_X0,
+    epsilon_episodes=320,
+    epsilon_steps=10000,
+)
+
+
 @dataclass(frozen=True)
 class PlotDefaults:
     """How ``disco plot-trajectories`` draws a task.
@@ -98,7 +165,7 @@ class TaskSpec:
     surrogate pilot pushes the motion axes relative to the expert; ``eval_batch``: episodes the
     simulated evaluation steps together at most; ``measures``: the per-repeat measures it
     reports (keys of ``study.evaluation.ConditionResult.rates()``); ``plot``: the trajectory
-    plots' layout.
+    plots' layout; ``recipe``: how its shipped checkpoints are trained (:class:`TrainingRecipe`).
     """
 
     name: str
@@ -116,6 +183,7 @@ class TaskSpec:
     eval_batch: int
     measures: tuple[str, ...]
     plot: PlotDefaults
+    recipe: TrainingRecipe
     state_based_gamma: float = STATE_BASED_GAMMA
     demo_noise: float = 0.0
 
@@ -168,6 +236,7 @@ def _intersection() -> TaskSpec:
         eval_batch=500,
         measures=("success_rate", "crash_rate", "wrong_rate", "timeout_rate", "mean_time_s"),
         plot=PlotDefaults(goal="left", columns=3, panel_in=4.2),  # the paper's Fig. 3b: left
+        recipe=INTERSECTION_RECIPE,
     )
 
 
@@ -201,6 +270,7 @@ def _block_choice() -> TaskSpec:
         eval_batch=_ARM_EVAL_BATCH,
         measures=_ARM_MEASURES,
         plot=_ARM_PLOT,
+        recipe=BLOCK_CHOICE_RECIPE,
     )
 
 
@@ -223,6 +293,7 @@ def _drawers() -> TaskSpec:
         eval_batch=_ARM_EVAL_BATCH,
         measures=(*_ARM_MEASURES, "correct_drawer_rate", "correct_object_rate"),
         plot=_ARM_PLOT,
+        recipe=DRAWERS_RECIPE,
     )
 
 
@@ -257,3 +328,45 @@ def balanced_goals(task: str, n: int, offset: int = 0) -> list[str]:
     """``n`` goals cycling through the task's goals, so each appears equally often."""
     goals = task_spec(task).goals
     return [goals[(offset + i) % len(goals)] for i in range(n)]
+
+
+def _shell_value(value: Any) -> str:
+    if isinstance(value, tuple | list):
+        return ",".join(_shell_value(v) for v in value)
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def recipe_shell() -> str:
+    """The shipped recipe as the bash tables ``scripts/make_checkpoints.sh`` evaluates:
+    ``EPISODES``, ``NOISE``, ``DIFFUSION_STEPS``, ``DIFFUSION_SET`` (the ``--set key=value``
+    overrides, space-separated), ``STATE_STEPS`` (overridable from the environment),
+    ``EPSILON_EPISODES`` and ``EPSILON_STEPS``."""
+    specs = [task_spec(t) for t in TASK_NAMES]
+
+    def table(name: str, values: dict[str, str], quote: bool = False) -> str:
+        cells = " ".join(f'[{k}]="{v}"' if quote else f"[{k}]={v}" for k, v in values.items())
+        return f"declare -A {name}=({cells})"
+
+    state_steps = {s.recipe.state_based_steps for s in specs}
+    if len(state_steps) != 1:
+        raise ValueError("make_checkpoints.sh takes one State-Based step count for every task")
+    eps = [s for s in specs if s.recipe.epsilon_steps is not None]
+    lines = [
+        table("EPISODES", {s.name: str(s.recipe.episodes) for s in specs}),
+        table("NOISE", {s.name: _shell_value(s.recipe.noise) for s in specs}),
+        table("DIFFUSION_STEPS", {s.name: str(s.recipe.diffusion_steps) for s in specs}),
+        table(
+            "DIFFUSION_SET",
+            {
+                s.name: " ".join(f"{k}={_shell_value(v)}" for k, v in s.recipe.diffusion_overrides)
+                for s in specs
+            },
+            quote=True,
+        ),
+        f"STATE_STEPS=${{STATE_STEPS:-{state_steps.pop()}}}",
+        table("EPSILON_EPISODES", {s.name: str(s.recipe.epsilon_episodes) for s in eps}),
+        table("EPSILON_STEPS", {s.name: str(s.recipe.epsilon_steps) for s in eps}),
+    ]
+    return "\n".join(lines)

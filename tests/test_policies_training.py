@@ -414,10 +414,15 @@ def test_wrongly_typed_config_values_are_config_errors(override: dict, match: st
 
 
 def _recipe() -> dict[str, dict[str, str]]:
-    """The ``declare -A NAME=([task]=value ...)`` tables of scripts/make_checkpoints.sh."""
+    """The ``declare -A NAME=([task]=value ...)`` tables scripts/make_checkpoints.sh evaluates
+    (:func:`sim.tasks.recipe_shell`, the recipe's one home)."""
     import re
 
-    text = (Path(__file__).parents[1] / "scripts" / "make_checkpoints.sh").read_text()
+    from sim.tasks import recipe_shell
+
+    script = (Path(__file__).parents[1] / "scripts" / "make_checkpoints.sh").read_text()
+    assert "recipe_shell()" in script and 'eval "$recipe"' in script
+    text = recipe_shell()
     tables = {}
     for name, body in re.findall(r"^declare -A (\w+)=\((.*)\)$", text, re.M):
         tables[name] = dict(re.findall(r'\[([\w-]+)\]="?([^"\s\]]*)"?', body))

@@ -33,6 +33,7 @@ from policies.checkpoint_paths import (  # re-exported: the file format's module
 )
 from policies.diffusion.configuration import DiffusionConfig
 from policies.diffusion.modeling import DiffusionModel, DiffusionPolicy
+from policies.files import torch_bytes, write_atomic
 from policies.normalize import Normalizer
 
 FORMAT = "disco-policy/1"
@@ -88,7 +89,9 @@ class Checkpoint:
 
 
 def save_checkpoint(path: str | Path, checkpoint: Checkpoint) -> Path:
-    """Write ``checkpoint`` to ``path`` (parents created); returns the path."""
+    """Write ``checkpoint`` to ``path`` whole or not at all (parents created); returns the path.
+    A failed write raises :class:`policies.files.WriteError` ("out of disk space writing PATH"
+    on a full disk) and leaves no partial file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     prov = dict(checkpoint.provenance)
@@ -106,9 +109,7 @@ def save_checkpoint(path: str | Path, checkpoint: Checkpoint) -> Path:
         },
         "provenance": prov,
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
+    write_atomic(path, torch_bytes(payload))
     checkpoint.path = path
     return path
 

@@ -16,13 +16,10 @@ from dataclasses import dataclass
 
 import torch
 
+from policies.diffusion.configuration import PREDICTION_TYPES  # noqa: F401  (re-exported)
+
 BETA_SCHEDULES: tuple[str, ...] = ("squaredcos_cap_v2",)
-PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "sample", "v_prediction", "hybrid")
-"""What the network predicts (diffusers' names for the first three): the noise ε (DDPM, the
-paper), the clean sample x0, the velocity v = sqrt(ᾱ) ε - sqrt(1-ᾱ) x0 (Salimans & Ho 2022),
-or ``hybrid``: x0 at the levels ``k >= hybrid_level`` and ε below them, so a plan from pure
-noise decides its mode on x0 estimates while a DiSCo plan from a user's seed (``k_sw <=
-hybrid_level``) runs on ε alone."""
+
 OUTPUT_CODES: dict[str, int] = {"epsilon": 0, "sample": 1, "v_prediction": 2}
 """How :func:`ddpm_step` reads the network's output, by diffusers' prediction type."""
 

@@ -9,7 +9,8 @@ One dataclass serves both policy kinds:
   residual FiLM-conditioned MLP over the action vector (see :meth:`DiffusionConfig.state_based`).
 
 Network widths are right-sized for 2-core CPUs (a DiSCo plan must fit a 100 ms frame budget
-with room to spare); the benchmark in :mod:`policies.bench` measures the choice.
+with room to spare); the benchmark in :mod:`policies.bench` measures the choice. This module
+imports no torch.
 """
 
 from __future__ import annotations
@@ -17,7 +18,13 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
-from policies.schedule import PREDICTION_TYPES
+PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "sample", "v_prediction", "hybrid")
+"""What the network predicts (diffusers' names for the first three): the noise ε (DDPM, the
+paper), the clean sample x0, the velocity v = sqrt(ᾱ) ε - sqrt(1-ᾱ) x0 (Salimans & Ho 2022),
+or ``hybrid``: x0 at the levels ``k >= hybrid_level`` and ε below them, so a plan from pure
+noise decides its mode on x0 estimates while a DiSCo plan from a user's seed (``k_sw <=
+hybrid_level``) runs on ε alone. Defined here, not beside the schedule that uses it, so that the
+configuration imports no torch (the web server checks a training form with it)."""
 
 PolicyKind = Literal["diffusion", "state-based"]
 POLICY_KINDS: tuple[str, ...] = ("diffusion", "state-based")

@@ -61,6 +61,13 @@ class Settings(BaseSettings):
             "else in the working directory)."
         ),
     )
+    jobs_dir: Path | None = Field(
+        default=None,
+        description=(
+            "Folder of the training jobs' files (resumable state, trained checkpoints; default: "
+            "disco-jobs/ beside a SQLite database file, else in the working directory)."
+        ),
+    )
     checkpoint_dir: Path | None = Field(
         default=None,
         description=(

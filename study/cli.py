@@ -1,4 +1,5 @@
-"""The study core's CLI commands (``disco db``, ``disco study``, ``disco bots``, ``disco export``).
+"""The study core's CLI commands (``disco db``, ``disco study``, ``disco bots``, ``disco export``;
+``disco jobs``: :mod:`study.jobs_cli`).
 
 They are plain typer commands; :func:`register` adds them to the ``disco`` app. ``python -m
 study.cli`` runs them on their own (what the crash test starts as a subprocess). Every command
@@ -239,8 +240,11 @@ def export_command(
 
 def register(app: typer.Typer) -> None:
     """Add the study core's commands to the ``disco`` app."""
+    from study.jobs_cli import jobs_app
+
     app.add_typer(db_app, name="db")
     app.add_typer(study_app, name="study")
+    app.add_typer(jobs_app, name="jobs")
     app.command("bots")(bots_command)
     app.command("export")(export_command)
 

@@ -1,0 +1,371 @@
+"""A training or evaluation job in its own process, below everything else on the machine.
+
+The supervisor (:mod:`study.job_supervisor`) starts :func:`job_main` in a ``spawn``-ed child
+(:func:`context`). Why that start method: the server runs many threads (uvicorn, its event
+loop, lease renewal, viewer relays), and a ``fork`` of a threaded process copies locks other
+threads hold (logging's, the database pool's) into a child that can never release them. The
+trial processes' ``forkserver`` would start faster (torch and the simulator imported already),
+but a fork server's children are not the server's: they hold the fork server open, so it
+outlives a server that died, and a parent-death signal set in a child of it never fires. A
+spawned child is the server's own (of the supervisor's thread, which lives as long as the
+server), so the kernel kills it when the server dies however that happens; it pays for a fresh
+interpreter — torch imported again, a few seconds of CPU at idle priority and some hundred MB
+of memory of its own while a job runs.
+
+First, before anything heavy, the child
+
+* lowers itself to ``SCHED_IDLE`` at nice 19 (:func:`lower_priority`): it runs only on CPU time
+  nothing else wants, so a live trial's loop, the server and a participant's browser always go
+  first; every thread it starts later inherits that;
+* asks to be killed when its parent dies (:func:`die_with_parent`, ``PR_SET_PDEATHSIG``; a
+  parent that died before is noticed too);
+* uses one torch thread.
+
+It then trains (a :class:`policies.training.Trainer`, resumed from the job's state file when
+there is one, saving its state there every ``save_every`` steps) or evaluates a registered
+checkpoint (the registry's ``evaluate_checkpoint``). The supervisor steers it through one shared
+integer read between two steps (:data:`RUN`, :data:`PAUSE`, :data:`STOP` — cancel: end without
+saving —, :data:`SUSPEND` — save the state, then end: the server is stopping), so a pause or a
+stop takes effect when the step in flight ends, and the child never waits on a lock the
+supervisor could hold. It reports on a one-way pipe whose only writer it is (its death is an
+end of file there): ``("started", pid, scheduling)``, ``("progress", step, log_from,
+log_tail)`` (the loss log from index ``log_from`` on), ``("state", step)`` after each save,
+``("paused", step, t)`` / ``("resumed", step, t)`` (``time.monotonic()``, one clock for both
+processes on Linux: the supervisor counts the paused time from them), and one final message:
+``("done", facts)``, ``("evaluated", result)``, ``("stopped", step, saved)`` or ``("failed",
+message, traceback)``. The child reads the database only to load a demo set (with an engine of
+its own); every write is the supervisor's, except what ``evaluate_checkpoint`` records itself.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import multiprocessing as mp
+import os
+import signal
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+RUN, PAUSE, STOP, SUSPEND = 0, 1, 2, 3
+PROGRESS_EVERY_S = 0.5  # progress messages at most this often
+PAUSE_POLL_S = 0.1  # while paused, how often the command is read again
+PR_SET_PDEATHSIG = 1
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """What the child needs to run one job (picklable; no engine, no open files)."""
+
+    job_id: int
+    kind: str
+    task: str
+    set_id: int | None
+    dataset: str
+    recipe: dict[str, Any]
+    checkpoint_id: int | None
+    database_url: str
+    folder: str
+    checkpoint_name: str
+    parent_pid: int
+
+    @property
+    def state_path(self) -> Path:
+        from study.training_jobs import STATE_FILE
+
+        return Path(self.folder) / STATE_FILE
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return Path(self.folder) / f"{self.checkpoint_name}.pt"
+
+
+class JobStopped(Exception):
+    """The supervisor said stop (raised out of an evaluation's ``should_pause``)."""
+
+
+class JobFailed(Exception):
+    """A job that cannot run; the message is the job's error."""
+
+
+# ------------------------------------------------------------------------- the process
+def lower_priority() -> str:
+    """Put the calling thread (and every thread it starts later) at nice 19 under
+    ``SCHED_IDLE``; returns what it got, e.g. ``"SCHED_IDLE, nice 19"``. Lowering needs no
+    privilege; where the platform lacks ``SCHED_IDLE`` it stays at nice 19."""
+    nice = os.nice(0)
+    if nice < 19:
+        nice = os.nice(19 - nice)
+    policy = getattr(os, "SCHED_IDLE", None)
+    if policy is None or not hasattr(os, "sched_setscheduler"):
+        return f"nice {nice} (no SCHED_IDLE here)"
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(0))
+    except OSError as exc:
+        return f"nice {nice} (SCHED_IDLE refused: {exc.strerror})"
+    return f"SCHED_IDLE, nice {nice}"
+
+
+def context() -> Any:
+    """The ``multiprocessing`` context job processes start from (``spawn``: see the module
+    docstring)."""
+    return mp.get_context("spawn")
+
+
+def die_with_parent(parent_pid: int, sig: int = signal.SIGKILL) -> bool:
+    """Have the kernel send ``sig`` to this process when the thread that started it ends
+    (``prctl(PR_SET_PDEATHSIG)``, Linux); False where that is not available. If the parent is
+    no longer ``parent_pid`` (it died before the call and this process was re-parented), this
+    process ends at once."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0:
+            return False
+    except (OSError, AttributeError):
+        return False
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    return True
+
+
+def job_main(spec: JobSpec, command: Any, conn: Any) -> None:
+    """The child's entry point: see the module docstring."""
+    scheduling = lower_priority()
+    die_with_parent(spec.parent_pid)
+    report = _Reporter(conn)
+    control = _Control(command, report)
+    try:
+        report.send("started", os.getpid(), scheduling)
+        import torch  # (imported here, at idle priority)
+
+        torch.set_num_threads(1)
+        torch.set_num_interop_threads(1)
+        if not control.wait_while_paused(step=0):
+            report.send("stopped", 0, False)
+            return
+        if spec.kind == "evaluate":
+            _evaluate(spec, control, report)
+        else:
+            _train(spec, control, report)
+    except JobStopped:
+        report.send("stopped", control.step, False)
+    except JobFailed as exc:
+        report.send("failed", str(exc), None)
+    except OSError as exc:  # policies.files.WriteError: "out of disk space writing …"
+        report.send("failed", str(exc), None)
+    except ValueError as exc:  # bad data: a set that changed, a damaged state, …
+        report.send("failed", str(exc), traceback.format_exc())
+    except Exception as exc:
+        report.send("failed", f"{type(exc).__name__}: {exc}", traceback.format_exc())
+    finally:
+        report.close()
+
+
+class _Reporter:
+    """The child's end of the pipe (a send to a gone parent is dropped: the child is then about
+    to be killed by its parent-death signal anyway)."""
+
+    def __init__(self, conn: Any) -> None:
+        self.conn = conn
+
+    def send(self, *msg: Any) -> None:
+        try:
+            self.conn.send(msg)
+        except (OSError, ValueError):
+            pass
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+
+class _Control:
+    """Reads the supervisor's command; tracks the pause and the progress messages."""
+
+    def __init__(self, command: Any, report: _Reporter) -> None:
+        self.command = command
+        self.report = report
+        self.paused = False
+        self.paused_s = 0.0
+        self.step = 0
+        self.last_sent = 0.0
+
+    def wait_while_paused(self, step: int) -> bool:
+        """Block while the command is :data:`PAUSE`; False when it says stop."""
+        while True:
+            cmd = self.command.value
+            if cmd in (STOP, SUSPEND):
+                return False
+            if cmd != PAUSE:
+                if self.paused:
+                    self.paused = False
+                    self.report.send("resumed", step, time.monotonic())
+                return True
+            if not self.paused:
+                self.paused = True
+                self.report.send("paused", step, time.monotonic())
+            t0 = time.monotonic()
+            time.sleep(PAUSE_POLL_S)
+            self.paused_s += time.monotonic() - t0
+
+    def stopping(self) -> bool:
+        return self.command.value in (STOP, SUSPEND)
+
+
+def _load_demos(spec: JobSpec) -> tuple[Any, str | None]:
+    """The job's demonstrations and the sha256 of the file they came from (None for a set)."""
+    if spec.set_id is not None:
+        from study.db import make_engine
+        from study.demo_sets import set_to_demos
+
+        engine = make_engine(spec.database_url)
+        try:
+            return set_to_demos(engine, spec.set_id), None
+        finally:
+            engine.dispose()
+    from policies.training import file_sha256
+    from study.training_jobs import load_dataset
+
+    path = Path(spec.dataset)
+    return load_dataset(path, spec.task), file_sha256(path) if path.is_file() else None
+
+
+def _train(spec: JobSpec, control: _Control, report: _Reporter) -> None:
+    from policies.checkpoint import save_checkpoint
+    from policies.recipe import JobRecipe
+    from policies.training import Trainer
+
+    recipe = JobRecipe.from_dict(spec.recipe)
+    demos, file_sha = _load_demos(spec)
+    if control.stopping():
+        raise JobStopped
+    state = spec.state_path
+    if state.exists():
+        trainer = Trainer.resume(state, demos)
+    else:
+        config = recipe.config(int(demos.obs.shape[1]), int(demos.actions.shape[1]))
+        trainer = Trainer(
+            demos, config, recipe.steps, recipe.seed, demo_sha256=file_sha, task=spec.task
+        )
+    control.step = trainer.step
+    sent_log = 0
+
+    def progress() -> None:
+        nonlocal sent_log
+        start = min(sent_log, len(trainer.loss_log))
+        report.send("progress", trainer.step, start, [list(x) for x in trainer.loss_log[start:]])
+        sent_log = len(trainer.loss_log)
+        control.last_sent = time.monotonic()
+
+    progress()
+
+    def hook(step: int, loss: float) -> str | None:
+        control.step = step
+        if step % recipe.save_every == 0 and step < trainer.steps:
+            report.send("state", step)  # Trainer.run saved it before calling the hook
+        cmd = control.command.value
+        if cmd in (STOP, SUSPEND):
+            return "stop"
+        now = time.monotonic()
+        if cmd == PAUSE:
+            if not control.paused:
+                control.paused = True
+                progress()
+                report.send("paused", step, now)
+            return "pause"
+        if control.paused:
+            control.paused = False
+            report.send("resumed", step, now)
+        if now - control.last_sent >= PROGRESS_EVERY_S:
+            progress()
+        return None
+
+    ckpt = trainer.run(hook, state_path=state, save_every=recipe.save_every)
+    progress()
+    if ckpt is None:
+        saved = control.command.value == SUSPEND
+        if saved:
+            trainer.save_state(state)
+        report.send("stopped", trainer.step, saved)
+        return
+    ckpt.provenance["job"] = {
+        "id": spec.job_id,
+        "dataset": spec.dataset,
+        "recipe": recipe.as_dict(),
+        "paused_s": round(control.paused_s + trainer.paused_s, 1),
+    }
+    path = save_checkpoint(spec.checkpoint_path, ckpt)
+    report.send(
+        "done",
+        {
+            "path": str(path),
+            "final_loss": ckpt.provenance["final_loss"],
+            "dataset_sha256": file_sha or ckpt.provenance["demo_arrays_sha256"],
+            "episodes": demos.n_episodes,
+        },
+    )
+
+
+def _evaluate(spec: JobSpec, control: _Control, report: _Reporter) -> None:
+    """``study.registry.evaluate_checkpoint`` with the job's recipe (episodes, repeats, seed),
+    paused by its ``should_pause`` between batches."""
+    evaluate_checkpoint = _registry_evaluator()
+    if evaluate_checkpoint is None:
+        raise JobFailed(
+            "evaluating a checkpoint needs the checkpoint registry (study.registry), which "
+            "this install lacks"
+        )
+    from study.db import make_engine
+
+    if spec.checkpoint_id is None:
+        raise JobFailed("an evaluation job names no checkpoint")
+    done = [0]
+
+    def should_pause() -> bool:
+        if not control.wait_while_paused(done[0]):
+            raise JobStopped
+        return False
+
+    def progress(step: int, *_: Any, **__: Any) -> None:
+        done[0] = control.step = int(step)
+        now = time.monotonic()
+        if now - control.last_sent >= PROGRESS_EVERY_S:
+            report.send("progress", done[0], 0, [])
+            control.last_sent = now
+
+    engine = make_engine(spec.database_url)
+    try:
+        counts = {k: int(v) for k, v in spec.recipe.items() if k in ("episodes", "repeats", "seed")}
+        result = evaluate_checkpoint(
+            engine, spec.checkpoint_id, should_pause=should_pause, progress=progress, **counts
+        )
+    finally:
+        engine.dispose()
+    report.send("progress", done[0], 0, [])
+    report.send("evaluated", _summary(result))
+
+
+def _registry_evaluator() -> Any:
+    """The registry's ``evaluate_checkpoint`` (in ``study.registry_eval`` or re-exported by
+    ``study.registry``), None without a registry."""
+    import importlib
+
+    for module in ("study.registry_eval", "study.registry"):
+        try:
+            found = getattr(importlib.import_module(module), "evaluate_checkpoint", None)
+        except ImportError:
+            continue
+        if found is not None:
+            return found
+    return None
+
+
+def _summary(result: Any) -> dict[str, Any]:
+    """A small JSON-able summary of an evaluation result for the job's event."""
+    if not isinstance(result, dict):
+        return {"result": str(result)[:500]}
+    return {k: v for k, v in result.items() if isinstance(v, str | int | float | bool | None)}

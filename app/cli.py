@@ -167,40 +167,139 @@ def evaluate(
 def train(
     task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],
     policy: Annotated[str, typer.Option(help="diffusion | state-based")] = "diffusion",
-    demos: Annotated[Path | None, typer.Option(help="demo file (default demos/TASK.npz)")] = None,
-    steps: Annotated[int, typer.Option(help="optimizer steps")] = 20000,
+    demos: Annotated[
+        str | None,
+        typer.Option(
+            help="a demo file or dataset folder (default demos/TASK.npz), or a demo set of the "
+            "database (--db) by id or name"
+        ),
+    ] = None,
+    steps: Annotated[
+        int | None,
+        typer.Option(
+            help="optimizer steps (default: 20000 from a file; the task's shipped recipe from "
+            "a demo set)"
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option()] = 0,
     out: Annotated[
-        Path | None, typer.Option(help="checkpoint file or folder (default: the shipped folder)")
+        Path | None,
+        typer.Option(
+            help="checkpoint file or folder (default: the shipped folder from a file; the jobs "
+            "folder from a demo set)"
+        ),
     ] = None,
     set_: Annotated[
         list[str] | None,
         typer.Option("--set", help="config override key=value, e.g. down_dims=32,64"),
     ] = None,
     threads: Annotated[int | None, typer.Option(help="torch threads")] = None,
+    db: Annotated[
+        str | None,
+        typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
+    ] = None,
+    register: Annotated[
+        bool, typer.Option("--register", help="register the result in the checkpoint registry")
+    ] = False,
 ) -> None:
-    """Train a diffusion policy (DiSCo) or a one-step policy (State-Based) from demos."""
+    """Train a diffusion policy (DiSCo) or a one-step policy (State-Based) from demos: a file
+    or dataset folder, or a demo set of the database (then the task's shipped recipe — steps,
+    prediction type — is the default, as for a training job)."""
     _check_task(task)
+    overrides = _parse_overrides(set_ or [])
+    source = demos or str(Path("demos") / f"{task}.npz")
+    if register:
+        from study.set_training import registry_register
+
+        registry_register()  # refuses before a run when the registry is not installed
+    if Path(source).exists() or demos is None:
+        path = _train_file(task, policy, Path(source), steps, seed, out, overrides, threads)
+        ref = None
+    else:
+        path, ref = _train_set(task, policy, source, steps, seed, out, overrides, threads, db)
+    typer.echo(f"wrote {path}")
+    if register:
+        from study.db import open_database
+
+        checkpoint_id = registry_register()(
+            open_database(db),
+            path,
+            name=path.stem,
+            source="trained",
+            dataset=ref or str(Path(source).resolve()),
+        )
+        typer.echo(f"registered as checkpoint {checkpoint_id}")
+
+
+def _train_target(out: Path) -> Path:
+    if out.suffix != ".pt":
+        _check_writable(out / "x.pt")
+    else:
+        _check_writable(out)
+    return out
+
+
+def _train_file(
+    task: str,
+    policy: str,
+    demos_path: Path,
+    steps: int | None,
+    seed: int,
+    out: Path | None,
+    overrides: dict[str, Any],
+    threads: int | None,
+) -> Path:
+    """``disco train`` from a demo file (the behaviour before demo sets: 20000 steps and the
+    config defaults unless told otherwise)."""
     from policies.checkpoint import SHIPPED_DIR
     from policies.training import train_task
 
-    demos_path = demos or Path("demos") / f"{task}.npz"
-    target = out or SHIPPED_DIR
-    if target.suffix != ".pt":
-        _check_writable(target / "x.pt")
-    else:
-        _check_writable(target)
-    path = train_task(
+    target = _train_target(out or SHIPPED_DIR)
+    return train_task(
         task,
         policy,
         demos_path,
-        steps,
+        20000 if steps is None else steps,
         seed,
         target,
-        _parse_overrides(set_ or []),
+        overrides,
         threads=threads,
     )
-    typer.echo(f"wrote {path}")
+
+
+def _train_set(
+    task: str,
+    policy: str,
+    ref: str,
+    steps: int | None,
+    seed: int,
+    out: Path | None,
+    overrides: dict[str, Any],
+    threads: int | None,
+    db: str | None,
+) -> tuple[Path, str]:
+    """``disco train`` from a demo set of the database: its checkpoint and ``set:<id>``."""
+    from study.db import database_url, open_database
+    from study.errors import NotFoundError
+    from study.set_training import set_recipe, train_from_set
+    from study.training_jobs import jobs_dir_for
+
+    engine = open_database(db)
+    try:
+        set_id, recipe = set_recipe(
+            engine, task, ref, policy=policy, steps=steps, seed=seed, overrides=overrides
+        )
+    except NotFoundError:
+        shown = engine.url.render_as_string(hide_password=True)
+        raise CliError(
+            f"--demos {ref}: no such demo file or folder, and no demo set of that id or name in "
+            f"{shown}"
+        ) from None
+    target = out or jobs_dir_for(database_url(db)) / "trained"
+    if target.suffix != ".pt":
+        target = target / f"{task}-{policy}-set{set_id}.pt"
+    _check_writable(target)
+    return train_from_set(engine, task, set_id, recipe, target, threads=threads), f"set:{set_id}"
 
 
 def _parse_overrides(items: list[str]) -> dict[str, Any]:
@@ -237,6 +336,23 @@ def bench_copilot(
     from policies.bench import bench_copilot as run
 
     _emit(run(threads=threads, n_plans=plans), as_json)
+
+
+@bench_app.command("training")
+def bench_training(
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    task: Annotated[str, typer.Option(help="intersection | block-choice | drawers")] = (
+        "intersection"
+    ),
+    pauses: Annotated[int, typer.Option(help="times a trial goes live")] = 10,
+    episodes: Annotated[int, typer.Option(help="scripted-expert episodes in the demo set")] = 20,
+) -> None:
+    """A training job yielding to live trials: time from a trial going live to the job standing
+    still, and its time per optimizer step (the task's shipped recipe, idle priority)."""
+    _check_task(task)
+    from app.bench_training import bench_training as run
+
+    _emit(run(task, pauses=pauses, episodes=episodes, progress=not as_json), as_json)
 
 
 @bench_app.command("sim")
@@ -280,9 +396,19 @@ def bench_web(
             min=0, max=99, help="serve with --loop-priority (0: normal priority, short slice)"
         ),
     ] = None,
+    training_job: Annotated[
+        str,
+        typer.Option(
+            help="none | yield: a training job runs beside the session and pauses during the "
+            "trial (the server's default) | run: it trains through the trial at idle priority "
+            "(serve --no-training-pause); one browser participant only"
+        ),
+    ] = "none",
 ) -> None:
     """The study app under live sessions: input Hz, scene updates/s, loop jitter, memory, CPU."""
     with_browser = participants == 1 if browser is None else browser
+    if training_job != "none" and not (participants == 1 and with_browser):
+        raise CliError("--training-job runs with one browser participant (--participants 1)")
     if participants == 1 and with_browser:
         from app.bench_web import bench_web as run
 
@@ -292,6 +418,7 @@ def bench_web(
             copilot=copilot,
             loop_process=loop_process,
             loop_priority=loop_priority,
+            training_job=training_job,
         )
     else:
         from app.bench_load import bench_load
@@ -578,6 +705,20 @@ def serve(
             f"slot while others wait (default {IDLE_RELEASE_S:g})",
         ),
     ] = None,
+    training_jobs: Annotated[
+        bool,
+        typer.Option(
+            help="run the queued training jobs here, one at a time in a low-priority process, "
+            "paused while a trial is live (--no-training-jobs: leave them to another server)"
+        ),
+    ] = True,
+    training_pause: Annotated[
+        bool,
+        typer.Option(
+            help="a training job pauses while any trial is counting down or running "
+            "(--no-training-pause: it keeps training at idle priority; for measurements)"
+        ),
+    ] = True,
 ) -> None:
     """Run the study web app: participant pages, admin pages, API, 3-D views (one server
     process; each live trial's control loop in a child process of it)."""
@@ -598,6 +739,8 @@ def serve(
         loop_process=loop_process,
         forwarded_allow_ips=forwarded_allow_ips,
         max_live=max_live,
+        training_jobs=training_jobs,
+        training_pause=training_pause,
         **({} if loop_priority is None else {"loop_priority": loop_priority}),
         **({} if slot_idle is None else {"slot_idle_s": slot_idle}),
     )

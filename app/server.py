@@ -10,8 +10,9 @@
 
 :func:`build_server` opens (and upgrades) the database, registers the server's lease (renewed
 while the app runs; see :mod:`study.session.owners`: several servers may share one database),
-records trials a crashed process left ``running`` as aborted (they are re-run), and resolves the
-admin password;
+records trials a crashed process left ``running`` as aborted (they are re-run), resolves the
+admin password and sets up the supervisor of the training jobs (:mod:`study.job_supervisor`:
+queued jobs run one at a time in a low-priority process, paused while a trial is live);
 :func:`create_demo_studies` makes one demo study per task on a first start; :func:`serve` binds
 both ports and runs until interrupted, stopping live trials cleanly (recorded as aborted), with
 the limits of :mod:`app.http_limits` (body size, request-head and keep-alive timeouts, trusted
@@ -65,6 +66,7 @@ from study.errors import (
 )
 from study.models import Study
 from study.session.flow import Flow, server_start
+from study.training_jobs import jobs_dir_for
 from study.trial_process import REALTIME_PRIORITY
 from study.trial_process import available as trial_process_available
 
@@ -100,6 +102,9 @@ class ServerSettings:
     max_live: int | None = None  # live slots (app.admission); None: app.capacity's; 0: no limit
     slot_idle_s: float = IDLE_RELEASE_S  # a holder with no trial this long gives way to a waiter
     queue_drop_s: float = DROP_AFTER_S  # a waiter not seen this long leaves the queue
+    training_jobs: bool = True  # run queued training jobs here (study.job_supervisor)
+    training_pause: bool = True  # a job pauses while a trial is live (False: runs at idle prio)
+    jobs_dir: Path | None = None  # their files (None: study.training_jobs.jobs_dir_for)
 
     @property
     def split_origins(self) -> bool:
@@ -124,6 +129,13 @@ class DiscoServer:
     )
     jobs: Any = None  # app.admin.bot_jobs.BotJobs
     replays: Any = None  # app.replay.ReplayManager
+    training: Any = None  # study.job_supervisor.JobSupervisor (None: --no-training-jobs)
+    jobs_dir: Path | None = None  # the training jobs' files
+
+    def trial_live(self) -> bool:
+        """Whether a trial of this server is counting down or running (training jobs pause
+        while one is)."""
+        return any(live.busy for live in self.manager.sessions())
 
     def after_renewal(self) -> None:
         """Each renewal of this server's lease (a few times per lease length): record as aborted
@@ -200,6 +212,17 @@ def build_server(settings: ServerSettings) -> DiscoServer:
 
     server.jobs = BotJobs(url)
     server.replays = ReplayManager(engine)
+    server.jobs_dir = settings.jobs_dir or jobs_dir_for(url)
+    if settings.training_jobs and flow.lease is not None and trial_process_available():
+        from study.job_supervisor import JobSupervisor
+
+        server.training = JobSupervisor(
+            engine,
+            flow.lease.id,
+            url,
+            server.jobs_dir,
+            trial_live=server.trial_live if settings.training_pause else None,
+        )
     return server
 
 
@@ -237,7 +260,11 @@ def create_app(server: DiscoServer) -> FastAPI:
         lease = server.flow.lease
         if lease is not None:
             lease.start(on_renew=server.after_renewal)
+        if server.training is not None:
+            server.training.start()
         yield
+        if server.training is not None:  # the job in flight saves its state, back to the queue
+            server.training.stop()
         server.manager.shutdown()
         if server.jobs is not None:
             server.jobs.shutdown()

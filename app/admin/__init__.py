@@ -12,7 +12,8 @@ hashes are stored —, the trials that ran with a Replay link each, the long-tab
 analysis, pilot bots); a trial replay (:mod:`app.replay`, a viser view with Play / Pause and a
 frame slider); live sessions (step, trial, condition, input rate, loop rate, late control
 periods, copilot plan latency — newest, p50 / p99 — and stutters; pause / resume, abort the
-trial with a reason, end the session).
+trial with a reason, end the session); training (start a job on a demo set, the jobs with their
+loss curves, cancel one: :mod:`app.admin.routes_training`).
 The live rows of the API also carry the counters ``disco bench web`` reads (accepted input
 messages, viewer pose updates, the control loop's tick jitter).
 
@@ -23,5 +24,6 @@ messages, viewer pose updates, the control loop's tick jitter).
 * :mod:`app.admin.queries` — the database reads behind the pages (no request in sight);
 * :mod:`app.admin.live_table` — the live sessions' rows and their table cells;
 * :mod:`app.admin.actions` — pause / resume / abort / end, shared by the pages and the API;
-* :mod:`app.admin.bot_jobs` — pilot bot runs in child processes.
+* :mod:`app.admin.bot_jobs` — pilot bot runs in child processes;
+* :mod:`app.admin.training_view` — the training jobs' rows, loss curves and form defaults.
 """

@@ -11,6 +11,7 @@ from app.admin.routes_api import admin_api_router
 from app.admin.routes_auth import auth_router, logout_router
 from app.admin.routes_live import live_router
 from app.admin.routes_studies import studies_router
+from app.admin.routes_training import training_router
 
 __all__ = ["admin_api_router", "admin_router", "auth_router"]
 
@@ -23,4 +24,5 @@ def admin_router() -> APIRouter:
     router.include_router(logout_router())
     router.include_router(studies_router())
     router.include_router(live_router())
+    router.include_router(training_router())
     return router

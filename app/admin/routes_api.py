@@ -1,5 +1,5 @@
 """The admin JSON API (``/api/admin/...``, in the OpenAPI schema): the same studies, live rows,
-replays, bot runs and session actions as the pages, as JSON."""
+replays, bot runs, session actions and training jobs as the pages, as JSON."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from app.admin.actions import ActionName, SessionAction, session_action
 from app.admin.deps import Admin, check_csrf, require_admin, server_of
 from app.admin.live_table import admission_table, live_rows
 from app.admin.queries import studies_overview, study_detail
+from app.admin.routes_training import training_api_router
 from app.web import RowId
 
 
@@ -102,4 +103,5 @@ def admin_api_router() -> APIRouter:
         """Pause / resume / abort the running trial (reason) / end the session (reason)."""
         return {"result": session_action(request, session_id, action, body.reason)}
 
+    router.include_router(training_api_router())
     return router

@@ -22,7 +22,10 @@ What it reports (one JSON object), measured between two reads of the admin API
   sum of the processes' proportional set sizes; ``serve_rss_hwm_sum_mb``: the sum of each
   process's own peak (``VmHWM``), which counts the libraries they share once per process;
 * ``control_loop``: where the loop ran (``process`` / ``thread``), its pid and scheduling;
-* ``targets`` / ``meets_targets`` (input ≥ 60 Hz, jitter p99 ≤ 2 ms, RSS ≤ 1 GB) and the settings.
+* ``targets`` / ``meets_targets`` (input ≥ 60 Hz, jitter p99 ≤ 2 ms, RSS ≤ 1 GB) and the settings;
+* with ``--training-job yield|run``: ``training_job``, what a training job started before the
+  session did (steps before the trial, steps and paused time during the measurement;
+  :mod:`app.bench_training`).
 """
 
 from __future__ import annotations
@@ -479,12 +482,21 @@ def bench_web(
     copilot: str = "none",
     loop_process: bool = True,
     loop_priority: int | None = None,
+    training_job: str = "none",
 ) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); returns the JSON object. ``copilot``: the
     trial's condition; ``loop_process``: ``disco serve --loop-process`` or not;
-    ``loop_priority``: ``disco serve --loop-priority`` (None: serve's default)."""
+    ``loop_priority``: ``disco serve --loop-priority`` (None: serve's default);
+    ``training_job``: ``none``, or a training job on a scripted-expert set started before the
+    session — ``yield`` (it pauses while the trial is live: the server's default) or ``run``
+    (``--no-training-pause``: it trains through the trial at idle priority) — whose steps and
+    paused time are reported beside the loop's jitter (``training_job``)."""
+    from app.bench_training import TRAINING_MODES
+
     if not (0 < seconds <= MAX_SECONDS):
         raise BenchError(f"--seconds must be in (0, {MAX_SECONDS:g}], got {seconds:g}")
+    if training_job not in TRAINING_MODES:
+        raise BenchError(f"--training-job must be one of {', '.join(TRAINING_MODES)}")
     study_toml(1.0, copilot)  # refuses an unknown copilot before anything starts
     problems = browser_problems()
     if problems:
@@ -496,8 +508,20 @@ def bench_web(
             print(msg, file=sys.stderr, flush=True)
 
     time_limit_s = float(seconds) + 15.0  # the car waits braked until the measurement is over
+    job: dict[str, Any] | None = None
     with tempfile.TemporaryDirectory(prefix="disco-bench-web-") as tmp:
-        serve = ServeProcess(Path(tmp), loop_process=loop_process, loop_priority=loop_priority)
+        set_id = None
+        if training_job != "none":
+            from app.bench_training import prepare_web_job
+
+            say("recording a scripted-expert set for the training job ...")
+            set_id = prepare_web_job(Path(tmp))
+        serve = ServeProcess(
+            Path(tmp),
+            loop_process=loop_process,
+            loop_priority=loop_priority,
+            extra_args=("--no-training-pause",) if training_job == "run" else (),
+        )
         memory = PeakMemory(serve.proc.pid)
         stop_sampling = threading.Event()
 
@@ -514,10 +538,20 @@ def bench_web(
                 serve.wait_ready(client)
                 csrf = admin_login(client, serve.password)
                 study_id, link = create_link(client, csrf, time_limit_s, copilot)
+                job_id = before = job_first = None
+                if set_id is not None:
+                    from app.bench_training import start_web_job, web_job
+
+                    job_id = start_web_job(client, csrf, set_id)
+                    say(f"training job {job_id}: waiting until it trains ...")
+                    _poll("the training job trains", lambda: web_job(client, job_id)["step"] >= 10)
+                    before = web_job(client, job_id)
                 say("browser: consent, instructions, start ...")
                 with participant_page(link):
                     row = _wait_running(client, study_id, min_frames=10)
                     first = sample_from_row(row, time.monotonic())
+                    if job_id is not None:
+                        job_first = web_job(client, job_id)
                     last, run, clients = first, row["run"], row.get("viewer_clients")
                     say(f"measuring for {seconds:g} s ...")
                     end = first.t + seconds
@@ -531,6 +565,10 @@ def bench_web(
                     if last.t <= first.t:
                         raise BenchError("the trial ended before a second sample")
                     memory.sample()
+                    if job_id is not None:
+                        from app.bench_training import web_job, web_job_report
+
+                        job = web_job_report(before, job_first, web_job(client, job_id))
         finally:
             stop_sampling.set()
             sampler.join(5)
@@ -551,7 +589,20 @@ def bench_web(
         "viewport": f"{VIEWPORT['width']}x{VIEWPORT['height']}",
         "cpus": os.cpu_count(),
         "load_avg_1m": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+        "training_job": training_job,
     }
-    return summarize(
+    out = summarize(
         first, last, run, memory.peak_mb, settings, viewer_clients=clients, memory=memory
     )
+    if job is not None:
+        out["training_job"] = job
+    return out
+
+
+def _poll(what: str, cond: Any, timeout_s: float = WAIT_S) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        time.sleep(0.5)
+    raise BenchError(f"gave up waiting: {what}")

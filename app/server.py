@@ -263,9 +263,9 @@ def create_app(server: DiscoServer) -> FastAPI:
         if server.training is not None:
             server.training.start()
         yield
+        server.manager.shutdown()  # live trials first: recorded as aborted, to be re-run
         if server.training is not None:  # the job in flight saves its state, back to the queue
             server.training.stop()
-        server.manager.shutdown()
         if server.jobs is not None:
             server.jobs.shutdown()
         if server.replays is not None:

@@ -1,16 +1,20 @@
 """A training or evaluation job in its own process, below everything else on the machine.
 
-The supervisor (:mod:`study.job_supervisor`) starts :func:`job_main` in a ``spawn``-ed child
-(:func:`context`). Why that start method: the server runs many threads (uvicorn, its event
-loop, lease renewal, viewer relays), and a ``fork`` of a threaded process copies locks other
-threads hold (logging's, the database pool's) into a child that can never release them. The
-trial processes' ``forkserver`` would start faster (torch and the simulator imported already),
-but a fork server's children are not the server's: they hold the fork server open, so it
-outlives a server that died, and a parent-death signal set in a child of it never fires. A
-spawned child is the server's own (of the supervisor's thread, which lives as long as the
-server), so the kernel kills it when the server dies however that happens; it pays for a fresh
-interpreter — torch imported again, a few seconds of CPU at idle priority and some hundred MB
-of memory of its own while a job runs.
+The supervisor (:mod:`study.job_supervisor`) starts it with :func:`start`: a fresh interpreter
+(``python -c "from study.job_process import main; main()"``) whose first act is to lower its
+priority. Why not a ``multiprocessing`` start method: ``fork`` of the threaded server copies locks
+other threads hold (logging's, the database pool's) into a child that can never release them;
+a child of the trial processes' ``forkserver`` would start faster (torch imported already) but
+is not the server's: fork-server children hold the fork server open, so it outlives a server
+that died, and a parent-death signal set in one never fires; and ``spawn`` first imports the
+server's main module — for ``disco serve`` the whole command line, pandas and scipy included:
+seconds of CPU at normal priority, and ~100 MB — before any code of the job runs. This child
+is the server's own (forked by the supervisor's thread, which lives as long as the server), so
+the kernel kills it when the server dies, however that happens; it imports only what a job
+needs, at idle priority: torch (a few seconds of CPU nothing else wanted) and some hundred MB of
+memory of its own while a job runs. Two pipes connect it to the supervisor, each read by one
+side only (:class:`multiprocessing.connection.Connection` over them): the commands and, first,
+the :class:`JobSpec` in; the reports out.
 
 First, before anything heavy, the child
 
@@ -23,13 +27,14 @@ First, before anything heavy, the child
 
 It then trains (a :class:`policies.training.Trainer`, resumed from the job's state file when
 there is one, saving its state there every ``save_every`` steps) or evaluates a registered
-checkpoint (the registry's ``evaluate_checkpoint``). The supervisor steers it through one shared
-integer read between two steps (:data:`RUN`, :data:`PAUSE`, :data:`STOP` — cancel: end without
-saving —, :data:`SUSPEND` — save the state, then end: the server is stopping), so a pause or a
-stop takes effect when the step in flight ends, and the child never waits on a lock the
-supervisor could hold. It reports on a one-way pipe whose only writer it is (its death is an
-end of file there): ``("started", pid, scheduling)``, ``("progress", step, log_from,
-log_tail)`` (the loss log from index ``log_from`` on), ``("state", step)`` after each save,
+checkpoint (the registry's ``evaluate_checkpoint``). The supervisor steers it with commands the
+child reads between two steps (:data:`RUN`, :data:`PAUSE`, :data:`STOP` — cancel: end without
+saving —, :data:`SUSPEND` — save the state, then end: the server is stopping; the command pipe
+closing counts as :data:`STOP`), so a pause or a stop takes effect when the step in flight
+ends, and neither side ever waits on the other. It reports on the other pipe, whose only
+writer it is (its death is an end of file there): ``("started", pid, scheduling)``,
+``("progress", step, log_from, log_tail)`` (the loss log from index ``log_from`` on),
+``("state", step)`` after each save,
 ``("paused", step, t)`` / ``("resumed", step, t)`` (``time.monotonic()``, one clock for both
 processes on Linux: the supervisor counts the paused time from them), and one final message:
 ``("done", facts)``, ``("evaluated", result)``, ``("stopped", step, saved)`` or ``("failed",
@@ -40,12 +45,14 @@ its own); every write is the supervisor's, except what ``evaluate_checkpoint`` r
 from __future__ import annotations
 
 import ctypes
-import multiprocessing as mp
 import os
 import signal
+import subprocess
+import sys
 import time
 import traceback
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -108,10 +115,47 @@ def lower_priority() -> str:
     return f"SCHED_IDLE, nice {nice}"
 
 
-def context() -> Any:
-    """The ``multiprocessing`` context job processes start from (``spawn``: see the module
-    docstring)."""
-    return mp.get_context("spawn")
+BOOT = "from study.job_process import main; main()"
+
+
+def start(spec: JobSpec) -> tuple[subprocess.Popen[bytes], Connection, Connection]:
+    """Start the job process for ``spec``: (the process, the command connection to send
+    :data:`RUN` / :data:`PAUSE` / … on, the connection its reports arrive on). Called on the
+    supervisor's thread: the process's parent-death signal is tied to that thread."""
+    cmd_r, cmd_w = os.pipe()
+    msg_r, msg_w = os.pipe()
+    # the child runs this very code (the folder holding the study package first on its path)
+    root = str(Path(__file__).resolve().parents[1])
+    path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", BOOT, str(cmd_r), str(msg_w)],
+            pass_fds=(cmd_r, msg_w),
+            stdin=subprocess.DEVNULL,
+            close_fds=True,
+            env={**os.environ, "PYTHONPATH": path},
+        )
+    except BaseException:
+        for fd in (cmd_r, cmd_w, msg_r, msg_w):
+            os.close(fd)
+        raise
+    os.close(cmd_r)
+    os.close(msg_w)
+    commands = Connection(cmd_w, readable=False)
+    reports = Connection(msg_r, writable=False)
+    commands.send(spec)
+    return proc, commands, reports
+
+
+def main() -> None:
+    """The job process's entry point (``sys.argv``: the command pipe's and the report pipe's
+    descriptors): lower the priority before anything else, read the spec, run the job."""
+    scheduling = lower_priority()
+    commands = Connection(int(sys.argv[1]), writable=False)
+    reports = Connection(int(sys.argv[2]), readable=False)
+    spec = commands.recv()
+    die_with_parent(spec.parent_pid)
+    job_main(spec, commands, reports, scheduling)
 
 
 def die_with_parent(parent_pid: int, sig: int = signal.SIGKILL) -> bool:
@@ -130,12 +174,11 @@ def die_with_parent(parent_pid: int, sig: int = signal.SIGKILL) -> bool:
     return True
 
 
-def job_main(spec: JobSpec, command: Any, conn: Any) -> None:
-    """The child's entry point: see the module docstring."""
-    scheduling = lower_priority()
-    die_with_parent(spec.parent_pid)
+def job_main(spec: JobSpec, commands: Any, conn: Any, scheduling: str) -> None:
+    """Run the job of ``spec`` (already at low priority), steered by ``commands``, reporting
+    on ``conn``: see the module docstring."""
     report = _Reporter(conn)
-    control = _Control(command, report)
+    control = _Control(commands, report)
     try:
         report.send("started", os.getpid(), scheduling)
         import torch  # (imported here, at idle priority)
@@ -183,11 +226,29 @@ class _Reporter:
             pass
 
 
+class _Command:
+    """The supervisor's newest command (reading the pipe never blocks; a closed pipe — the
+    supervisor is gone — reads as :data:`STOP`)."""
+
+    def __init__(self, conn: Any) -> None:
+        self.conn = conn
+        self._value = RUN
+
+    @property
+    def value(self) -> int:
+        try:
+            while self.conn.poll(0):
+                self._value = int(self.conn.recv())
+        except (EOFError, OSError):
+            self._value = STOP
+        return self._value
+
+
 class _Control:
     """Reads the supervisor's command; tracks the pause and the progress messages."""
 
-    def __init__(self, command: Any, report: _Reporter) -> None:
-        self.command = command
+    def __init__(self, commands: Any, report: _Reporter) -> None:
+        self.command = _Command(commands)
         self.report = report
         self.paused = False
         self.paused_s = 0.0

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
 import threading
 import time
 from collections.abc import Callable
@@ -46,7 +47,7 @@ from typing import Any
 
 from sqlalchemy.engine import Engine
 
-from study.job_process import PAUSE, RUN, STOP, SUSPEND, JobSpec, context, job_main
+from study.job_process import PAUSE, RUN, STOP, SUSPEND, JobSpec, start
 from study.training_jobs import (
     STATE_FILE,
     JobInfo,
@@ -98,14 +99,36 @@ def queue_registry_evaluation(engine: Engine, checkpoint_id: int) -> int | None:
     return int(queue_evaluation(engine, checkpoint_id))
 
 
+class _CommandSender:
+    """The command the job process should follow; sent on each change (a job process that is
+    gone cannot be told anything: that is not an error here)."""
+
+    def __init__(self, value: int) -> None:
+        self.value = value
+        self.conn: Any = None
+
+    def set(self, value: int) -> None:
+        if value != self.value:
+            self.value = value
+            self.send_current()
+
+    def send_current(self) -> None:
+        if self.conn is None:
+            return
+        try:
+            self.conn.send(self.value)
+        except (OSError, ValueError):
+            pass
+
+
 @dataclass
 class _Run:
     """The job in flight, as the supervisor tracks it."""
 
     job: JobInfo
-    proc: Any
-    conn: Any
-    command: Any
+    proc: Any  # subprocess.Popen
+    conn: Any  # the reports' connection
+    command: _CommandSender
     step: int
     loss_log: list[list[float]]
     paused_base: float  # the job's paused time before this run
@@ -258,17 +281,11 @@ class JobSupervisor:
             checkpoint_name=checkpoint_name(job.task, job.policy, job.id),
             parent_pid=os.getpid(),
         )
-        ctx = context()
-        command = ctx.RawValue("i", PAUSE if self._live() else RUN)
-        conn, child_conn = ctx.Pipe(duplex=False)
-        proc = ctx.Process(
-            target=job_main, args=(spec, command, child_conn), name=f"job-{job.id}", daemon=True
-        )
         run = _Run(
             job,
-            proc,
-            conn,
-            command,
+            None,
+            None,
+            _CommandSender(PAUSE if self._live() else RUN),
             step=job.step,
             loss_log=[list(x) for x in job.loss_log],
             paused_base=job.paused_s,
@@ -277,19 +294,22 @@ class JobSupervisor:
         self._run = run
         try:
             try:
-                proc.start()
+                run.proc, run.command.conn, run.conn = start(spec)
+                run.command.send_current()
             except Exception as exc:
                 self._end(job, "failed", error=f"the job process could not start: {exc}")
                 raise
-            child_conn.close()
             self._watch(run)
             self._finish(run)
         finally:
             self._run = None
-            if proc.is_alive():
-                proc.kill()
-            proc.join(5)
-            conn.close()
+            if run.proc is not None:
+                if run.proc.poll() is None:
+                    run.proc.kill()
+                run.proc.wait(10)
+            for conn in (run.conn, run.command.conn):
+                if conn is not None:
+                    conn.close()
 
     def _watch(self, run: _Run) -> None:
         """Relay messages, pause / resume, sync with the database, until the child ends."""
@@ -300,13 +320,16 @@ class JobSupervisor:
                     while run.final is None and run.conn.poll(0):
                         self._message(run, run.conn.recv())
             except (EOFError, OSError):
-                run.proc.join(5)
-                run.final = ("died", run.proc.exitcode)
+                try:
+                    run.proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    pass
+                run.final = ("died", run.proc.returncode)
                 break
             now = time.monotonic()
             if run.stop_deadline is None:
                 self._steer(run, now)
-            elif now > run.stop_deadline and run.proc.is_alive():
+            elif now > run.stop_deadline and run.proc.poll() is None:
                 log.warning("job %d did not stop within %g s: killing it", run.job.id, STOP_GRACE_S)
                 run.proc.kill()
             if run.pid is None and now - run.started > START_TIMEOUT_S:
@@ -322,11 +345,11 @@ class JobSupervisor:
             return
         want = PAUSE if self._live() else RUN
         if want != run.command.value:
-            run.command.value = want
+            run.command.set(want)
             run.pause_asked_at = now if want == PAUSE else None
 
     def _command(self, run: _Run, value: int, now: float) -> None:
-        run.command.value = value
+        run.command.set(value)
         run.stop_deadline = now + STOP_GRACE_S
 
     def _sync(self, run: _Run) -> None:

@@ -52,12 +52,33 @@ def job_json(job: JobInfo, live: dict[str, Any] | None = None) -> dict[str, Any]
     out["scheduling"] = live.get("scheduling") if mine else None  # type: ignore[union-attr]
     out["status_text"] = status_text(out)
     out.update(timing(job))
+    out["recipe_text"] = recipe_text(job)
     out["checkpoint_file"] = (
         f"job-{job.id}/{checkpoint_name(job.task, job.policy, job.id)}.pt"
         if job.status == "completed" and job.kind == "train"
         else None
     )
     return out
+
+
+PREDICTION_WORDS = {"epsilon": "predicts ε (noise)", "sample": "predicts x0 (actions)"}
+
+
+def recipe_text(job: JobInfo) -> str:
+    """A train job's recipe in a few words: ``network 32,64 · predicts ε (noise) · seed 0``
+    (then any other config override as ``key=value``); empty for other jobs."""
+    if job.kind != "train":
+        return ""
+    overrides = dict(job.recipe.get("overrides") or {})
+    parts = []
+    dims = overrides.pop("down_dims", None)
+    if dims is not None:
+        parts.append("network " + ",".join(str(d) for d in dims))
+    prediction = str(overrides.pop("prediction_type", "epsilon"))
+    parts.append(PREDICTION_WORDS.get(prediction, f"predicts {prediction}"))
+    parts.append(f"seed {job.recipe.get('seed', 0)}")
+    parts += [f"{k}={v}" for k, v in overrides.items()]
+    return " · ".join(parts)
 
 
 def duration_text(seconds: float) -> str:

@@ -51,8 +51,18 @@
     row.querySelector(".job-loss-text").textContent =
       j.final_loss === null ? "–" : fmt(j.final_loss, 4) + (j.loss_range ? " (from " + fmt(j.loss_range[1], 3) + ")" : "");
     row.querySelector(".job-paused").textContent = Math.round(j.paused_s) + " s";
-    row.querySelector(".job-result").textContent =
-      (j.checkpoint_id ? "checkpoint " + j.checkpoint_id + " " : "") + (j.checkpoint_file || "");
+    const result = row.querySelector(".job-result");
+    result.textContent = j.checkpoint_id && j.kind === "train" ? "checkpoint " + j.checkpoint_id + " " : "";
+    if (j.checkpoint_file) {
+      const [folder, name] = j.checkpoint_file.split("/");
+      [folder + "/", name].forEach(function (text, i) {
+        if (i) result.appendChild(document.createElement("br"));
+        const code = document.createElement("code");
+        code.className = "file";
+        code.textContent = text;
+        result.appendChild(code);
+      });
+    }
     if (!active(row) || j.cancel_requested) {
       const cancel = row.querySelector(".job-cancel");
       if (cancel) cancel.remove();

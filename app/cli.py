@@ -284,7 +284,17 @@ def _train_set(
     from study.set_training import set_recipe, train_from_set
     from study.training_jobs import jobs_dir_for
 
-    engine = open_database(db)
+    url = database_url(db)
+    if "/" in ref or ref.endswith(".npz"):
+        raise CliError(f"--demos {ref}: no such demo file or folder")
+    if url.startswith("sqlite:///"):
+        db_file = Path(url[len("sqlite:///") :].split("?", 1)[0])
+        if not db_file.exists():
+            raise CliError(
+                f"--demos {ref}: no such demo file or folder, and no database at {db_file} to "
+                "find a demo set in (give --db)"
+            )
+    engine = open_database(url)
     try:
         set_id, recipe = set_recipe(
             engine, task, ref, policy=policy, steps=steps, seed=seed, overrides=overrides
@@ -295,7 +305,7 @@ def _train_set(
             f"--demos {ref}: no such demo file or folder, and no demo set of that id or name in "
             f"{shown}"
         ) from None
-    target = out or jobs_dir_for(database_url(db)) / "trained"
+    target = out or jobs_dir_for(url) / "trained"
     if target.suffix != ".pt":
         target = target / f"{task}-{policy}-set{set_id}.pt"
     _check_writable(target)

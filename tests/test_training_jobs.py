@@ -661,7 +661,12 @@ def test_disco_train_from_a_demo_set_and_disco_jobs(
     assert ckpt.config.down_dims == (8, 16)
     code, _, err = run_cli("train", "intersection", "--demos", "nope", "--db", db_url)
     assert code == 2 and err.startswith("error: --demos nope: no such demo file or folder")
-    assert "Traceback" not in err
+    assert "no demo set of that id or name in" in err and "Traceback" not in err
+    code, _, err = run_cli("train", "intersection", "--demos", "typo.npz", "--db", db_url)
+    assert (code, err.strip()) == (2, "error: --demos typo.npz: no such demo file or folder")
+    missing = tmp_path / "none.db"
+    code, _, err = run_cli("train", "intersection", "--demos", "s", "--db", f"sqlite:///{missing}")
+    assert code == 2 and f"no database at {missing}" in err and not missing.exists()
     code, _, err = run_cli("train", "drawers", "--demos", str(set_id), "--db", db_url)
     assert (code, err.strip()) == (
         2,

@@ -150,7 +150,8 @@ def _train_register_and_use(app: InProcessServer, set_id: int) -> None:
             'task = "intersection"\nname = "from demos"\ntrials_per_condition = 1\n'
             "time_limit_s = 8\ndemographics = []\n[practice]\nduration_s = 0\n"
             '[[conditions]]\nlabel = "No Copilot"\n'
-            f'[[conditions]]\nlabel = "DiSCo"\ncopilot = "disco"\ncheckpoint = "registry:{entry.name}"\n'
+            '[[conditions]]\nlabel = "DiSCo"\ncopilot = "disco"\n'
+            f'checkpoint = "registry:{entry.name}"\n'
         )
         r = client.post("/admin/studies", data={"csrf": csrf, "toml": toml})
         assert r.status_code == 303, r.text

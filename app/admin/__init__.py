@@ -14,7 +14,9 @@ frame slider); live sessions (step, trial, condition, input rate, loop rate, lat
 periods, copilot plan latency — newest, p50 / p99 — and stutters; pause / resume, abort the
 trial with a reason, end the session); the checkpoint registry (each task's registered
 checkpoints with their evaluation; register a file, queue an evaluation, delete:
-:mod:`study.registry`).
+:mod:`study.registry`); training (start a job on a demo set, the jobs with their
+loss curves, cancel one: :mod:`app.admin.routes_training`); demonstration sets
+(:mod:`app.admin.routes_demos`).
 The live rows of the API also carry the counters ``disco bench web`` reads (accepted input
 messages, viewer pose updates, the control loop's tick jitter).
 
@@ -25,5 +27,6 @@ messages, viewer pose updates, the control loop's tick jitter).
 * :mod:`app.admin.queries` — the database reads behind the pages (no request in sight);
 * :mod:`app.admin.live_table` — the live sessions' rows and their table cells;
 * :mod:`app.admin.actions` — pause / resume / abort / end, shared by the pages and the API;
-* :mod:`app.admin.bot_jobs` — pilot bot runs in child processes.
+* :mod:`app.admin.bot_jobs` — pilot bot runs in child processes;
+* :mod:`app.admin.training_view` — the training jobs' rows, loss curves and form defaults.
 """

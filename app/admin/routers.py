@@ -13,6 +13,7 @@ from app.admin.routes_checkpoints import checkpoints_router
 from app.admin.routes_demos import demos_router
 from app.admin.routes_live import live_router
 from app.admin.routes_studies import studies_router
+from app.admin.routes_training import training_router
 
 __all__ = ["admin_api_router", "admin_router", "auth_router"]
 
@@ -27,4 +28,5 @@ def admin_router() -> APIRouter:
     router.include_router(live_router())
     router.include_router(demos_router())
     router.include_router(checkpoints_router())
+    router.include_router(training_router())
     return router

@@ -369,10 +369,6 @@ def train(
     _check_task(task)
     overrides = _parse_overrides(set_ or [])
     source = demos or str(_default_demos(task))
-    if register:
-        from study.set_training import registry_register
-
-        registry_register()  # refuses before a run when the registry is not installed
     if Path(source).exists() or demos is None:
         path = _train_file(task, policy, Path(source), steps, seed, out, overrides, threads)
         ref = None
@@ -381,6 +377,7 @@ def train(
     typer.echo(f"wrote {path}")
     if register:
         from study.db import open_database
+        from study.set_training import registry_register
 
         checkpoint_id = registry_register()(
             open_database(db),
@@ -388,6 +385,7 @@ def train(
             name=path.stem,
             source="trained",
             dataset=ref or str(Path(source).resolve()),
+            confine=False,  # this command's own output, copied into the registry folder
         )
         typer.echo(f"registered as checkpoint {checkpoint_id}")
 

@@ -135,9 +135,11 @@ class DiscoServer:
     jobs_dir: Path | None = None  # the training jobs' files
 
     def trial_live(self) -> bool:
-        """Whether a trial of this server is counting down or running (training jobs pause
-        while one is)."""
-        return any(live.busy for live in self.manager.sessions())
+        """Whether a trial or a demonstration episode of this server is counting down or
+        running (training jobs pause while one is)."""
+        if any(live.busy for live in self.manager.sessions()):
+            return True
+        return self.demos is not None and self.demos.busy()
 
     def after_renewal(self) -> None:
         """Each renewal of this server's lease (a few times per lease length): record as aborted
@@ -175,12 +177,6 @@ class DiscoServer:
         if channel is None and self.demos is not None:
             channel = self.demos.channel_for(token)
         return channel
-
-    def trials_live(self) -> bool:
-        """A trial or a demonstration episode is counting down or running on this server."""
-        if any(live.busy for live in self.manager.sessions()):
-            return True
-        return self.demos is not None and self.demos.busy()
 
     def view_url(self, request: Request, token: str) -> str:
         """Where the participant page loads the viewer from (the view origin)."""

@@ -71,12 +71,11 @@ OnCheckpoint = Callable[[Engine, JobInfo, Path], int | None]
 
 def register_with_registry(engine: Engine, job: JobInfo, path: Path) -> int | None:
     """The default ``on_checkpoint``: register ``path`` in the checkpoint registry
-    (``study.registry.register_checkpoint``) as ``<task>-<policy>-job<id>``, source
-    ``trained``; None (nothing registered) where the registry is not installed."""
-    try:
-        from study.registry import register_checkpoint  # type: ignore[import-not-found]
-    except ImportError:
-        return None
+    (:func:`study.registry.register_checkpoint`, which copies it into the registry folder) as
+    ``<task>-<policy>-job<id>``, source ``trained``. The job's own folder is not a checkpoint
+    folder, and need not be: the file is this server's own output."""
+    from study.registry import register_checkpoint
+
     return int(
         register_checkpoint(
             engine,
@@ -86,16 +85,15 @@ def register_with_registry(engine: Engine, job: JobInfo, path: Path) -> int | No
             dataset=job.dataset,
             dataset_sha256=job.dataset_sha256,
             recipe=job.recipe,
+            confine=False,
         )
     )
 
 
 def queue_registry_evaluation(engine: Engine, checkpoint_id: int) -> int | None:
-    """Queue the registry's evaluation of ``checkpoint_id`` (None: no registry installed)."""
-    try:
-        from study.registry import queue_evaluation  # type: ignore[import-not-found]
-    except ImportError:
-        return None
+    """Queue the registry's automatic evaluation of ``checkpoint_id``."""
+    from study.registry import queue_evaluation
+
     return int(queue_evaluation(engine, checkpoint_id))
 
 

@@ -15,14 +15,9 @@ from study.training_jobs import TrainingJobError, check_set
 
 
 def registry_register() -> Any:
-    """``study.registry.register_checkpoint``, or a :class:`TrainingJobError` saying the
-    registry is not installed (checked before a run, so ``--register`` never trains in vain)."""
-    try:
-        from study.registry import register_checkpoint  # type: ignore[import-not-found]
-    except ImportError:
-        raise TrainingJobError(
-            "--register needs the checkpoint registry (study.registry), which this install lacks"
-        ) from None
+    """:func:`study.registry.register_checkpoint` (what ``disco train --register`` calls)."""
+    from study.registry import register_checkpoint
+
     return register_checkpoint
 
 

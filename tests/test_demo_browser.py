@@ -145,7 +145,7 @@ def _train_register_and_use(app: InProcessServer, set_id: int) -> None:
         assert job.status == "completed", job
         entry = get_checkpoint(engine, job.checkpoint_id)
         assert entry.task == "intersection" and entry.source == "trained"
-        assert entry.dataset and "crossing" in entry.dataset
+        assert entry.dataset == f"set:{set_id}" and len(entry.dataset_sha256 or "") == 64
         toml = (
             'task = "intersection"\nname = "from demos"\ntrials_per_condition = 1\n'
             "time_limit_s = 8\ndemographics = []\n[practice]\nduration_s = 0\n"

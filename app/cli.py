@@ -18,6 +18,7 @@ from typer.core import TyperGroup
 
 from app.admission import IDLE_RELEASE_S
 from core.kinds import COPILOT_KINDS, PILOT_KINDS, SEEDINGS, choices
+from study.cli_options import DbOption
 
 app = typer.Typer(
     name="disco",
@@ -124,10 +125,7 @@ def demos_record(
             help="write into a new demo set of this name in the database (--db) instead of a file",
         ),
     ] = None,
-    db: Annotated[
-        str | None,
-        typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
-    ] = None,
+    db: DbOption = None,
 ) -> None:
     """Record scripted-expert demonstrations (goals balanced) into one .npz file, a LeRobot
     dataset, or a demo set in the database (--set)."""
@@ -171,10 +169,7 @@ def demos_record(
 
 @demos_app.command("list")
 def demos_list(
-    db: Annotated[
-        str | None,
-        typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
-    ] = None,
+    db: DbOption = None,
 ) -> None:
     """The demo sets in the database with their progress (one JSON object per line)."""
     from study.db import open_database
@@ -192,10 +187,7 @@ def demos_export(
         str,
         typer.Option("--format", help="lerobot (a LeRobotDataset v3.0 directory) | npz"),
     ] = "lerobot",
-    db: Annotated[
-        str | None,
-        typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
-    ] = None,
+    db: DbOption = None,
 ) -> None:
     """Write a demo set's kept episodes as a LeRobot dataset or one .npz file."""
     if format_ not in DEMO_FORMATS:
@@ -225,10 +217,7 @@ def demos_import(
     task: Annotated[
         str | None, typer.Option(help="the task (needed for a dataset that does not say)")
     ] = None,
-    db: Annotated[
-        str | None,
-        typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
-    ] = None,
+    db: DbOption = None,
 ) -> None:
     """Bring demonstrations in as a new demo set (every episode kept)."""
     if task is not None:
@@ -355,10 +344,7 @@ def train(
         typer.Option("--set", help="config override key=value, e.g. down_dims=32,64"),
     ] = None,
     threads: Annotated[int | None, typer.Option(help="torch threads")] = None,
-    db: Annotated[
-        str | None,
-        typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
-    ] = None,
+    db: DbOption = None,
     register: Annotated[
         bool, typer.Option("--register", help="register the result in the checkpoint registry")
     ] = False,
@@ -880,10 +866,7 @@ def serve(
         int | None,
         typer.Option(help="port of the 3-D views (default PORT+1; 0 = the same port)"),
     ] = None,
-    db: Annotated[
-        str | None,
-        typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
-    ] = None,
+    db: DbOption = None,
     demo: Annotated[
         bool, typer.Option(help="create a demo study per task on an empty database")
     ] = True,

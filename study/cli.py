@@ -18,10 +18,7 @@ from typing import Annotated, Any
 
 import typer
 
-DbOption = Annotated[
-    str | None,
-    typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
-]
+from study.cli_options import DbOption
 
 db_app = typer.Typer(help="The study database (Alembic migrations).", no_args_is_help=True)
 study_app = typer.Typer(help="Create and inspect studies.", no_args_is_help=True)

@@ -374,13 +374,8 @@ def _train(spec: JobSpec, control: _Control, report: _Reporter) -> None:
 def _evaluate(spec: JobSpec, control: _Control, report: _Reporter) -> None:
     """``study.registry.evaluate_checkpoint`` with the job's recipe (episodes, repeats, seed),
     paused by its ``should_pause`` between batches."""
-    evaluate_checkpoint = _registry_evaluator()
-    if evaluate_checkpoint is None:
-        raise JobFailed(
-            "evaluating a checkpoint needs the checkpoint registry (study.registry), which "
-            "this install lacks"
-        )
     from study.db import make_engine
+    from study.registry_eval import evaluate_checkpoint
 
     if spec.checkpoint_id is None:
         raise JobFailed("an evaluation job names no checkpoint")
@@ -408,21 +403,6 @@ def _evaluate(spec: JobSpec, control: _Control, report: _Reporter) -> None:
         engine.dispose()
     report.send("progress", done[0], 0, [])
     report.send("evaluated", _summary(result))
-
-
-def _registry_evaluator() -> Any:
-    """The registry's ``evaluate_checkpoint`` (in ``study.registry_eval`` or re-exported by
-    ``study.registry``), None without a registry."""
-    import importlib
-
-    for module in ("study.registry_eval", "study.registry"):
-        try:
-            found = getattr(importlib.import_module(module), "evaluate_checkpoint", None)
-        except ImportError:
-            continue
-        if found is not None:
-            return found
-    return None
 
 
 def _summary(result: Any) -> dict[str, Any]:

@@ -13,7 +13,7 @@ from typing import Annotated, Any
 
 import typer
 
-from study.cli import DbOption
+from study.cli_options import DbOption
 
 jobs_app = typer.Typer(help="Training jobs (queued from /admin/training).", no_args_is_help=True)
 

@@ -16,12 +16,9 @@ from typing import Annotated, Any
 import typer
 from sqlalchemy import Engine
 
+from study.cli_options import DbOption
 from study.registry import DEFAULT_EPISODES, DEFAULT_REPEATS
 
-DbOption = Annotated[
-    str | None,
-    typer.Option("--db", help="SQLAlchemy URL (default: $DISCO_DATABASE_URL or ./disco.db)"),
-]
 IdOrName = Annotated[str, typer.Argument(metavar="ID|NAME", help="the entry's id or name")]
 
 checkpoints_app = typer.Typer(

@@ -32,7 +32,7 @@ from sqlalchemy import select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
-from core.settings import get_settings
+from core.settings import file_beside_database, get_settings
 from policies.files import StateFileError, read_state_meta
 from policies.recipe import JobRecipe, RecipeError, resolve_recipe
 from sim.tasks import task_spec
@@ -59,16 +59,11 @@ class TrainingJobError(StudyError):
 # ----------------------------------------------------------------------------------- files
 def jobs_dir_for(database_url: str) -> Path:
     """The jobs' folder: ``$DISCO_JOBS_DIR``, else ``disco-jobs/`` beside a SQLite database file,
-    else in the working directory (where :func:`app.auth.admin_file_for` keeps its file)."""
+    else in the working directory (:func:`core.settings.file_beside_database`)."""
     configured = get_settings().jobs_dir
     if configured is not None:
         return configured
-    prefix = "sqlite:///"
-    if database_url.startswith(prefix):
-        db_path = database_url[len(prefix) :].split("?", 1)[0]
-        if db_path and db_path != ":memory:":
-            return Path(db_path).expanduser().resolve().parent / JOBS_DIR_NAME
-    return Path.cwd() / JOBS_DIR_NAME
+    return file_beside_database(database_url, JOBS_DIR_NAME)
 
 
 def job_folder(jobs_dir: str | Path, job_id: int) -> Path:
@@ -190,25 +185,15 @@ def event(db: Session, kind: str, job_id: int, actor: str = "system", **detail: 
 
 # ------------------------------------------------------------------------------ queueing
 def load_dataset(path: str | Path, task: str) -> Any:
-    """A dataset file or folder as :class:`sim.demos.Demos` for ``task`` (``sim.demos.load_any``
-    where installed — LeRobot folders —, else a ``.npz`` demo file); its task must be ``task``."""
-    from sim import demos as demo_files
+    """A dataset file (``.npz``) or folder (LeRobot) as :class:`sim.demos.Demos` for ``task``
+    (:func:`sim.demos.load_any`); any defect, or another task's data, a
+    :class:`TrainingJobError`."""
+    from sim.demos import DemoFileError, load_any
 
-    path = Path(path)
-    load_any = getattr(demo_files, "load_any", None)
-    if load_any is not None:
-        demos = load_any(path, task)
-    elif path.is_dir():
-        raise TrainingJobError(
-            f"{path} is a folder; reading dataset folders needs sim.demos.load_any (LeRobot "
-            "datasets), which this install lacks: give a .npz demo file"
-        )
-    else:
-        demos = demo_files.load_demos(path)
-    file_task = demos.meta.get("task")
-    if file_task is not None and file_task != task:
-        raise TrainingJobError(f"{path} holds task {file_task!r}, not {task!r}")
-    return demos
+    try:
+        return load_any(Path(path), task)
+    except DemoFileError as exc:
+        raise TrainingJobError(str(exc)) from None
 
 
 def check_set(engine: Engine, ref: str, task: str) -> tuple[int, str]:

@@ -53,6 +53,27 @@ def run_cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., tuple[int, str,
     return run
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _session_file_folders(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Registry and jobs folders for what starts before a test's own (module-scoped servers)."""
+    folder = tmp_path_factory.mktemp("disco-session-files")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DISCO_REGISTRY_DIR", str(folder / "registry"))
+        mp.setenv("DISCO_JOBS_DIR", str(folder / "jobs"))
+        yield
+
+
+@pytest.fixture(autouse=True)
+def _own_file_folders(
+    tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each test its own registry and jobs folders: with PostgreSQL (or no SQLite file) they
+    default to the working directory, which must not collect the tests' checkpoints."""
+    folder = tmp_path_factory.mktemp("disco-files")
+    monkeypatch.setenv("DISCO_REGISTRY_DIR", str(folder / "registry"))
+    monkeypatch.setenv("DISCO_JOBS_DIR", str(folder / "jobs"))
+
+
 @pytest.fixture(scope="session")
 def needs_browser() -> None:
     """Skip — fail under CI=true — naming what is missing when Chromium or Playwright is absent."""

@@ -882,7 +882,7 @@ def test_admin_runs_bots_as_a_pilot_and_analyses_their_data(
         if jobs and not jobs[0]["running"]:
             break
         time.sleep(0.2)
-    assert jobs[0]["returncode"] == 0, jobs
+    assert jobs[0]["returncode"] == 0, jobs[0]["output"]
     detail = client.get(f"/api/admin/studies/{study_id}").json()
     bots = [p for p in detail["participants"] if p["is_bot"]]
     assert len(bots) == 2 and all(p["state"] == "done" for p in bots)

@@ -331,39 +331,26 @@ def test_a_server_that_stops_cleanly_saves_the_job_for_the_next_start(
     assert job.status == "completed" and job.step == 40
 
 
-def test_an_evaluation_job_without_the_registry_fails_saying_so(
-    engine: Engine, db_url: str, tmp_path: Path
+def test_an_evaluation_job_runs_the_registrys_evaluation(
+    engine: Engine, db_url: str, demos: Demos, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    try:
-        import study.registry  # type: ignore[import-not-found]  # noqa: F401
-    except ImportError:
-        pass
-    else:
-        pytest.skip("the registry is installed: its own tests run real evaluations")
-    from study.models import TrainingJob
+    """A queued ``evaluate`` job runs ``study.registry_eval.evaluate_checkpoint`` in the job
+    process and the checkpoint's row gets the stored evaluation."""
+    from policies.diffusion import DiffusionConfig
+    from policies.training import train
+    from study.registry import get_checkpoint, queue_evaluation, register_checkpoint
 
-    path = SHIPPED_DIR / "intersection-diffusion.pt"
-    with transaction(engine) as db:
-        row = PolicyCheckpoint(
-            name="shipped", task="intersection", kind="diffusion", path=str(path),
-            sha256="0" * 64, source="shipped",
-        )  # fmt: skip
-        db.add(row)
-        db.flush()
-        job = TrainingJob(
-            kind="evaluate", task="intersection", dataset="", recipe={}, total_steps=6,
-            checkpoint_id=row.id,
-        )  # fmt: skip
-        db.add(job)
-        db.flush()
-        job_id = job.id
+    monkeypatch.setenv("DISCO_REGISTRY_DIR", str(tmp_path / "registry"))
+    config = DiffusionConfig.for_kind("diffusion", demos.obs.shape[1], 2, down_dims=(8, 16))
+    path = train(demos, config, steps=2, progress=False).save(tmp_path / "tiny.pt")
+    checkpoint_id = register_checkpoint(engine, path, name="tiny", confine=False)
+    job_id = queue_evaluation(engine, checkpoint_id, episodes=1, repeats=1)
     with supervisor(engine, db_url, tmp_path):
         done = wait_for("the job ended", lambda: ended(engine, job_id))
-    assert done.status == "failed"
-    assert done.error == (
-        "evaluating a checkpoint needs the checkpoint registry (study.registry), which this "
-        "install lacks"
-    )
+    assert done.status == "completed", done
+    entry = get_checkpoint(engine, checkpoint_id)
+    assert entry.evaluation_status == "done"
+    assert entry.evaluation["settings"]["episodes"] == 1
 
 
 # ---------------------------------------------------------------------- the restart rule
@@ -696,19 +683,14 @@ def test_disco_train_from_a_demo_set_and_disco_jobs(
     assert (code, err.strip()) == (2, "error: no training job 999")
 
 
-def test_disco_train_register_needs_the_registry(
-    run_cli: Callable[..., tuple[int, str, str]], db_url: str, set_id: int, tmp_path: Path
+def test_disco_train_register_registers_the_result(
+    run_cli: Callable[..., tuple[int, str, str]],
+    db_url: str,
+    set_id: int,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    try:
-        import study.registry  # type: ignore[import-not-found]  # noqa: F401
-    except ImportError:
-        code, _, err = run_cli(
-            "train", "intersection", "--demos", "s", "--db", db_url, "--register",
-            "--out", str(tmp_path / "x.pt"),
-        )  # fmt: skip
-        assert code == 2 and "--register needs the checkpoint registry" in err
-        assert not (tmp_path / "x.pt").exists()  # refused before training
-        return
+    monkeypatch.setenv("DISCO_REGISTRY_DIR", str(tmp_path / "registry"))
     code, stdout, err = run_cli(
         "train", "intersection", "--demos", "s", "--db", db_url, "--register", "--steps", "2",
         "--set", "down_dims=8,16", "--out", str(tmp_path / "x.pt"),

@@ -143,6 +143,9 @@ class DemoManager:
         self.loop_process = bool(loop_process) and trial_process_available()
         self.loop_priority = int(loop_priority)
         self._by_token: dict[str, DemoStation] = {}
+        # held from choosing an episode's goal until its run is in place, so two demonstrators
+        # pressing Start together never get the same last goal
+        self._goal_lock = threading.Lock()
         self._info: dict[int, tuple[float, DemoSetInfo]] = {}
         self._lock = threading.Lock()
         self._closing = False
@@ -253,9 +256,8 @@ class DemoManager:
             return None
         info = self.info(station.set_id)
         try:
-            self._show(
-                station, info.task, goal, info.seed + _peek_seed(self, info), info.time_limit_s
-            )
+            seed = info.seed + _peek_seed(self, info)
+            self._show(station, info.task, goal, seed, info.time_limit_s, preview=True)
         except Exception:
             log.exception("viewer preview failed for demonstrator %s", station.code)
         return goal
@@ -264,7 +266,7 @@ class DemoManager:
     def begin(self, station: DemoStation) -> TrialRun:
         """Start the station's next episode after the countdown (idempotent while one is in
         flight). :class:`StateError` when the set is complete or no live slot is free."""
-        with station.lock:
+        with station.lock, self._goal_lock:
             if station.busy:
                 assert station.run is not None
                 return station.run
@@ -303,20 +305,30 @@ class DemoManager:
                     countdown_until=time.monotonic() + self.countdown_s,
                 )
                 control = TrialControl()
-                station.last_obs = None
-                station.plan = plan  # before the run: whoever sees the new run reads its plan
-                station.control, station.run = control, run
-                station.thread = threading.Thread(
+                thread = threading.Thread(
                     target=self._thread,
                     args=(station, run, control, plan),
                     name=f"demo-{station.code}",
                     daemon=True,
                 )
-                station.thread.start()
+                station.last_obs = None
+                station.plan = plan  # before the run: whoever sees the new run reads its plan
+                station.control, station.run, station.thread = control, run, thread
+                try:
+                    thread.start()
+                except BaseException:
+                    station.run = station.control = None
+                    raise
             except BaseException:
-                self.admission.finished(station.key)
+                self._free_slot(station)
                 raise
             return run
+
+    def _free_slot(self, station: DemoStation) -> None:
+        """The episode is over: its slot goes back at once (a demonstrator holds none between
+        episodes, so a waiting participant is never passed over)."""
+        self.admission.finished(station.key)
+        self.admission.release(station.key)
 
     def _thread(
         self, station: DemoStation, run: TrialRun, control: TrialControl, plan: TrialPlan
@@ -367,11 +379,14 @@ class DemoManager:
                 run.phase = "finished"
             station.preview_key = None
             self._info.pop(station.set_id, None)
-            self.admission.finished(station.key)
+            self._free_slot(station)
         # after the outcome has been on screen a moment, the view shows the next start
         time.sleep(OUTCOME_SHOWN_S)
-        if not station.busy and not self._closing:
-            self.preview(station)
+        try:
+            if not station.busy and not self._closing:
+                self.preview(station)
+        except Exception:  # the set was deleted meanwhile, the database is gone: no preview
+            log.exception("the preview after an episode of %s failed", station.code)
 
     def _run(
         self, station: DemoStation, run: TrialRun, control: TrialControl, plan: TrialPlan
@@ -507,16 +522,18 @@ class DemoManager:
             )
         return rows
 
-    def shutdown(self) -> None:
-        """Stop every episode in flight (not stored) and every viewer."""
+    def shutdown(self, timeout_s: float = 5.0) -> None:
+        """Stop every episode in flight (not stored) and every viewer, waiting at most
+        ``timeout_s`` in all for the episodes' threads."""
         self._closing = True
         stations = self.stations()
         for s in stations:
             if s.control is not None and s.busy:
                 s.control.abort("server shutting down")
+        deadline = time.monotonic() + timeout_s
         for s in stations:
             if s.thread is not None:
-                s.thread.join(timeout=5.0)
+                s.thread.join(timeout=max(0.0, deadline - time.monotonic()))
             with s.viewer_lock:
                 if s.viewer is not None:
                     s.viewer.stop()

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import delete, func, select
 from sqlalchemy.engine import Engine
+from sqlalchemy.exc import IntegrityError
 
 from sim.demos import Demos
 from sim.tasks import task_spec
@@ -191,18 +192,21 @@ def create_demo_set(
     meta: dict[str, Any] | None = None,
 ) -> int:
     """A new, empty set; returns its id. ``time_limit_s`` None: the task's."""
-    with transaction(engine) as db:
-        return _new_set(
-            db,
-            name=name,
-            task=task,
-            episodes_per_goal=episodes_per_goal,
-            time_limit_s=time_limit_s,
-            noise=noise,
-            seed=seed,
-            source=source,
-            meta=meta,
-        )
+    try:
+        with transaction(engine) as db:
+            return _new_set(
+                db,
+                name=name,
+                task=task,
+                episodes_per_goal=episodes_per_goal,
+                time_limit_s=time_limit_s,
+                noise=noise,
+                seed=seed,
+                source=source,
+                meta=meta,
+            )
+    except IntegrityError:  # the same name created at the same moment elsewhere
+        raise DemoSetError(f"a demo set named {name.strip()!r} exists already") from None
 
 
 def _new_set(
@@ -627,61 +631,75 @@ def import_demos(
     unknown = sorted(set(map(str, demos.goals)) - set(spec.goals))
     if unknown:
         raise DemoSetError(f"goals {unknown} are not goals of task {task} ({list(spec.goals)})")
+    if demos.n_episodes == 0:
+        raise DemoSetError("the demonstrations hold no episodes")
     per_goal = Counter(map(str, demos.goals))
-    target = episodes_per_goal or max(1, max(per_goal.values()))
+    target = episodes_per_goal or min(MAX_EPISODES_PER_GOAL, max(per_goal.values()))
     extras = demos.extras or {}
     executed_all = extras.get(EXTRA_EXECUTED)
     t_all = extras.get(EXTRA_T)
     seq_all = extras.get(EXTRA_INPUT_SEQ)
     input_t_all = extras.get(EXTRA_INPUT_T)
-    with transaction(engine) as db:
-        set_id = _new_set(
-            db,
-            name=name,
-            task=str(task),
-            episodes_per_goal=target,
-            time_limit_s=None,
-            noise=float(demos.meta.get("noise") or 0.0),
-            seed=int(demos.meta.get("seed") or 0),
-            source=source,
-            meta={k: v for k, v in demos.meta.items() if _jsonable(v)},
-        )
-        s = db.get(DemoSet, set_id)
-        start = 0
-        for i, end in enumerate(np.asarray(demos.episode_ends, dtype=np.int64)):
-            end = int(end)
-            n = end - start
-            label = np.asarray(demos.actions[start:end], dtype=np.float64)
-            executed = (
-                label
-                if executed_all is None
-                else np.asarray(executed_all[start:end], dtype=np.float64)
+    try:
+        with transaction(engine) as db:
+            set_id = _new_set(
+                db,
+                name=name,
+                task=str(task),
+                episodes_per_goal=target,
+                time_limit_s=None,
+                noise=float(demos.meta.get("noise") or 0.0),
+                seed=int(demos.meta.get("seed") or 0),
+                source=source,
+                meta={k: v for k, v in demos.meta.items() if _jsonable(v)},
             )
-            t = np.arange(n) * spec.control_dt if t_all is None else t_all[start:end]
-            frames = Frames(
-                t=np.asarray(t, dtype=np.float64),
-                input_seq=np.arange(n, dtype=np.int64)
-                if seq_all is None
-                else np.asarray(seq_all[start:end], dtype=np.int64),
-                input_t=np.full(n, np.nan)
-                if input_t_all is None
-                else np.asarray(input_t_all[start:end], dtype=np.float64),
-                keys=np.zeros(n, dtype=np.int64),
-                raw=label,
-                corrupted=executed,
-                executed=executed,
-                obs=np.asarray(demos.obs[start:end], dtype=np.float64),
-                latency_ms=np.full(n, np.nan),
-                stutter=np.zeros(n, dtype=bool),
-            )
-            outcome = str(demos.outcomes[i]) if len(demos.outcomes) > i else ""
-            seed = int(demos.seeds[i]) if len(demos.seeds) > i else i
-            _add_episode(
-                db, s, str(demos.goals[i]), seed, frames, outcome or None, None, None, None, True
-            )
-            start = end
-        s.next_seed = len(demos.episode_ends)
-        return set_id
+            s = db.get(DemoSet, set_id)
+            start = 0
+            for i, end in enumerate(np.asarray(demos.episode_ends, dtype=np.int64)):
+                end = int(end)
+                n = end - start
+                label = np.asarray(demos.actions[start:end], dtype=np.float64)
+                executed = (
+                    label
+                    if executed_all is None
+                    else np.asarray(executed_all[start:end], dtype=np.float64)
+                )
+                t = np.arange(n) * spec.control_dt if t_all is None else t_all[start:end]
+                frames = Frames(
+                    t=np.asarray(t, dtype=np.float64),
+                    input_seq=np.arange(n, dtype=np.int64)
+                    if seq_all is None
+                    else np.asarray(seq_all[start:end], dtype=np.int64),
+                    input_t=np.full(n, np.nan)
+                    if input_t_all is None
+                    else np.asarray(input_t_all[start:end], dtype=np.float64),
+                    keys=np.zeros(n, dtype=np.int64),
+                    raw=label,
+                    corrupted=executed,
+                    executed=executed,
+                    obs=np.asarray(demos.obs[start:end], dtype=np.float64),
+                    latency_ms=np.full(n, np.nan),
+                    stutter=np.zeros(n, dtype=bool),
+                )
+                outcome = str(demos.outcomes[i]) if len(demos.outcomes) > i else ""
+                seed = int(demos.seeds[i]) if len(demos.seeds) > i else i
+                _add_episode(
+                    db,
+                    s,
+                    str(demos.goals[i]),
+                    seed,
+                    frames,
+                    outcome or None,
+                    None,
+                    None,
+                    None,
+                    True,
+                )
+                start = end
+            s.next_seed = len(demos.episode_ends)
+            return set_id
+    except IntegrityError:  # the same name created at the same moment elsewhere
+        raise DemoSetError(f"a demo set named {name.strip()!r} exists already") from None
 
 
 def _plain(v: Any) -> Any:

@@ -145,6 +145,11 @@ def test_bad_sets_are_refused(db_url: str) -> None:
     demos.goals = np.asarray(["sideways"])
     with pytest.raises(DemoSetError, match="sideways"):
         import_demos(engine, demos, "wrong")
+    empty = record_demos("intersection", episodes=1, progress=False)
+    empty.episode_ends = np.zeros(0, dtype=np.int64)
+    empty.goals = np.asarray([], dtype=str)
+    with pytest.raises(DemoSetError, match="no episodes"):
+        import_demos(engine, empty, "empty")
     with transaction(engine) as db:
         assert db.scalar(select(func.count()).select_from(DemoSet)) == 1
 

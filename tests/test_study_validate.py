@@ -4,6 +4,7 @@ OK line and exit code 0; nothing created, no traceback, whatever the file holds.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from collections.abc import Callable
@@ -212,7 +213,7 @@ def test_a_checkpoint_outside_the_checkpoint_folders_is_refused_unlooked_at(
             assert code == 2, out
             (line,) = _problems(out, path)
             assert line.startswith(f"conditions[0].checkpoint: checkpoint {checkpoint!r}"), line
-            registry = tmp_path / "disco-checkpoints"  # the registry's, from the cwd
+            registry = Path(os.environ["DISCO_REGISTRY_DIR"]).resolve()  # the test's own
             assert f"is outside the checkpoint folders ({CKPT}, {folder}, {registry})" in line
             messages.append(line.replace(repr(checkpoint), "X"))
         assert len(set(messages[:5])) == 1, messages  # there or not: the same message

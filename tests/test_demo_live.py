@@ -154,3 +154,71 @@ def _race(app: InProcessServer) -> None:
     episodes = list_episodes(engine, set_id)
     assert sorted(e.goal for e in episodes) == ["blue", "red"]
     assert {e.status for e in episodes} == {"discarded"}
+
+
+def test_a_server_crash_loses_at_most_the_episode_in_flight(tmp_path: Path) -> None:
+    """``disco serve`` killed (SIGKILL) mid-episode: the episodes committed before stay, the one
+    in flight is not stored, and after a restart the same link carries on from the stored
+    progress with a start of its own."""
+    import os
+    import signal
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from harness import ServeChild, free_ports
+
+    from study.db import open_database
+
+    url = f"sqlite:///{tmp_path / 'crash.db'}"
+    engine = open_database(url)
+    set_id = create_demo_set(
+        engine, name="crash", task="block-choice", episodes_per_goal=2, time_limit_s=1.0
+    )
+    link = add_demonstrator(engine, set_id)
+    engine.dispose()
+    env = {"DISCO_ADMIN_PASSWORD": "crash-test-password"}
+    args = ("--view-port", "0", "--db", url, "--no-demo")
+
+    def serve() -> ServeChild:
+        server = ServeChild(tmp_path, free_ports(1)[0], *args, env=env)
+        server.ready()
+        return server
+
+    first = serve()
+    try:
+        with httpx.Client(base_url=first.base, timeout=WAIT_S) as client:
+            assert client.get(f"/d/{link.token}").status_code == 200  # attaches the station
+            feeder = Feeder(first.base, link.token)
+            try:
+                assert client.post(f"/d/{link.token}/api/begin").status_code == 200
+                _wait_finished(client, link.token)  # a timeout: stored, discarded
+                assert client.post(f"/d/{link.token}/api/begin").status_code == 200
+                deadline = time.monotonic() + WAIT_S
+                while _status(client, link.token)["run"]["phase"] != "running":
+                    assert time.monotonic() < deadline
+                    time.sleep(0.05)
+                os.kill(first.proc.pid, signal.SIGKILL)  # mid-episode
+                first.proc.wait(30)
+            finally:
+                feeder.close()
+    finally:
+        first.stop()
+    engine = open_database(url)
+    assert [e.status for e in list_episodes(engine, set_id)] == ["discarded"]
+    second = serve()
+    try:
+        with httpx.Client(base_url=second.base, timeout=WAIT_S) as client:
+            assert client.get(f"/d/{link.token}").status_code == 200
+            s = _status(client, link.token)
+            assert s["set"]["goals"][0]["discarded"] == 1 and s["next_goal"] == "red"
+            feeder = Feeder(second.base, link.token)
+            try:
+                assert client.post(f"/d/{link.token}/api/begin").status_code == 200
+                _wait_finished(client, link.token)
+            finally:
+                feeder.close()
+    finally:
+        second.stop()
+    episodes = list_episodes(engine, set_id)
+    assert len(episodes) == 2 and len({e.seed for e in episodes}) == 2
+    assert sorted(e.seed for e in episodes) == [0, 2]  # the killed episode's start is not reused

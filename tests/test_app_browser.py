@@ -21,8 +21,6 @@ where they fail and say how to fix it. Bounds below are generous waits, never sp
 from __future__ import annotations
 
 import io
-import socket
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -30,10 +28,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-import uvicorn
 from sqlalchemy import func, select
 
-from app.server import DiscoServer, ServerSettings, build_server, create_app
+from app.bench_demos import InProcessServer
 from study.config import StudyConfig
 from study.db import transaction
 from study.models import Participant, Response, StudySession, Trajectory, Trial
@@ -55,39 +52,17 @@ FAKE_GAMEPAD = """
 """
 
 
-class App:
+class App(InProcessServer):
     """The app on two loopback ports of one uvicorn server, in a thread."""
 
     def __init__(self, tmp: Path, **settings_kw: Any) -> None:
-        self.sockets = []
-        for _ in range(2):
-            s = socket.socket()
-            s.bind(("127.0.0.1", 0))
-            s.listen(64)
-            self.sockets.append(s)
-        page_port, view_port = (int(s.getsockname()[1]) for s in self.sockets)
-        settings = ServerSettings(
-            host="127.0.0.1",
-            port=page_port,
-            view_port=view_port,
+        super().__init__(
             database_url=f"sqlite:///{tmp}/browser.db",
             admin_password="browser-test-pw",
             admin_file=tmp / "admin.json",
             countdown_s=1.0,
-            demo_studies=False,
             **settings_kw,
         )
-        self.server: DiscoServer = build_server(settings)
-        self.http = uvicorn.Server(uvicorn.Config(create_app(self.server), log_level="warning"))
-        self.thread = threading.Thread(
-            target=self.http.run, kwargs={"sockets": self.sockets}, daemon=True
-        )
-        self.thread.start()
-        deadline = time.monotonic() + 60
-        while not self.http.started and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert self.http.started, "uvicorn did not start"
-        self.base = f"http://127.0.0.1:{page_port}"
 
     def study(self, **cfg: Any) -> int:
         data = {
@@ -102,12 +77,6 @@ class App:
     def link(self, study_id: int, code: str | None = None) -> str:
         cred = add_participant(self.server.engine, study_id, code=code)
         return f"{self.base}/p/{cred.token}"
-
-    def stop(self) -> None:
-        self.http.should_exit = True
-        self.thread.join(15)
-        for s in self.sockets:
-            s.close()
 
 
 @pytest.fixture(scope="module")

@@ -15,29 +15,8 @@
 
   let input = null;
   if (d.input && window.DiscoInput) {
-    const wsUrl = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + d.input;
-    const statusEl = $("input-status");
-    input = DiscoInput.start({
-      url: wsUrl,
-      hz: 100,
-      display: $("live"),
-      onStatus: (t) => statusEl && (statusEl.textContent = t),
-    });
-    window.discoInput = input;
-    const sm = $("spacemouse");
-    if (sm) {
-      if (!navigator.hid) {
-        sm.disabled = true;
-        sm.title = "WebHID needs Chrome or Edge";
-      }
-      sm.addEventListener("click", () => {
-        input.connectSpaceMouse().then(
-          (name) => statusEl && (statusEl.textContent = name ? "SpaceMouse: " + name : "no SpaceMouse chosen"),
-          (err) => statusEl && (statusEl.textContent = "SpaceMouse: " + err.message),
-        );
-        sm.blur();
-      });
-    }
+    input = DiscoInput.startPage(d.input);
+    window.discoInput = input; // for tests and the console
   }
 
   const iframe = $("viewer");

@@ -374,8 +374,41 @@
     return String(s).replace(/[&<>"']/g, (c) => "&#" + c.charCodeAt(0) + ";");
   }
 
+  // A page's input, as the participant's and the demonstrator's live pages set it up: the
+  // websocket at `path` (ws: or wss: as the page), the live display in #live, the status line
+  // in #input-status, and the #spacemouse button (disabled without WebHID). Returns the handle.
+  function startPage(path) {
+    const $ = (id) => document.getElementById(id);
+    const wsUrl = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + path;
+    const statusEl = $("input-status");
+    const input = start({
+      url: wsUrl,
+      hz: 100,
+      display: $("live"),
+      onStatus: (t) => {
+        if (statusEl) statusEl.textContent = t;
+      },
+    });
+    const sm = $("spacemouse");
+    if (sm) {
+      if (!navigator.hid) {
+        sm.disabled = true;
+        sm.title = "WebHID needs Chrome or Edge";
+      }
+      sm.addEventListener("click", () => {
+        input.connectSpaceMouse().then(
+          (name) => statusEl && (statusEl.textContent = name ? "SpaceMouse: " + name : "no SpaceMouse chosen"),
+          (err) => statusEl && (statusEl.textContent = "SpaceMouse: " + err.message),
+        );
+        sm.blur();
+      });
+    }
+    return input;
+  }
+
   window.DiscoInput = {
     start: start,
+    startPage: startPage,
     parseSpaceMouseReport: parseSpaceMouseReport,
     KEYBOARD_KEYS: KEYBOARD_KEYS.slice(),
   };

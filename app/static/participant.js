@@ -28,31 +28,8 @@
   // --- input: every page with a device check or live control sends input
   let input = null;
   if (d.input && window.DiscoInput) {
-    const wsUrl = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + d.input;
-    const statusEl = $("input-status");
-    input = DiscoInput.start({
-      url: wsUrl,
-      hz: 100,
-      display: $("live"),
-      onStatus: (t) => {
-        if (statusEl) statusEl.textContent = t;
-      },
-    });
+    input = DiscoInput.startPage(d.input);
     window.discoInput = input; // for tests and the console
-    const sm = $("spacemouse");
-    if (sm) {
-      if (!navigator.hid) {
-        sm.disabled = true;
-        sm.title = "WebHID needs Chrome or Edge";
-      }
-      sm.addEventListener("click", () => {
-        input.connectSpaceMouse().then(
-          (name) => statusEl && (statusEl.textContent = name ? "SpaceMouse: " + name : "no SpaceMouse chosen"),
-          (err) => statusEl && (statusEl.textContent = "SpaceMouse: " + err.message),
-        );
-        sm.blur();
-      });
-    }
   }
 
   // --- the live page

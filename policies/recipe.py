@@ -27,8 +27,7 @@ NETWORK_SIZES: dict[str, dict[str, tuple[int, ...]]] = {
     "state-based": {"small": (128,), "medium": (256,)},
 }
 """U-Net widths (``down_dims``) the experimenter's form offers per policy: ``small`` is the
-shipped network's, ``medium`` twice as wide (about 3x the parameters and 2x the time per step on
-one core)."""
+shipped network's, ``medium`` twice as wide (more parameters, slower steps)."""
 
 _NOT_OVERRIDES = frozenset({"obs_dim", "action_dim", "kind"})
 OVERRIDE_KEYS: tuple[str, ...] = tuple(

@@ -7,12 +7,11 @@ other threads hold (logging's, the database pool's) into a child that can never 
 a child of the trial processes' ``forkserver`` would start faster (torch imported already) but
 is not the server's: fork-server children hold the fork server open, so it outlives a server
 that died, and a parent-death signal set in one never fires; and ``spawn`` first imports the
-server's main module — for ``disco serve`` the whole command line, pandas and scipy included:
-seconds of CPU at normal priority, and ~100 MB — before any code of the job runs. This child
+server's main module — for ``disco serve`` the whole command line, pandas and scipy included,
+at normal priority — before any code of the job runs. This child
 is the server's own (forked by the supervisor's thread, which lives as long as the server), so
 the kernel kills it when the server dies, however that happens; it imports only what a job
-needs, at idle priority: torch (a few seconds of CPU nothing else wanted) and some hundred MB of
-memory of its own while a job runs. Two pipes connect it to the supervisor, each read by one
+needs, at idle priority: torch, and the memory of its own a job's training needs. Two pipes connect it to the supervisor, each read by one
 side only (:class:`multiprocessing.connection.Connection` over them): the commands and, first,
 the :class:`JobSpec` in; the reports out.
 

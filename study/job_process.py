@@ -12,8 +12,8 @@ at normal priority — before any code of the job runs. This child
 is the server's own (forked by the supervisor's thread, which lives as long as the server), so
 the kernel kills it when the server dies, however that happens; it imports only what a job
 needs, at idle priority: torch, and the memory a job's training needs. Two pipes connect it to
-the supervisor, each read by one side only (:class:`multiprocessing.connection.Connection` over them): the commands and, first,
-the :class:`JobSpec` in; the reports out.
+the supervisor, each read by one side only (:class:`multiprocessing.connection.Connection`
+over them): the commands and, first, the :class:`JobSpec` in; the reports out.
 
 First, before anything heavy, the child
 

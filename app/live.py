@@ -746,6 +746,27 @@ class LiveManager:
             if not live.busy:
                 self.stop_viewer(live)
 
+    def detach(self, session_id: int) -> None:
+        """Forget the session (its participant withdrew): the next request with its token asks
+        the database again, and its viewer stops (once a trial in flight has ended)."""
+        with self._lock:
+            live = self._by_session.pop(session_id, None)
+            if live is not None:
+                self._by_token = {k: v for k, v in self._by_token.items() if v is not live}
+        if live is None:
+            return
+        self.admission.release(session_id)
+        thread = live.thread
+        if live.busy and thread is not None:
+
+            def stop_after() -> None:
+                thread.join()  # the trial was told to stop (end_session)
+                self.stop_viewer(live)
+
+            threading.Thread(target=stop_after, daemon=True).start()
+        else:
+            self.stop_viewer(live)
+
     def reconcile(self) -> None:
         """Stop the trials in flight here that the database says were aborted meanwhile: by
         the experimenter on another server's admin page, or recovered by another server after

@@ -3,9 +3,11 @@
 consent → demographics → practice (free control, a visible countdown of the practice time) →
 instructions (+ a device check) → for each trial: the goal in words and colour, the device
 check, Start, a 3-2-1 countdown, the live view with a time-left HUD, the outcome → the
-questionnaire → … → the end page. The step lives in the database (:class:`study.session.flow.Flow`),
-so a refresh or a reconnect lands on the right page. Every route checks the token (its SHA-256
-against the stored hash); an unknown token gets 404 and nothing else.
+questionnaire → … → the end page (with the open link's completion or screen-out redirect:
+:mod:`app.routes_recruit`, which also holds the withdrawal pages). The step lives in the
+database (:class:`study.session.flow.Flow`), so a refresh or a reconnect lands on the right
+page. Every route checks the token (its SHA-256 against the stored hash); an unknown token gets
+404 and nothing else, a withdrawn participant's the "You have withdrawn" page (410 on the API).
 
 JSON: ``GET /p/{token}/api/status`` (what the page polls) and ``POST /p/{token}/api/begin``
 (start the next trial after the countdown, or, when every live slot is taken, wait in the queue:
@@ -22,9 +24,10 @@ from pydantic import BaseModel
 
 from app.goals import CONTROLS, device_kind, goal_prompt
 from app.live import LiveManager, LiveSession
+from app.routes_recruit import end_page_context, withdrawn_page
 from app.web import Form, check_same_origin, form_id, read_form, redirect, render
 from study.db import transaction
-from study.errors import NotAwaitingError, NotFoundError, StateError
+from study.errors import NotAwaitingError, NotFoundError, StateError, WithdrawnError
 from study.models import Trial
 from study.session.steps import (
     CONSENT,
@@ -91,6 +94,8 @@ def _manager(request: Request) -> LiveManager:
 def _live(request: Request, token: str) -> LiveSession:
     try:
         return _manager(request).attach(token)
+    except WithdrawnError:
+        raise HTTPException(410, "You have withdrawn from this study.") from None
     except NotFoundError:
         raise HTTPException(
             404, "This link is not valid. Please check it or ask the experimenter."
@@ -115,6 +120,7 @@ def _context(request: Request, live: LiveSession, token: str) -> dict[str, Any]:
         "controls": CONTROLS[device_kind(live.task)],
         "input_path": f"/input/{token}",
         "view_url": server.view_url(request, token),
+        "withdraw_url": f"/p/{token}/withdraw",
     }
 
 
@@ -124,7 +130,12 @@ def participant_router() -> APIRouter:
 
     @router.get("/p/{token}", include_in_schema=False)
     def page(request: Request, token: str) -> Response:
-        live = _live(request, token)
+        try:
+            live = _live(request, token)
+        except HTTPException as exc:
+            if exc.status_code == 410:
+                return withdrawn_page(request)
+            raise
         manager = _manager(request)
         view = manager.view(live, fresh=True)
         ctx = _context(request, live, token)
@@ -135,7 +146,7 @@ def participant_router() -> APIRouter:
         if state == DEMOGRAPHICS:
             return render(request, "p_demographics.html", fields=view.demographics, **ctx)
         if state == DONE:
-            return render(request, "p_done.html", **ctx)
+            return render(request, "p_done.html", **ctx, **end_page_context(request, view))
         if state == QUESTIONNAIRE:
             assert view.trial is not None
             outcome, status, reason = _trial_outcome(request, view.trial.trial_id)

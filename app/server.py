@@ -64,6 +64,8 @@ from study.errors import (
     StateError,
     StudyConfigError,
     StudyError,
+    StudyFullError,
+    WithdrawnError,
 )
 from study.models import Study
 from study.session.flow import Flow, server_start
@@ -293,6 +295,7 @@ def create_app(server: DiscoServer) -> FastAPI:
     from app.admin.routers import admin_api_router, admin_router, auth_router
     from app.routes_demonstrator import demonstrator_router
     from app.routes_participant import participant_router
+    from app.routes_recruit import recruit_router
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):  # type: ignore[no-untyped-def]
@@ -328,6 +331,7 @@ def create_app(server: DiscoServer) -> FastAPI:
     )
     app.state.disco = server
     app.include_router(participant_router())
+    app.include_router(recruit_router())
     app.include_router(demonstrator_router())
     app.include_router(auth_router())
     app.include_router(admin_router())
@@ -385,6 +389,10 @@ def study_error_status(exc: StudyError) -> int:
     """HTTP status for a study-core error."""
     if isinstance(exc, NotFoundError):
         return 404
+    if isinstance(exc, WithdrawnError):
+        return 410
+    if isinstance(exc, StudyFullError):
+        return 403
     if isinstance(exc, StateError | NotAwaitingError):
         return 409
     if isinstance(exc, AnswerError | StudyConfigError):

@@ -1,5 +1,6 @@
-"""The study core's CLI commands (``disco db``, ``disco study``, ``disco bots``, ``disco export``,
-``disco checkpoints``: :mod:`study.registry_cli`; ``disco jobs``: :mod:`study.jobs_cli`).
+"""The study core's CLI commands (``disco db``, ``disco study``, ``disco participant``,
+``disco bots``, ``disco export``, ``disco checkpoints``: :mod:`study.registry_cli`; ``disco
+jobs``: :mod:`study.jobs_cli`).
 
 They are plain typer commands; :func:`register` adds them to the ``disco`` app. ``python -m
 study.cli`` runs them on their own (what the crash test starts as a subprocess). Every command
@@ -22,6 +23,9 @@ from study.cli_options import DbOption
 
 db_app = typer.Typer(help="The study database (Alembic migrations).", no_args_is_help=True)
 study_app = typer.Typer(help="Create and inspect studies.", no_args_is_help=True)
+participant_app = typer.Typer(
+    help="A study's participants: withdraw or delete one.", no_args_is_help=True
+)
 
 
 def _print(obj: Any) -> None:
@@ -71,14 +75,21 @@ def study_create(
     config: Annotated[Path, typer.Option("--config", help="study config (.toml or .json)")],
     db: DbOption = None,
 ) -> None:
-    """Create a study from a config file; prints ``{"study_id": ...}``."""
+    """Create a study from a config file; prints ``{"study_id": ...}``, with ``"open_link":
+    "/s/SLUG"`` (the path of the study's open link) when ``[recruitment] open_link`` is on."""
     from study.config import load_study_config
-    from study.db import open_database
-    from study.store import create_study
+    from study.db import open_database, transaction
+    from study.store import create_study, get_study
 
     cfg = load_study_config(config)
     engine = open_database(db)
-    _print({"study_id": create_study(engine, cfg)})
+    study_id = create_study(engine, cfg)
+    out: dict[str, Any] = {"study_id": study_id}
+    with transaction(engine) as session:
+        slug = get_study(session, study_id).open_slug
+    if slug is not None:
+        out["open_link"] = f"/s/{slug}"
+    _print(out)
 
 
 @study_app.command("validate")
@@ -161,6 +172,42 @@ def study_show(
             ).all()
         )
         _print({"study_id": row.id, "config": row.config, "sessions": counts})
+
+
+ParticipantArg = Annotated[
+    str, typer.Argument(metavar="CODE", help="the participant's code (or platform id)")
+]
+
+
+@participant_app.command("withdraw")
+def participant_withdraw(
+    code: ParticipantArg,
+    study: Annotated[int, typer.Option("--study", help="study id")],
+    db: DbOption = None,
+) -> None:
+    """Withdraw a participant as the study's ``[consent] withdrawal`` says (``delete``: their
+    session and data are deleted; ``keep``: kept, marked withdrawn); their session ends (a
+    running trial is stopped) and they are left out of exports and analyses. Prints what was
+    done; recorded as an event."""
+    from study.db import open_database
+    from study.recruitment import withdraw_participant
+
+    _print(withdraw_participant(open_database(db), study, code).as_dict())
+
+
+@participant_app.command("delete")
+def participant_delete(
+    code: ParticipantArg,
+    study: Annotated[int, typer.Option("--study", help="study id")],
+    db: DbOption = None,
+) -> None:
+    """Withdraw a participant and delete their session and data, whatever the study's
+    withdrawal mode (also after a ``keep`` withdrawal). Prints what was done; recorded as an
+    event."""
+    from study.db import open_database
+    from study.recruitment import withdraw_participant
+
+    _print(withdraw_participant(open_database(db), study, code, mode="delete").as_dict())
 
 
 def bots_command(
@@ -249,6 +296,7 @@ def register(app: typer.Typer) -> None:
 
     app.add_typer(db_app, name="db")
     app.add_typer(study_app, name="study")
+    app.add_typer(participant_app, name="participant")
     app.add_typer(checkpoints_app, name="checkpoints")
     app.add_typer(jobs_app, name="jobs")
     app.command("bots")(bots_command)

@@ -16,6 +16,7 @@ random seed filled in — as its snapshot.
 from __future__ import annotations
 
 import json
+import re
 import secrets
 import tomllib
 from collections.abc import Callable, Sequence
@@ -239,12 +240,152 @@ class ConsentConfig(BaseModel):
     text: str = (
         "You are invited to take part in a study of shared control of a simulated robot. "
         "You will control the robot with an input device while a software assistant may help. "
-        "Taking part is voluntary and you may stop at any time. Your answers are stored under "
-        "a code, not your name."
+        "Taking part is voluntary: you may withdraw at any time with the 'Withdraw from the "
+        "study' link at the bottom of every page, and your data is then deleted. Your answers "
+        "are stored under a code, not your name."
     )
     """The consent text the participant reads and agrees to before anything else."""
     version: str = "1"
     """A version name for ``text``, stored with each consent."""
+    withdrawal: Literal["delete", "keep"] = "delete"
+    """What withdrawing does (the participant's "Withdraw from the study" link on every page,
+    or ``disco participant withdraw``): ``delete`` removes the participant's session, trials,
+    trajectories and answers (the participant row stays, marked withdrawn, so their link says
+    so); ``keep`` ends the session and keeps its rows, marked withdrawn. Either way exports and
+    analyses leave the participant out. ``text`` must tell participants which it is (the
+    default text says their data is deleted)."""
+
+
+_PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]{0,63}$")
+_COMPLETION_CODE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_LOCAL_HOSTS = ("localhost", "127.0.0.1", "::1")
+MAX_URL_LENGTH = 2000
+
+
+def _check_redirect_url(url: str | None) -> str | None:
+    """``url`` if it is an absolute https URL (http only to this machine), else ValueError."""
+    if url is None:
+        return None
+    from urllib.parse import urlsplit
+
+    if len(url) > MAX_URL_LENGTH or any(c.isspace() or not c.isprintable() for c in url):
+        raise ValueError(f"must be a URL of at most {MAX_URL_LENGTH} characters, no spaces")
+    try:
+        parts = urlsplit(url)
+        host = parts.hostname
+    except ValueError as exc:
+        raise ValueError(f"not a URL: {exc}") from None
+    if not host:
+        raise ValueError("needs an absolute URL with a host")
+    if parts.scheme != "https" and not (parts.scheme == "http" and host in _LOCAL_HOSTS):
+        raise ValueError("must be an https:// URL (http:// only for localhost)")
+    return url
+
+
+class RecruitmentConfig(BaseModel):
+    """Online recruitment: an open study link, the completion and screen-out redirects.
+
+    With ``open_link = true`` the study gets an unguessable link ``/s/SLUG`` (``disco study
+    create`` prints its path as ``open_link``; the admin study page shows the full URL). Each
+    visit makes or finds a participant and sends them on to their own ``/p/...`` page. On
+    Prolific (the example the fields name; any platform's parameter names work) the study URL
+    is ``https://HOST/s/SLUG?PROLIFIC_PID={{%PROLIFIC_PID%}}&STUDY_ID={{%STUDY_ID%}}&SESSION_ID=
+    {{%SESSION_ID%}}`` with ``participant_id_param = "PROLIFIC_PID"``, ``store_params =
+    ["STUDY_ID", "SESSION_ID"]`` and ``completion_url =
+    "https://app.prolific.com/submissions/complete"`` with ``completion_code`` set to the
+    study's completion code. The redirects apply to the participants who came through the link;
+    a participant made on the admin page (a lab session) keeps the plain end page.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+
+    open_link: bool = False
+    """Give the study an open link (``/s/SLUG``) that creates a participant per visitor."""
+    participant_id_param: str | None = None
+    """The URL parameter holding the platform's participant id (Prolific: ``PROLIFIC_PID``):
+    the link then requires it (400 without it) and the same id always returns the same
+    participant and session. Left out: each new visitor gets a new participant, kept by a
+    cookie and by their ``/p/...`` address, so a refresh or a second visit finds it again."""
+    store_params: tuple[str, ...] = ()
+    """Further URL parameters stored with the participant when present (Prolific:
+    ``["STUDY_ID", "SESSION_ID"]``), exported in the participants table."""
+    max_participants: int | None = Field(default=None, ge=1, le=100_000)
+    """The most participants the link admits: it counts the participants who came through the
+    link and have not withdrawn (a deleted one frees their place); once reached the link shows
+    "this study is full" to new visitors, while those already in keep their place. Left out: no
+    cap."""
+    completion_url: str | None = None
+    """Where the end page sends a participant who finished every trial (https; http only for
+    localhost). ``{code}`` in it is replaced by ``completion_code``; without ``{code}``,
+    ``cc=CODE`` is appended as a query parameter (Prolific's form:
+    ``https://app.prolific.com/submissions/complete?cc=CODE``). The end page shows the code and
+    a button to the URL and goes there by itself after a few seconds, once the last answer is
+    stored."""
+    completion_code: str | None = None
+    """The completion code (letters, digits, ``_``, ``-``; up to 64), shown on the end page and
+    put into ``completion_url``."""
+    screenout_url: str | None = None
+    """Where a participant who declined consent, or failed the pre-study check (a session ended
+    as ``screened out: ...``), is sent (https; http only for localhost), used as given (put a
+    platform's screen-out code in it). Left out: the plain end page."""
+
+    @field_validator("participant_id_param")
+    @classmethod
+    def _id_param(cls, name: str | None) -> str | None:
+        if name is not None and not _PARAM_NAME.match(name):
+            raise ValueError(
+                "must be a URL parameter name (a letter or _, then letters, digits, _ . -; "
+                "up to 64)"
+            )
+        return name
+
+    @field_validator("store_params")
+    @classmethod
+    def _params(cls, names: tuple[str, ...]) -> tuple[str, ...]:
+        bad = [n for n in names if not _PARAM_NAME.match(n)]
+        if bad:
+            raise ValueError(f"not URL parameter names: {bad}")
+        if len(set(names)) != len(names) or len(names) > 20:
+            raise ValueError("at most 20 parameters, no duplicates")
+        return names
+
+    @field_validator("completion_url", "screenout_url")
+    @classmethod
+    def _urls(cls, url: str | None) -> str | None:
+        return _check_redirect_url(url)
+
+    @field_validator("completion_code")
+    @classmethod
+    def _code(cls, code: str | None) -> str | None:
+        if code is not None and not _COMPLETION_CODE.match(code):
+            raise ValueError("must be 1-64 letters, digits, _ or -")
+        return code
+
+    @model_validator(mode="after")
+    def _consistent(self) -> RecruitmentConfig:
+        if self.participant_id_param is not None and self.participant_id_param in self.store_params:
+            raise ValueError("store_params must not repeat participant_id_param")
+        url = self.completion_url
+        if url is not None and "{code}" in url and self.completion_code is None:
+            raise ValueError("completion_url has {code} but completion_code is not given")
+        rest = (url or "").replace("{code}", "")
+        if "{" in rest or "}" in rest:
+            raise ValueError("completion_url may hold no braces other than {code}")
+        return self
+
+    def completion_target(self) -> str | None:
+        """The URL the end page sends a finished participant to (None: none configured)."""
+        url, code = self.completion_url, self.completion_code
+        if url is None:
+            return None
+        if "{code}" in url:
+            return url.replace("{code}", code or "")
+        if code is None:
+            return url
+        from urllib.parse import quote
+
+        sep = "&" if "?" in url else "?"
+        return f"{url}{sep}cc={quote(code)}"
 
 
 class StudyConfig(BaseModel):
@@ -293,6 +434,8 @@ class StudyConfig(BaseModel):
     whole default form."""
     consent: ConsentConfig = Field(default_factory=ConsentConfig)
     """The consent page (a ``[consent]`` table)."""
+    recruitment: RecruitmentConfig = Field(default_factory=RecruitmentConfig)
+    """Online recruitment: the open link and the redirects (a ``[recruitment]`` table)."""
     instructions: str | None = None
     """The instructions page's text, paragraphs separated by blank lines; left out: a generic
     text naming the number of trials. The controls and a device check are always shown."""

@@ -37,3 +37,11 @@ class CopilotUnavailableError(StudyError):
 
 class DatabaseError(StudyError):
     """A database that cannot be used: corrupt, not a database, or at an unknown revision."""
+
+
+class WithdrawnError(StudyError):
+    """The participant has withdrawn from the study: their link opens no session any more."""
+
+
+class StudyFullError(StudyError):
+    """The open study link admits no new participant: ``max_participants`` is reached."""

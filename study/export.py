@@ -4,14 +4,15 @@ The long table starts with exactly :data:`LONG_COLUMNS` (the contract the analys
 continues with more columns (ids, flags, seeds, timestamps). Rows are the *run* trials —
 ``completed`` and ``aborted`` — of main trials; pending trials of an ended session and practice
 trials are left out (practice with ``include_practice``). Pilot and bot sessions are left out
-unless ``include_pilot``. ``trial_index`` is the trial's position in its session (0-based, in
-the order run; re-runs included); ``round`` its round (its block, in the blocked scheme);
-questionnaire columns are empty where the item was not asked. ``success`` / ``wrong`` are empty
-for aborted trials.
+unless ``include_pilot``; a participant who withdrew is in no table, ever. ``trial_index`` is
+the trial's position in its session (0-based, in the order run; re-runs included); ``round``
+its round (its block, in the blocked scheme); questionnaire columns are empty where the item
+was not asked. ``success`` / ``wrong`` are empty for aborted trials.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Any, Literal
@@ -79,6 +80,7 @@ def _trial_rows(
             .where(StudySession.study_id == study_id, Trial.status.in_(("completed", "aborted")))
             .order_by(StudySession.id, Trial.is_practice.desc(), Trial.position, Trial.id)
         )
+        q = q.where(Participant.withdrawn_at.is_(None))  # withdrawn: in no export, ever
         if not include_pilot:
             q = q.where(Participant.is_pilot.is_(False), Participant.is_bot.is_(False))
         if not include_practice:
@@ -239,7 +241,7 @@ def participant_table(engine: Engine, study_id: int, include_pilot: bool = False
         q = (
             select(Participant, StudySession)
             .join(StudySession, StudySession.participant_id == Participant.id, isouter=True)
-            .where(Participant.study_id == study_id)
+            .where(Participant.study_id == study_id, Participant.withdrawn_at.is_(None))
             .order_by(Participant.id)
         )
         if not include_pilot:
@@ -282,6 +284,11 @@ def participant_table(engine: Engine, study_id: int, include_pilot: bool = False
             row["trials_completed"] = counts["completed"]
             row["trials_aborted"] = counts["aborted"]
             row["synthetic"] = synthetic or bool(p.is_bot)
+            row["source"] = p.source
+            row["external_id"] = p.external_id
+            row["recruitment"] = (
+                json.dumps(p.recruitment, sort_keys=True) if p.recruitment else None
+            )
             for name in form:
                 row[name] = demo.get(name)
             records.append(row)
@@ -306,6 +313,9 @@ def participant_table(engine: Engine, study_id: int, include_pilot: bool = False
             "trials_completed",
             "trials_aborted",
             "synthetic",
+            "source",
+            "external_id",
+            "recruitment",
             *form,
         ],
     )

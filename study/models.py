@@ -102,6 +102,10 @@ class Study(Base):
     task_facts: Mapped[dict[str, Any]] = mapped_column(JSON)
     code_version: Mapped[str] = mapped_column(String(80))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # The open link /s/<open_slug> (made when the config enables it) and the key that derives
+    # a link participant's access token from their platform id (study.recruitment).
+    open_slug: Mapped[str | None] = mapped_column(String(40), unique=True)
+    open_secret: Mapped[str | None] = mapped_column(String(64))
 
     conditions: Mapped[list[Condition]] = relationship(
         back_populates="study", order_by="Condition.index", cascade="all, delete-orphan"
@@ -129,11 +133,25 @@ class Condition(Base):
     study: Mapped[Study] = relationship(back_populates="conditions")
 
 
+PARTICIPANT_SOURCES: tuple[str, ...] = ("admin", "link", "bot")
+
+
 class Participant(Base):
-    """A participant: a code the experimenter sees and the hash of their access token."""
+    """A participant: a code the experimenter sees and the hash of their access token.
+
+    ``source``: made on the admin page or the CLI (``admin``), by the open link (``link``: with
+    the platform's ``external_id`` when the study names its parameter, and the stored URL
+    parameters in ``recruitment``) or as a bot. ``withdrawn_at``: when they withdrew; a
+    withdrawn participant is in no export or analysis (with ``[consent] withdrawal =
+    "delete"`` their session is gone and ``external_id`` holds only its hash).
+    """
 
     __tablename__ = "participant"
-    __table_args__ = (UniqueConstraint("study_id", "code"),)
+    __table_args__ = (
+        UniqueConstraint("study_id", "code"),
+        UniqueConstraint("study_id", "external_id"),
+        CheckConstraint(_in("source", PARTICIPANT_SOURCES), name="source"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("study.id", ondelete="CASCADE"), index=True)
@@ -142,6 +160,10 @@ class Participant(Base):
     is_pilot: Mapped[bool] = mapped_column(Boolean, default=False)
     is_bot: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    source: Mapped[str] = mapped_column(String(20), default="admin", server_default="admin")
+    external_id: Mapped[str | None] = mapped_column(String(200))
+    recruitment: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    withdrawn_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
 
 
 class StudySession(Base):

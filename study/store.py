@@ -67,13 +67,25 @@ def create_study(engine: Engine, config: StudyConfig, actor: str = "admin") -> i
         study.conditions = [
             _condition_row(i, c, False) for i, c in enumerate(resolved.conditions)
         ] + [_condition_row(0, resolved.practice.condition, True)]
+        _ensure_open_link(study, resolved)
         db.add(study)
         db.flush()
         db.add(Event(study_id=study.id, actor=actor, kind="study-created", detail={}))
         return study.id
 
 
-EDITABLE_WITH_SESSIONS: frozenset[str] = frozenset({"name"})
+def _ensure_open_link(study: Study, config: StudyConfig) -> None:
+    """Give ``study`` its open link's slug and key when ``config`` enables the link (once: a
+    link that was switched off and on again keeps its address)."""
+    if config.recruitment.open_link and study.open_slug is None:
+        from study.recruitment import new_open_link
+
+        study.open_slug, study.open_secret = new_open_link()
+
+
+EDITABLE_WITH_SESSIONS: frozenset[str] = frozenset({"name", "recruitment"})
+"""What may change once a session exists: the name, and the recruitment settings (the link,
+its cap and the redirects decide nothing about a session's trials)."""
 
 
 def update_study(
@@ -114,6 +126,7 @@ def update_study(
         study.name, study.task, study.seed = resolved.name, resolved.task, int(resolved.seed or 0)
         study.config = new
         study.task_facts = task_facts(resolved.task)
+        _ensure_open_link(study, resolved)
         if not sessions and ({"conditions", "practice", "task"} & set(changed)):
             study.conditions.clear()
             db.flush()  # the old rows go before the new ones take their (study, index) slots
@@ -165,44 +178,70 @@ def add_participant(
     actor: str = "admin",
 ) -> Credentials:
     """Register a participant in ``study_id`` (bots are always also pilots)."""
-    is_pilot = is_pilot or is_bot
-    if code is not None and not (1 <= len(code) <= 40 and code.isprintable()):
-        raise StudyError(f"participant code must be 1-40 printable characters, got {code!r}")
     token = secrets.token_urlsafe(24)
     with transaction(engine) as db:
         get_study(db, study_id, lock=True)  # codes are numbered one participant at a time
-        if code is None:
-            n = db.scalar(select(func.count()).where(Participant.study_id == study_id)) or 0
-            prefix = "B" if is_bot else ("X" if is_pilot else "P")
-            while True:
-                n += 1
-                code = f"{prefix}{n:03d}"
-                taken = db.scalar(
-                    select(Participant.id).where(
-                        Participant.study_id == study_id, Participant.code == code
-                    )
+        return insert_participant(db, study_id, token, code, is_pilot, is_bot, actor)
+
+
+def insert_participant(
+    db: Session,
+    study_id: int,
+    token: str,
+    code: str | None = None,
+    is_pilot: bool = False,
+    is_bot: bool = False,
+    actor: str = "admin",
+    source: str | None = None,
+    external_id: str | None = None,
+    recruitment: dict[str, str] | None = None,
+) -> Credentials:
+    """Add a participant with access ``token`` inside ``db``'s transaction, which must hold the
+    study row's lock (:func:`get_study` ``lock=True``): codes are numbered one at a time.
+    ``source`` defaults to ``bot`` or ``admin``; the open link passes ``link``."""
+    is_pilot = is_pilot or is_bot
+    if code is not None and not (1 <= len(code) <= 40 and code.isprintable()):
+        raise StudyError(f"participant code must be 1-40 printable characters, got {code!r}")
+    if code is None:
+        n = db.scalar(select(func.count()).where(Participant.study_id == study_id)) or 0
+        prefix = "B" if is_bot else ("X" if is_pilot else "P")
+        while True:
+            n += 1
+            code = f"{prefix}{n:03d}"
+            taken = db.scalar(
+                select(Participant.id).where(
+                    Participant.study_id == study_id, Participant.code == code
                 )
-                if taken is None:
-                    break
-        elif db.scalar(
-            select(Participant.id).where(Participant.study_id == study_id, Participant.code == code)
-        ):
-            raise StudyError(f"participant code {code!r} is already used in study {study_id}")
-        p = Participant(
-            study_id=study_id,
-            code=code,
-            token_hash=hash_token(token),
-            is_pilot=is_pilot,
-            is_bot=is_bot,
-        )
-        db.add(p)
-        db.flush()
-        db.add(
-            Event(
-                study_id=study_id,
-                actor=actor,
-                kind="participant-added",
-                detail={"participant": code, "is_pilot": is_pilot, "is_bot": is_bot},
             )
+            if taken is None:
+                break
+    elif db.scalar(
+        select(Participant.id).where(Participant.study_id == study_id, Participant.code == code)
+    ):
+        raise StudyError(f"participant code {code!r} is already used in study {study_id}")
+    p = Participant(
+        study_id=study_id,
+        code=code,
+        token_hash=hash_token(token),
+        is_pilot=is_pilot,
+        is_bot=is_bot,
+        source=source or ("bot" if is_bot else "admin"),
+        external_id=external_id,
+        recruitment=recruitment,
+    )
+    db.add(p)
+    db.flush()
+    db.add(
+        Event(
+            study_id=study_id,
+            actor=actor,
+            kind="participant-added",
+            detail={
+                "participant": code,
+                "is_pilot": is_pilot,
+                "is_bot": is_bot,
+                "source": p.source,
+            },
         )
-        return Credentials(p.id, study_id, code, token)
+    )
+    return Credentials(p.id, study_id, code, token)

@@ -78,7 +78,14 @@ def test_each_migration_goes_up_and_down_and_keeps_the_data(db_url: str) -> None
     engine = make_engine(db_url)
     assert upgrade(engine, "0001") == "0001"
     assert "runner_lease" not in inspect(engine).get_table_names()
-    study_id = create_study(engine, quick_study())
+    with engine.begin() as conn:  # the 0001 schema: the models have columns of later revisions
+        conn.execute(
+            text(
+                "INSERT INTO study (name, task, seed, config, task_facts, code_version, "
+                "created_at) VALUES ('s', 'intersection', 1, '{}', '{}', 'x', '2026-01-01')"
+            )
+        )
+        study_id = conn.execute(text("SELECT id FROM study")).scalar_one()
     assert upgrade(engine, "0002") == "0002"
     assert "runner_lease" in inspect(engine).get_table_names()
     assert "ix_trial_status" in {ix["name"] for ix in inspect(engine).get_indexes("trial")}
@@ -86,8 +93,8 @@ def test_each_migration_goes_up_and_down_and_keeps_the_data(db_url: str) -> None
     assert "runner_lease" not in inspect(engine).get_table_names()
     assert "ix_trial_status" not in {ix["name"] for ix in inspect(engine).get_indexes("trial")}
     with transaction(engine) as db:
-        assert db.get(Study, study_id) is not None  # 0002 down kept the 0001 data
-    assert upgrade(engine) == head_revision() == "0003"
+        assert db.scalar(select(Study.id)) == study_id  # 0002 down kept the 0001 data
+    assert upgrade(engine, "0003") == "0003"
     assert DEMO_TABLES <= set(inspect(engine).get_table_names())
     with transaction(engine) as db:
         db.add(
@@ -102,7 +109,16 @@ def test_each_migration_goes_up_and_down_and_keeps_the_data(db_url: str) -> None
     assert downgrade(engine, "0002") == "0002"
     assert DEMO_TABLES & set(inspect(engine).get_table_names()) == set()
     with transaction(engine) as db:
-        assert db.get(Study, study_id) is not None  # 0003 down kept the older data
+        assert db.scalar(select(Study.id)) == study_id  # 0003 down kept the older data
+    assert upgrade(engine, "0004") == "0004"
+    columns = {c["name"] for c in inspect(engine).get_columns("participant")}
+    assert {"source", "external_id", "recruitment", "withdrawn_at"} <= columns
+    with transaction(engine) as db:
+        assert db.get(Study, study_id).open_slug is None  # an old study has no open link
+    assert downgrade(engine, "0003") == "0003"
+    assert "withdrawn_at" not in {c["name"] for c in inspect(engine).get_columns("participant")}
+    with transaction(engine) as db:
+        assert db.scalar(select(Study.id)) == study_id  # 0004 down kept the older data
     assert downgrade(engine, "base") == "base"
     assert upgrade(engine) == head_revision()
     check_database(engine)

@@ -141,9 +141,17 @@ def study_detail(engine: Engine, study_id: int) -> dict[str, Any]:
                     "n_trials": n_trials.get(s.id, 0) if s else None,
                     "paused": bool(s.paused) if s else False,
                     "ended_early": bool(s.ended_early) if s else False,
+                    "source": p.source,
+                    "withdrawn": p.withdrawn_at is not None,
                 }
             )
+        recruitment = study_config(study).recruitment
         return {
+            "open_slug": study.open_slug if recruitment.open_link else None,
+            "recruitment": recruitment.model_dump(),
+            "link_participants": sum(
+                1 for p in participants if p["source"] == "link" and not p["withdrawn"]
+            ),
             "id": study.id,
             "name": study.name,
             "task": study.task,

@@ -75,12 +75,16 @@ def studies_router() -> APIRouter:
     def study(request: Request, admin: Admin, study_id: RowId) -> Response:
         detail = study_detail(server_of(request).engine, study_id)
         jobs = [j.as_dict() for j in server_of(request).jobs.jobs(study_id)]
+        open_link = None
+        if detail["open_slug"]:  # the address participants reach this server by (TLS or not)
+            open_link = f"{str(request.base_url).rstrip('/')}/s/{detail['open_slug']}"
         return render(
             request,
             "admin_study.html",
             admin=admin,
             s=detail,
             jobs=jobs,
+            open_link=open_link,
             config_json=json.dumps(detail["config"], indent=2),
         )
 

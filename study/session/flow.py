@@ -7,7 +7,8 @@ where they were. Steps that have nothing to ask are skipped (an empty demographi
 practice period of 0 s, a trial with no questionnaire due).
 
 * The whole trial sequence is planned (:mod:`study.order`) and stored when the session is
-  created; the balancing slot ``participant_index`` counts completed, non-pilot sessions.
+  created; the balancing slot ``participant_index`` counts completed, non-pilot sessions
+  (of participants who have not withdrawn: their data is in no analysis).
 * A trial is *prepared* (its :class:`~study.runner.TrialPlan`, nothing written), *started*
   (``running``, with the lease id of the process that runs it: :mod:`study.session.owners`),
   then either *completed* — outcome, metrics and
@@ -37,7 +38,7 @@ from sqlalchemy.orm import Session
 
 from study.config import ConditionConfig, StudyConfig
 from study.db import read_transaction, transaction
-from study.errors import NotAwaitingError, NotFoundError, StateError
+from study.errors import NotAwaitingError, NotFoundError, StateError, WithdrawnError
 from study.models import (
     Condition,
     DemographicAnswer,
@@ -205,6 +206,8 @@ class Flow:
             p = db.get(Participant, participant_id)
             if p is None:
                 raise NotFoundError(f"no participant with id {participant_id}")
+            if p.withdrawn_at is not None:
+                raise WithdrawnError(f"participant {p.code} has withdrawn from the study")
             # The study row's lock makes session creation one at a time per study: the
             # participant's session exists once, and the balancing count below is exact.
             study = get_study(db, p.study_id, lock=True)
@@ -223,6 +226,7 @@ class Flow:
                     StudySession.state == DONE,
                     StudySession.ended_early.is_(False),
                     Participant.is_pilot.is_(False),
+                    Participant.withdrawn_at.is_(None),  # their data is in no analysis
                 )
             )
             index = int(completed or 0)
@@ -322,6 +326,7 @@ class Flow:
             state=s.state,
             paused=s.paused,
             ended_early=s.ended_early,
+            end_reason=s.end_reason,
             position=s.position,
             n_trials=self._n_main(db, s),
             trial=trial_view,

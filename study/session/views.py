@@ -73,3 +73,4 @@ class SessionView:
     demographics: tuple[FormField, ...] = ()
     consent_text: str = ""
     instructions: str | None = None
+    end_reason: str | None = None  # why a session ended early (``consent declined``, ...)

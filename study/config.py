@@ -289,8 +289,9 @@ class RecruitmentConfig(BaseModel):
     create`` prints its path as ``open_link``; the admin study page shows the full URL). Each
     visit makes or finds a participant and sends them on to their own ``/p/...`` page. On
     Prolific (the example the fields name; any platform's parameter names work) the study URL
-    is ``https://HOST/s/SLUG?PROLIFIC_PID={{%PROLIFIC_PID%}}&STUDY_ID={{%STUDY_ID%}}&SESSION_ID=
-    {{%SESSION_ID%}}`` with ``participant_id_param = "PROLIFIC_PID"``, ``store_params =
+    is ``https://HOST/s/SLUG`` followed by
+    ``?PROLIFIC_PID={{%PROLIFIC_PID%}}&STUDY_ID={{%STUDY_ID%}}&SESSION_ID={{%SESSION_ID%}}``,
+    with ``participant_id_param = "PROLIFIC_PID"``, ``store_params =
     ["STUDY_ID", "SESSION_ID"]`` and ``completion_url =
     "https://app.prolific.com/submissions/complete"`` with ``completion_code`` set to the
     study's completion code. The redirects apply to the participants who came through the link;

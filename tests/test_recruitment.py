@@ -552,3 +552,33 @@ def test_the_experimenter_withdraws_and_deletes_from_the_cli(run_cli: Any, db_ur
         ("participant-withdrawn", "admin", "P001", "keep"),
         ("participant-deleted", "admin", "P001", "delete"),
     ]
+
+
+# ----------------------------------------------------------------------------- a real browser
+def test_in_a_browser_declining_consent_lands_on_the_screenout_url(
+    browser: Any, tmp_path: Path
+) -> None:
+    from app.bench_demos import InProcessServer
+
+    app = InProcessServer(
+        database_url=f"sqlite:///{tmp_path}/browser.db",
+        admin_password="recruit-browser-pw",
+        admin_file=tmp_path / "admin.json",
+        max_live=0,
+    )
+    try:
+        # the screen-out target: a page of this same server (http is allowed for 127.0.0.1)
+        target = f"{app.base}/healthz?screened=yes"
+        cfg = _config(**{**PROLIFIC, "screenout_url": target})
+        study_id = create_study(app.server.engine, cfg)
+        slug = _slug(app.server.engine, study_id)
+        page = browser.new_page()
+        page.goto(f"{app.base}/s/{slug}?PROLIFIC_PID=browser-1&STUDY_ID=s&SESSION_ID=t")
+        assert "/p/" in page.url
+        page.click("#decline")
+        page.wait_for_selector("#continue")  # the end page, with its link to the target
+        page.wait_for_url(target, timeout=WAIT_S * 1000)  # the meta refresh, no script
+        assert "ok" in page.content()
+        page.close()
+    finally:
+        app.stop()

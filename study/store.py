@@ -120,8 +120,9 @@ def update_study(
         locked = [k for k in changed if k not in EDITABLE_WITH_SESSIONS]
         if sessions and locked:
             raise StateError(
-                f"study {study_id} has {sessions} session(s) already, so only its name can be "
-                f"changed (this edit changes {', '.join(locked)}); create a new study instead"
+                f"study {study_id} has {sessions} session(s) already, so only its name (and "
+                f"[recruitment]) can be changed (this edit changes {', '.join(locked)}); create "
+                "a new study instead"
             )
         study.name, study.task, study.seed = resolved.name, resolved.task, int(resolved.seed or 0)
         study.config = new

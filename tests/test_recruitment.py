@@ -7,6 +7,8 @@ analysis and balancing without the withdrawn. The database paths run on SQLite a
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import re
 import threading
@@ -54,6 +56,7 @@ PROLIFIC = {
 }
 ECE = {"ease": "4", "control": "3", "effect": "5"}
 WAIT_S = 60.0
+PASSWORD = "recruit-test-password"
 WITHDRAWAL_KINDS = ("participant-withdrawn", "participant-deleted")
 
 
@@ -87,7 +90,7 @@ def server(module_db_url: str, tmp_path_factory: pytest.TempPathFactory) -> Disc
     tmp = tmp_path_factory.mktemp("recruit")
     settings = ServerSettings(
         database_url=module_db_url,
-        admin_password="recruit-test-password",
+        admin_password=PASSWORD,
         admin_file=tmp / "admin.json",
         countdown_s=0.2,
         demo_studies=False,
@@ -101,6 +104,13 @@ def server(module_db_url: str, tmp_path_factory: pytest.TempPathFactory) -> Disc
 def client(server: DiscoServer) -> Iterator[TestClient]:
     with TestClient(create_app(server), base_url="http://127.0.0.1:8000") as c:
         yield c
+
+
+def _login(c: TestClient) -> None:
+    page = c.get("/admin/login")
+    csrf = re.search(r'name="csrf" value="([^"]+)"', page.text).group(1)
+    r = c.post("/admin/login", data={"csrf": csrf, "password": PASSWORD}, follow_redirects=False)
+    assert r.status_code == 303, r.text
 
 
 def _enter(c: TestClient, slug: str, **params: str) -> str:
@@ -167,6 +177,9 @@ def test_the_same_platform_id_returns_the_same_participant_and_session(
     assert _enter(client, slug, PROLIFIC_PID="pid-a") == page  # same id: same page
     other = _enter(client, slug, PROLIFIC_PID="pid-b")
     assert other != page
+    _login(client)
+    admin = client.get(f"/admin/studies/{study_id}").text
+    assert f'id="open-link">http://127.0.0.1:8000/s/{slug}<' in admin  # the request's address
     with transaction(server.engine) as db:
         rows = {
             p.external_id: p
@@ -454,8 +467,12 @@ def test_a_participant_withdraws_from_the_page(
     assert list(participant_table(server.engine, study_id, include_pilot=True)["participant"]) == [
         "P001"
     ]
-    exported = client.get(f"/admin/studies/{study_id}/export.csv", follow_redirects=False)
-    assert exported.status_code in (303, 401)  # admin only; the rows come from long_table
+    _login(client)
+    exported = client.get(f"/admin/studies/{study_id}/export.csv", params={"include_pilot": 1})
+    assert exported.status_code == 200
+    assert [row["participant"] for row in csv.DictReader(io.StringIO(exported.text))] == ["P001"]
+    analysis = client.get(f"/admin/studies/{study_id}/analysis", params={"include_pilot": 1})
+    assert "1 trial rows in the long table" in analysis.text  # the analysis reads one session
     # balancing: the withdrawn participant's completed session no longer counts
     newcomer = _enter(client, slug, PROLIFIC_PID="newcomer")
     sid = server.manager.attach(newcomer.removeprefix("/p/")).session_id

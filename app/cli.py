@@ -926,6 +926,30 @@ def serve(
             "(--no-training-pause: it keeps training at idle priority; for measurements)"
         ),
     ] = True,
+    tls: Annotated[
+        str | None,
+        typer.Option(
+            metavar="self-signed",
+            help="self-signed: HTTPS with a local CA and a certificate for this machine's names "
+            "and addresses, made on first start beside the database (DISCO_TLS_DIR); trust the "
+            "printed CA file on the participant PCs (docs/deployment.md)",
+        ),
+    ] = None,
+    tls_cert: Annotated[
+        Path | None,
+        typer.Option(help="HTTPS with this PEM certificate (chain) on every port; with --tls-key"),
+    ] = None,
+    tls_key: Annotated[
+        Path | None, typer.Option(help="the unencrypted PEM key of --tls-cert")
+    ] = None,
+    tls_regenerate: Annotated[
+        bool,
+        typer.Option(
+            "--tls-regenerate",
+            help="with --tls self-signed: issue a new server certificate (for this machine's "
+            "names now) from the same CA, replacing the old one",
+        ),
+    ] = False,
 ) -> None:
     """Run the study web app: participant pages, admin pages, API, 3-D views (one server
     process; each live trial's control loop in a child process of it)."""
@@ -934,6 +958,8 @@ def serve(
     from app.server import ServerSettings
     from app.server import serve as run_server
 
+    if tls not in (None, "self-signed"):
+        raise CliError(f"--tls takes self-signed (or use --tls-cert/--tls-key), got {tls!r}")
     logging.basicConfig(
         level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
@@ -948,6 +974,10 @@ def serve(
         max_live=max_live,
         training_jobs=training_jobs,
         training_pause=training_pause,
+        tls_self_signed=tls == "self-signed",
+        tls_cert=tls_cert,
+        tls_key=tls_key,
+        tls_regenerate=tls_regenerate,
         **({} if loop_priority is None else {"loop_priority": loop_priority}),
         **({} if slot_idle is None else {"slot_idle_s": slot_idle}),
     )

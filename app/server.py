@@ -55,6 +55,9 @@ from app.http_limits import (
 from app.input.websocket import input_router
 from app.live import LiveManager
 from app.proxy import viser_proxy_router
+from app.tls import TlsError, TlsFiles, check_pair, ensure_self_signed, local_names, trust_hint
+from app.web import public_scheme
+from core.settings import tls_dir_for
 from policies.realtime import freeze_heap, shorten_switch_interval
 from study.db import database_url, transaction
 from study.errors import (
@@ -106,10 +109,26 @@ class ServerSettings:
     training_jobs: bool = True  # run queued training jobs here (study.job_supervisor)
     training_pause: bool = True  # a job pauses while a trial is live (False: runs at idle prio)
     jobs_dir: Path | None = None  # their files (None: study.training_jobs.jobs_dir_for)
+    tls_cert: Path | None = None  # --tls-cert: the certificate (chain) every port presents
+    tls_key: Path | None = None  # --tls-key: its key
+    tls_self_signed: bool = False  # --tls self-signed: a local CA and a certificate (app.tls)
+    tls_regenerate: bool = False  # --tls-regenerate: a new server certificate, the same CA
+    tls_dir: Path | None = None  # the self-signed files (None: core.settings.tls_dir_for)
 
     @property
     def split_origins(self) -> bool:
         return bool(self.view_port) and self.view_port != self.port
+
+    @property
+    def tls(self) -> bool:
+        """Whether the server itself speaks TLS on every port it serves."""
+        return self.tls_self_signed or self.tls_cert is not None
+
+    @property
+    def scheme(self) -> str:
+        """``https`` when the server speaks TLS, else ``http``: the scheme of the links it
+        prints. (A page's own links follow its request: :func:`app.web.public_scheme`.)"""
+        return "https" if self.tls else "http"
 
 
 @dataclass
@@ -188,7 +207,29 @@ class DiscoServer:
             host = self.settings.host
         if ":" in host and not host.startswith("["):
             host = f"[{host}]"
-        return f"{request.url.scheme}://{host}:{self.settings.view_port}{path}"
+        return f"{public_scheme(request)}://{host}:{self.settings.view_port}{path}"
+
+
+def resolve_tls(settings: ServerSettings) -> TlsFiles | None:
+    """The TLS files ``settings`` ask for, made on first start for ``--tls self-signed``
+    (:func:`app.tls.ensure_self_signed`), checked for ``--tls-cert/--tls-key``; ``None`` for
+    plain HTTP. A bad combination of options or unusable files is a :class:`ServeError`."""
+    s = settings
+    try:
+        if s.tls_self_signed and (s.tls_cert is not None or s.tls_key is not None):
+            raise ServeError("--tls self-signed and --tls-cert/--tls-key exclude each other")
+        if (s.tls_cert is None) != (s.tls_key is None):
+            raise ServeError("--tls-cert and --tls-key go together: give both")
+        if s.tls_regenerate and not s.tls_self_signed:
+            raise ServeError("--tls-regenerate applies to --tls self-signed only")
+        if s.tls_cert is not None and s.tls_key is not None:
+            return check_pair(s.tls_cert, s.tls_key)
+        if s.tls_self_signed:
+            folder = s.tls_dir or tls_dir_for(database_url(s.database_url))
+            return ensure_self_signed(folder, local_names([s.host]), regenerate=s.tls_regenerate)
+    except (TlsError, OSError) as exc:
+        raise ServeError(str(exc)) from None
+    return None
 
 
 def build_server(settings: ServerSettings) -> DiscoServer:
@@ -635,14 +676,19 @@ def trusted_proxies(settings: ServerSettings) -> list[str]:
         raise ServeError(str(exc)) from None
 
 
-def uvicorn_config(app: ASGIApp, settings: ServerSettings) -> Any:
+def uvicorn_config(app: ASGIApp, settings: ServerSettings, tls: TlsFiles | None = None) -> Any:
     """The ``uvicorn.Config`` :func:`serve` runs ``app`` with: the request-head deadline, head
-    size and keep-alive of :mod:`app.http_limits`, and forwarded headers trusted only from
+    size and keep-alive of :mod:`app.http_limits`, forwarded headers trusted only from
     ``settings.forwarded_allow_ips`` (uvicorn's own default trusts 127.0.0.1, and its
-    ``FORWARDED_ALLOW_IPS`` variable is never consulted: the list is always passed)."""
+    ``FORWARDED_ALLOW_IPS`` variable is never consulted: the list is always passed), and with
+    ``tls`` (:func:`resolve_tls`) TLS on every socket it serves: the pages, the input
+    websocket and the view origin."""
     import uvicorn
 
     trusted = trusted_proxies(settings)
+    ssl: dict[str, Any] = {}
+    if tls is not None:
+        ssl = {"ssl_certfile": str(tls.cert), "ssl_keyfile": str(tls.key)}
     return uvicorn.Config(
         app,
         log_level="warning",
@@ -652,6 +698,7 @@ def uvicorn_config(app: ASGIApp, settings: ServerSettings) -> Any:
         timeout_keep_alive=KEEP_ALIVE_S,
         proxy_headers=bool(trusted),
         forwarded_allow_ips=trusted,
+        **ssl,
     )
 
 
@@ -660,6 +707,7 @@ def serve(settings: ServerSettings, echo: Callable[[str], None] = print) -> None
     import uvicorn
 
     trusted = trusted_proxies(settings)  # a bad option fails before anything starts
+    tls = resolve_tls(settings)
     sockets = bind_sockets(settings)
     try:
         server = build_server(settings)
@@ -668,7 +716,7 @@ def serve(settings: ServerSettings, echo: Callable[[str], None] = print) -> None
         freeze_heap()
         if server.manager.loop_process:  # a loop on a server thread fares worse with it
             shorten_switch_interval()
-        base = f"http://{display_host(settings.host)}:{settings.port}"
+        base = f"{settings.scheme}://{display_host(settings.host)}:{settings.port}"
         if server.recovered:
             echo(f"recovered {len(server.recovered)} interrupted trial(s): recorded as aborted")
         echo(f"database: {server.engine.url.render_as_string(hide_password=True)}")
@@ -681,14 +729,20 @@ def serve(settings: ServerSettings, echo: Callable[[str], None] = print) -> None
             echo(f"participant link, demo study {d.study_id} ({d.task}): {base}{d.link_path}")
         if demos:
             echo("(links are shown once; create more on the admin page)")
-        if settings.host not in ("127.0.0.1", "localhost", "::1"):
+        if tls is not None:
+            echo(f"tls: {tls.cert}" + (" (issued now)" if tls.made else ""))
+        if tls is not None and tls.ca is not None:
+            echo(f"tls CA: {tls.ca}")
+            echo(trust_hint(tls.ca))
+        if tls is None and settings.host not in ("127.0.0.1", "localhost", "::1"):
             echo(
                 "note: browsers allow the Gamepad API only in a secure context (https or "
-                "localhost); put a TLS proxy in front for remote participants"
+                "localhost); serve with --tls self-signed or a TLS proxy for remote participants "
+                "(docs/deployment.md)"
             )
         if trusted:
             echo(f"X-Forwarded-For / -Proto trusted from: {', '.join(trusted)}")
-        config = uvicorn_config(app, settings)
+        config = uvicorn_config(app, settings, tls)
         try:
             uvicorn.Server(config).run(sockets=sockets)
         except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after its clean shutdown

@@ -8,6 +8,7 @@ from urllib.parse import parse_qsl, urlsplit
 from fastapi import HTTPException, Request
 from fastapi.responses import Response
 from pydantic import Field, TypeAdapter, ValidationError
+from starlette.requests import HTTPConnection
 
 from app.http_limits import MAX_BODY_BYTES, body_too_large
 from study.models import MAX_ID
@@ -81,6 +82,19 @@ def check_same_origin(request: Request) -> None:
         raise HTTPException(403, "bad Origin header") from None
     if netloc != request.headers.get("host", ""):
         raise HTTPException(403, "cross-origin request refused")
+
+
+def public_scheme(conn: HTTPConnection) -> str:
+    """``https`` or ``http``: how the browser reached this request or websocket — TLS on this
+    server (``disco serve --tls ...``), or a trusted reverse proxy's ``X-Forwarded-Proto``
+    (``--forwarded-allow-ips``). Every absolute link the pages build follows it."""
+    return "https" if conn.url.scheme in ("https", "wss") else "http"
+
+
+def public_base(request: Request) -> str:
+    """``scheme://host[:port]`` of this request as the browser sent it: the prefix of the
+    absolute links the admin pages show (participant and demonstrator links)."""
+    return f"{public_scheme(request)}://{request.headers.get('host', '')}"
 
 
 def render(request: Request, name: str, status_code: int = 200, **context: Any) -> Response:

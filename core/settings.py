@@ -20,6 +20,7 @@ ENV_PREFIX = "DISCO_"
 DEFAULT_DATABASE_URL = "sqlite:///./disco.db"
 DEFAULT_CHROMIUM = "/usr/bin/chromium"
 REGISTRY_DIR_NAME = "disco-checkpoints"
+TLS_DIR_NAME = "disco-tls"
 
 FusedKernels = Literal["native", "portable", "off"]
 _FUSED_WORDS: dict[str, FusedKernels] = {
@@ -67,6 +68,14 @@ class Settings(BaseSettings):
         description=(
             "Folder of the training jobs' files (resumable state, trained checkpoints; default: "
             "disco-jobs/ beside a SQLite database file, else in the working directory)."
+        ),
+    )
+    tls_dir: Path | None = Field(
+        default=None,
+        description=(
+            "Folder of the certificates `disco serve --tls self-signed` makes (its local CA and "
+            "server certificate; default: disco-tls/ beside a SQLite database file, else in "
+            "the working directory)."
         ),
     )
     checkpoint_dir: Path | None = Field(
@@ -193,6 +202,16 @@ def registry_dir_for(database_url: str | None = None, settings: Settings | None 
     if settings.registry_dir is not None:
         return settings.registry_dir.expanduser().resolve()
     return file_beside_database(database_url or settings.database_url, REGISTRY_DIR_NAME)
+
+
+def tls_dir_for(database_url: str | None = None, settings: Settings | None = None) -> Path:
+    """The folder of the self-signed TLS files of the database at ``database_url`` (default:
+    the settings' ``database_url``): ``$DISCO_TLS_DIR`` when set, else ``disco-tls/`` beside a
+    SQLite database file, else in the working directory (set it for PostgreSQL)."""
+    settings = settings or get_settings()
+    if settings.tls_dir is not None:
+        return settings.tls_dir.expanduser().resolve()
+    return file_beside_database(database_url or settings.database_url, TLS_DIR_NAME)
 
 
 def get_settings(environ: Mapping[str, str] | None = None) -> Settings:

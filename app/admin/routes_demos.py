@@ -14,7 +14,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import Response
 
 from app.admin.deps import Admin, check_csrf, server_of
-from app.web import Form, RowId, read_form, redirect, render
+from app.web import Form, RowId, public_base, read_form, redirect, render
 from sim.tasks import TASK_NAMES, task_spec
 from study.demo_sets import (
     DemoSetError,
@@ -116,7 +116,7 @@ def demos_router() -> APIRouter:
         check_csrf(request, admin, form)
         code = (form.get("code") or "").strip() or None
         link = add_demonstrator(server_of(request).engine, set_id, code)
-        base = f"{request.url.scheme}://{request.headers.get('host', '')}"
+        base = public_base(request)
         info = set_info(server_of(request).engine, set_id)
         return render(
             request,

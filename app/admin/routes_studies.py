@@ -13,7 +13,7 @@ from app.admin.deps import Admin, check_csrf, server_of
 from app.admin.queries import check_study, studies_overview, study_detail, study_for_edit
 from app.auth import AdminSession
 from app.study_forms import NEW_STUDY_DEFAULTS, config_from_form, edit_form_values, form_context
-from app.web import Form, RowId, read_form, redirect, render
+from app.web import Form, RowId, public_base, read_form, redirect, render
 from study.errors import StateError, StudyConfigError
 from study.registry import engine_checkpoint_roots, list_checkpoints
 from study.store import add_participant, create_study, update_study
@@ -112,7 +112,7 @@ def studies_router() -> APIRouter:
         creds = [
             add_participant(server.engine, study_id, code=code, is_pilot=pilot) for _ in range(n)
         ]
-        base = f"{request.url.scheme}://{request.headers.get('host', '')}"
+        base = public_base(request)
         links = [{"code": c.code, "url": f"{base}/p/{c.token}", "pilot": pilot} for c in creds]
         return render(request, "admin_links.html", admin=admin, study_id=study_id, links=links)
 

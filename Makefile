@@ -30,7 +30,8 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# Browser tests drive Debian's Chromium through Playwright (never `playwright install`).
+# Browser tests drive Debian's Chromium through Playwright (never `playwright install`); the HTTPS
+# test makes it trust a CA with NSS's certutil (libnss3-tools).
 chromium:
 	@scripts/install_chromium.sh
 

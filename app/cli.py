@@ -866,6 +866,15 @@ def serve(
         int | None,
         typer.Option(help="port of the 3-D views (default PORT+1; 0 = the same port)"),
     ] = None,
+    public_view_port: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            max=65535,
+            help="the port browsers reach the 3-D views on, where a reverse proxy listens on "
+            "another port than --view-port (docs/deployment.md)",
+        ),
+    ] = None,
     db: DbOption = None,
     demo: Annotated[
         bool, typer.Option(help="create a demo study per task on an empty database")
@@ -967,6 +976,7 @@ def serve(
         host=host,
         port=port,
         view_port=view_port,
+        public_view_port=public_view_port,
         database_url=db,
         demo_studies=demo,
         loop_process=loop_process,

@@ -114,6 +114,13 @@ class ServerSettings:
     tls_self_signed: bool = False  # --tls self-signed: a local CA and a certificate (app.tls)
     tls_regenerate: bool = False  # --tls-regenerate: a new server certificate, the same CA
     tls_dir: Path | None = None  # the self-signed files (None: core.settings.tls_dir_for)
+    public_view_port: int | None = None  # the view origin's port in browsers (a reverse proxy's)
+
+    @property
+    def browser_view_port(self) -> int | None:
+        """The view origin's port as browsers reach it: ``--public-view-port`` behind a reverse
+        proxy that listens on another port than the app, else ``view_port``."""
+        return self.public_view_port or self.view_port
 
     @property
     def split_origins(self) -> bool:
@@ -207,7 +214,7 @@ class DiscoServer:
             host = self.settings.host
         if ":" in host and not host.startswith("["):
             host = f"[{host}]"
-        return f"{public_scheme(request)}://{host}:{self.settings.view_port}{path}"
+        return f"{public_scheme(request)}://{host}:{self.settings.browser_view_port}{path}"
 
 
 def resolve_tls(settings: ServerSettings) -> TlsFiles | None:
@@ -508,7 +515,7 @@ class SecurityHeaders:
         headers_in = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope["headers"]}
         host = headers_in.get("host", "").rsplit(":", 1)[0] if "host" in headers_in else ""
         s = self.server.settings
-        scheme = scope.get("scheme", "http")
+        scheme = "https" if scope.get("scheme") == "https" else "http"
         if not _HOSTNAME.match(host or "-"):
             host = s.host
 
@@ -519,10 +526,13 @@ class SecurityHeaders:
                     (b"referrer-policy", b"same-origin"),
                 ]
                 if path.startswith("/view/"):
-                    page = f"{scheme}://{host}:{s.port}" if s.split_origins else "'self'"
+                    # behind a proxy on other ports the page's public port is not known here:
+                    # any port of this scheme and host may frame the view
+                    port = "*" if s.public_view_port else s.port
+                    page = f"{scheme}://{host}:{port}" if s.split_origins else "'self'"
                     csp = f"frame-ancestors 'self' {page}"
                 else:
-                    view = f"{scheme}://{host}:{s.view_port}" if s.split_origins else ""
+                    view = f"{scheme}://{host}:{s.browser_view_port}" if s.split_origins else ""
                     csp = (
                         "default-src 'self'; script-src 'self'; "
                         "style-src 'self' 'unsafe-inline'; img-src 'self' data:; "

@@ -17,6 +17,7 @@ from typing import Any
 import httpx
 import uvicorn
 
+REPO = Path(__file__).resolve().parents[1]
 WAIT_S = 120.0  # upper bound for a start-up (never an assertion on speed)
 
 
@@ -41,6 +42,7 @@ class ServeChild:
         self.port = port
         self.base = f"http://127.0.0.1:{port}"
         full = {k: v for k, v in os.environ.items() if not k.startswith("DISCO_")} | env
+        full.setdefault("PYTHONPATH", str(REPO))  # this checkout's code, whatever is installed
         cwd.mkdir(parents=True, exist_ok=True)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "app.cli", "serve", "--port", str(port), *args],

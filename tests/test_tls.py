@@ -155,3 +155,41 @@ def test_tls_option_errors_are_one_line(
     code, _, err = run_cli("serve", "--db", f"sqlite:///{tmp_path}/x.db", "--port", "0", *args)
     assert code == 2 and message in err and "Traceback" not in err, err
     assert not (tmp_path / "x.db").exists()  # refused before anything started
+
+
+def test_behind_a_proxy_on_other_ports_the_view_origin_is_the_proxys(tmp_path: Path) -> None:
+    """`--public-view-port`: the page embeds the view from the proxy's port, in the request's
+    scheme; the page's CSP allows that frame, and the view may be framed by its own host."""
+    from fastapi.testclient import TestClient
+    from starlette.requests import Request
+
+    from app.server import build_server, create_app
+
+    settings = ServerSettings(
+        database_url=f"sqlite:///{tmp_path}/p.db",
+        admin_password="proxy-test-password",
+        admin_file=tmp_path / "admin.json",
+        demo_studies=False,
+        loop_process=False,
+        training_jobs=False,
+        port=8000,
+        view_port=8001,
+        public_view_port=8443,
+    )
+    server = build_server(settings)
+    scope = {
+        "type": "http",
+        "scheme": "https",
+        "server": ("study.example.org", 443),
+        "path": "/p/tok",
+        "query_string": b"",
+        "headers": [(b"host", b"study.example.org")],
+    }
+    assert server.view_url(Request(scope), "tok") == "https://study.example.org:8443/view/tok/"
+    with TestClient(create_app(server), base_url="https://study.example.org") as c:
+        page_csp = c.get("/").headers["content-security-policy"]
+        assert "frame-src 'self' https://study.example.org:8443;" in page_csp
+        view = c.get("/view/nope/")
+        assert view.status_code == 403
+        csp = view.headers["content-security-policy"]
+        assert csp == "frame-ancestors 'self' https://study.example.org:*"

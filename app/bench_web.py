@@ -403,7 +403,7 @@ def create_links(
         raise BenchError(f"creating the study failed ({r.status_code}): {r.text[:300]}")
     study_id = int(r.headers["location"].rstrip("/").rsplit("/", 1)[1])
     r = client.post(f"/admin/studies/{study_id}/participants", data={"csrf": csrf, "n": str(n)})
-    rows = re.findall(r'<tr><td>([^<\s]+).*?data-copy="(http://[^"]+/p/[^"]+)"', r.text, re.S)
+    rows = re.findall(r'<tr><td>([^<\s]+).*?data-copy="(https?://[^"]+/p/[^"]+)"', r.text, re.S)
     if r.status_code != 200 or len(rows) != n:
         raise BenchError(f"creating {n} participant link(s) failed ({r.status_code})")
     return study_id, dict(rows)

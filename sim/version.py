@@ -16,6 +16,8 @@ def code_version() -> str:
     except PackageNotFoundError:
         base = "0+unknown"
     root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():  # an installed wheel: site-packages is no checkout
+        return base
     try:
         sha = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "--short", "HEAD"],

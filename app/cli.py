@@ -955,8 +955,8 @@ def serve(
         bool,
         typer.Option(
             "--tls-regenerate",
-            help="with --tls self-signed: issue a new server certificate (for this machine's "
-            "names now) from the same CA, replacing the old one",
+            help="with --tls self-signed: where the server certificate no longer covers this "
+            "machine's names (or has expired), issue a new one from the same CA in its place",
         ),
     ] = False,
 ) -> None:

@@ -77,7 +77,7 @@ def studies_router() -> APIRouter:
         jobs = [j.as_dict() for j in server_of(request).jobs.jobs(study_id)]
         open_link = None
         if detail["open_slug"]:  # the address participants reach this server by (TLS or not)
-            open_link = f"{str(request.base_url).rstrip('/')}/s/{detail['open_slug']}"
+            open_link = f"{public_base(request)}/s/{detail['open_slug']}"
         return render(
             request,
             "admin_study.html",

@@ -1,8 +1,10 @@
 """The long-table column contract and the measure catalogue, defined once for the analysis.
 
 The long table has one row per trial. Its first columns are fixed (:data:`LONG_TABLE_COLUMNS`,
-the contract shared with the study core's exporter); more columns may follow and are ignored,
-except ``is_bot`` / ``synthetic``, which mark bot sessions like ``is_pilot`` does.
+the contract shared with the study core's exporter); the exporter writes
+:data:`AFTER_FIXED_COLUMNS` right after them (the input's network quality); more columns may
+follow and are ignored, except ``is_bot`` / ``synthetic``, which mark bot sessions like
+``is_pilot`` does.
 
 The catalogue (:data:`MEASURES`) says, per column, how the analysis reports it: its label, the
 desirable direction (the paper's arrows), its scale and kind. Questionnaire wording belongs to the
@@ -48,6 +50,21 @@ LONG_TABLE_COLUMNS: tuple[str, ...] = (
     "performance",
     "frustration",
 )
+
+#: The input's network quality per trial (measured by the server, see docs/analysis.md): the
+#: round trip's median and 95th percentile (ms), input messages received per second of the
+#: trial, and input frames that reached the server over one control period after the browser
+#: sampled them. Empty for trials stored before they were measured (and for bots).
+NETWORK_COLUMNS: tuple[str, ...] = (
+    "input_rtt_p50_ms",
+    "input_rtt_p95_ms",
+    "input_msgs_per_s",
+    "input_late_frames",
+)
+
+#: The columns the exporter writes right after the fixed ones, in this order. They are not part
+#: of the fixed contract: the analysis reads tables with or without them.
+AFTER_FIXED_COLUMNS: tuple[str, ...] = NETWORK_COLUMNS
 
 #: Optional columns that, when present and true, mark a bot (synthetic) session.
 BOT_COLUMNS: tuple[str, ...] = ("is_bot", "synthetic")

@@ -179,6 +179,7 @@ class TrialRun:
     outcome: str | None = None
     reason: str | None = None
     stutters: int = 0
+    network: dict[str, Any] | None = None  # the input's network quality, once the trial ended
     message: str = ""  # for the participant
     detail: str = ""  # for the experimenter
     ticks: TickStats = field(default_factory=TickStats, repr=False)  # period start times
@@ -551,6 +552,7 @@ class LiveManager:
             run.stutters = run.copilot_stats.stutters
             if run.started is None:
                 run.started, run.phase = now, "running"
+                live.channel.network.begin_window(late_after_ms=1000.0 * plan.control_dt)
             elif run.last_frame is not None:
                 gap = now - run.last_frame
                 run.max_gap_s = max(run.max_gap_s, gap)
@@ -579,6 +581,11 @@ class LiveManager:
         run.phase = "starting"  # "running" from the first control period on
         run.started = None
 
+        def network() -> dict[str, Any] | None:
+            stats = live.channel.network.end_window()  # None: no control period ran
+            run.network = None if stats is None else stats.as_dict()
+            return None if stats is None else stats.columns()
+
         def isolate(proc: TrialProcess) -> None:
             run.process = proc
             proc.realtime_priority = self.loop_priority
@@ -594,6 +601,7 @@ class LiveManager:
                 env_factory=factory,
                 on_frame=on_frame,
                 isolate=isolate if self.loop_process else None,
+                network=network,
             )
         finally:
             live.channel.on_sample = None
@@ -820,8 +828,9 @@ class LiveManager:
         """One row of the admin's live list (condition labels included), with the counters
         ``disco bench web`` reads: ``input_received``, ``viewer_updates`` and, for the trial,
         ``ticks`` (:meth:`study.runner.TickStats.summary` of its control periods; the newest
-        ``ticks_last`` only, when given) and ``copilot_stats`` (:meth:`CopilotStats.summary`:
-        plan latency, stutters, warm-up)."""
+        ``ticks_last`` only, when given), ``copilot_stats`` (:meth:`CopilotStats.summary`:
+        plan latency, stutters, warm-up) and ``network`` (the input's round trips, messages/s
+        and late frames: :class:`app.input.network.NetworkStats`, so far while it runs)."""
         stats = live.channel.stats()
         run = live.run
         try:
@@ -869,6 +878,8 @@ class LiveManager:
             r["loop_hz"] = _round(run.loop_hz())
             r["time_left_s"] = _round(run.time_left_s(time.monotonic()))
             r["max_gap_s"] = round(run.max_gap_s, 3)
+            window = live.channel.network.window() if run.phase == "running" else None
+            r["network"] = window.as_dict() if window is not None else run.network
             row["run"] = r
         return row
 

@@ -1,6 +1,7 @@
 """The participant's pages: ``/p/{token}`` renders whatever step the session is at.
 
-consent → demographics → practice (free control, a visible countdown of the practice time) →
+consent → demographics → the pre-study check (when the study has one: :mod:`app.routes_check`)
+→ practice (free control, a visible countdown of the practice time) →
 instructions (+ a device check) → for each trial: the goal in words and colour, the device
 check, Start, a 3-2-1 countdown, the live view with a time-left HUD, the outcome → the
 questionnaire → … → the end page. The step lives in the database (:class:`study.session.flow.Flow`),
@@ -22,11 +23,13 @@ from pydantic import BaseModel
 
 from app.goals import CONTROLS, device_kind, goal_prompt
 from app.live import LiveManager, LiveSession
+from app.routes_check import check_page, check_router
 from app.web import Form, check_same_origin, form_id, read_form, redirect, render
 from study.db import transaction
 from study.errors import NotAwaitingError, NotFoundError, StateError
 from study.models import Trial
 from study.session.steps import (
+    CHECK,
     CONSENT,
     DEMOGRAPHICS,
     DONE,
@@ -121,6 +124,7 @@ def _context(request: Request, live: LiveSession, token: str) -> dict[str, Any]:
 def participant_router() -> APIRouter:
     """The participant routes (all under ``/p/{token}``)."""
     router = APIRouter(tags=["participant"])
+    router.include_router(check_router(_live))  # the pre-study check's report
 
     @router.get("/p/{token}", include_in_schema=False)
     def page(request: Request, token: str) -> Response:
@@ -136,6 +140,8 @@ def participant_router() -> APIRouter:
             return render(request, "p_demographics.html", fields=view.demographics, **ctx)
         if state == DONE:
             return render(request, "p_done.html", **ctx)
+        if state == CHECK:
+            return check_page(request, live, ctx)
         if state == QUESTIONNAIRE:
             assert view.trial is not None
             outcome, status, reason = _trial_outcome(request, view.trial.trial_id)

@@ -31,6 +31,11 @@ CLOCKS: tuple[str, ...] = get_args(Clock)
 PilotKind = Literal["clean", "corrupted", "broken-pedal"]
 PILOT_KINDS: tuple[str, ...] = get_args(PilotKind)
 
+#: The participant's input device as the page sends it (:mod:`app.input.channel`) and as the
+#: pre-study check accepts it (:class:`study.config.CheckConfig`).
+InputDevice = Literal["gamepad", "spacemouse", "keyboard"]
+INPUT_DEVICES: tuple[str, ...] = get_args(InputDevice)
+
 
 def choices(kinds: tuple[str, ...], sep: str = " | ") -> str:
     """``"none | state-based | disco"``: the kinds as a help text lists them."""

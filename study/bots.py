@@ -1,7 +1,8 @@
 """Bots: simulated participants that go through the same state machine and runner as people.
 
 A bot is a participant flagged ``is_bot`` (and therefore ``is_pilot``): left out of balancing
-and of default exports. It consents, fills the demographics form with synthetic answers, practises
+and of default exports. It consents, fills the demographics form with synthetic answers, passes
+the pre-study check with a synthetic report (stored flagged ``synthetic``), practises
 until the practice time is used, reads the instructions, and then runs every trial with a
 surrogate pilot (:class:`~study.runner.SurrogateInput`: the task's expert with a human model,
 *uncorrupted* — the runner applies the study's corruption as for anyone) and answers every
@@ -23,15 +24,18 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import Engine, select
 
+from study.config import CheckConfig
 from study.db import transaction
 from study.errors import StateError
 from study.models import Participant, StudySession, Trial
 from study.pilots import HumanModel
 from study.questionnaires import FormField, instrument_items
 from study.runner import Clock, SurrogateInput, VirtualClock, WallClock
+from study.session.check import synthetic_check
 from study.session.flow import Flow
 from study.session.owners import held_lease
 from study.session.steps import (
+    CHECK,
     CONSENT,
     DEMOGRAPHICS,
     DONE,
@@ -42,7 +46,7 @@ from study.session.steps import (
 )
 from study.session.trials import run_next_trial
 from study.session.views import SessionView
-from study.store import add_participant, get_study
+from study.store import add_participant, get_study, study_config
 
 
 class BotConfig(BaseModel):
@@ -129,6 +133,9 @@ def run_bot_session(
         elif state == DEMOGRAPHICS:
             answers = synthetic_demographics(view.demographics, seed=session_id)
             flow.submit_demographics(session_id, answers, synthetic=True, actor="bot")
+        elif state == CHECK:
+            report, network = synthetic_check(_check_config(flow, view.study_id))
+            flow.submit_check(session_id, report, network, synthetic=True, actor="bot")
         elif state == PRACTICE:
             if view.practice_remaining_s <= 0:
                 flow.finish_practice(session_id, actor="bot")
@@ -167,6 +174,11 @@ def _run(
 def _task(flow: Flow, study_id: int) -> str:
     with transaction(flow.engine) as db:
         return get_study(db, study_id).task
+
+
+def _check_config(flow: Flow, study_id: int) -> CheckConfig:
+    with transaction(flow.engine) as db:
+        return study_config(get_study(db, study_id)).check
 
 
 def _outcome_and_seed(engine: Engine, trial_id: int) -> tuple[str | None, int]:

@@ -24,7 +24,7 @@ from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from core.kinds import COPILOT_KINDS, CopilotKind, Seeding
+from core.kinds import COPILOT_KINDS, INPUT_DEVICES, CopilotKind, InputDevice, Seeding
 from sim.tasks import TASK_NAMES, task_spec
 from study.corruption import CorruptionConfig, CorruptionKind
 from study.errors import StudyConfigError
@@ -247,11 +247,62 @@ class ConsentConfig(BaseModel):
     """A version name for ``text``, stored with each consent."""
 
 
+class CheckConfig(BaseModel):
+    """The pre-study check: a page after the demographics, before practice, that measures the
+    participant's setup and lets them on only when it is good enough (see the experimenter
+    guide, "The pre-study check and network quality").
+
+    The server measures the input channel's round trip itself (it pings the page); the secure
+    context, the device and the frame rate are what the page reports. Every attempt is stored
+    in the session (``check_result``) and the event log. Off by default: a study's stored
+    config has no ``[check]`` table when it was created before the check existed, and turning
+    it on adds a step to every new session. Turn it on for participants who are not at the
+    server's own machine.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+
+    enabled: bool = False
+    """Whether sessions go through the check (after the demographics, before practice)."""
+    require_secure_context: bool = True
+    """The page must be a secure context (https, or the server's own machine): browsers give a
+    page the Gamepad API and WebHID only there."""
+    require_device: bool = True
+    """A device of ``devices`` must be detected and moved (a stick, a SpaceMouse cap or a
+    control key) during the check."""
+    devices: tuple[InputDevice, ...] = INPUT_DEVICES  # type: ignore[assignment]
+    """The devices that pass ``require_device``: ``gamepad``, ``spacemouse``, ``keyboard``."""
+    min_frame_rate_hz: float = Field(default=30.0, ge=0.0, le=240.0)
+    """The fewest animation frames per second the page must draw (0: not checked)."""
+    max_rtt_ms: float = Field(default=150.0, gt=0.0, le=10_000.0)
+    """The largest 95th percentile of the input channel's round trips (the server's own
+    measurement, over the page's measuring time)."""
+    max_clock_offset_ms: float | None = Field(default=None, gt=0.0)
+    """The largest difference between the participant's clock and the server's; left out, the
+    offset is only stored (late input frames are counted with it either way)."""
+    measure_s: float = Field(default=5.0, ge=2.0, le=60.0)
+    """Seconds the page measures its frame rate and the round trips before it reports."""
+    on_failure: Literal["retry", "screen-out"] = "retry"
+    """What a failed check does: ``retry`` shows what to fix and lets the participant try
+    again (up to ``max_attempts``); ``screen-out`` ends the session at once (reason
+    ``screened out: pre-study check failed (...)``)."""
+    max_attempts: int = Field(default=3, ge=1, le=20)
+    """Attempts before a participant who keeps failing is screened out."""
+
+    @field_validator("devices")
+    @classmethod
+    def _some_devices(cls, devices: tuple[str, ...]) -> tuple[str, ...]:
+        if not devices or len(set(devices)) != len(devices):
+            raise ValueError(f"devices: give one or more distinct devices, got {list(devices)}")
+        return devices
+
+
 class StudyConfig(BaseModel):
     """A whole study: the top level of the config file. Only ``task`` is required.
 
-    Each participant's session runs consent → demographics → practice → instructions → the main
-    trials, each followed by its questionnaire. Every condition gets ``trials_per_condition``
+    Each participant's session runs consent → demographics → (the pre-study check, when
+    ``check.enabled``) → practice → instructions → the main trials, each followed by its
+    questionnaire. Every condition gets ``trials_per_condition``
     main trials, their goals balanced over the task's goals, in the order ``order_scheme``
     gives. A study stores this config with the task-dependent defaults filled in; after the
     first session only ``name`` may change.
@@ -293,6 +344,9 @@ class StudyConfig(BaseModel):
     whole default form."""
     consent: ConsentConfig = Field(default_factory=ConsentConfig)
     """The consent page (a ``[consent]`` table)."""
+    check: CheckConfig = Field(default_factory=CheckConfig)
+    """The pre-study check of the participant's browser, device and network (a ``[check]``
+    table)."""
     instructions: str | None = None
     """The instructions page's text, paragraphs separated by blank lines; left out: a generic
     text naming the number of trials. The controls and a device check are always shown."""

@@ -1,7 +1,8 @@
 """Exports: the long table (one row per trial), the trajectory frames, and the participants.
 
-The long table starts with exactly :data:`LONG_COLUMNS` (the contract the analysis reads) and
-continues with more columns (ids, flags, seeds, timestamps). Rows are the *run* trials —
+The long table starts with exactly :data:`LONG_COLUMNS` (the contract the analysis reads), then
+:data:`analysis.columns.AFTER_FIXED_COLUMNS` (the input's network quality), and continues with
+more columns (ids, flags, seeds, timestamps). Rows are the *run* trials —
 ``completed`` and ``aborted`` — of main trials; pending trials of an ended session and practice
 trials are left out (practice with ``include_practice``). Pilot and bot sessions are left out
 unless ``include_pilot``. ``trial_index`` is the trial's position in its session (0-based, in
@@ -20,7 +21,7 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import Engine, select
 
-from analysis.columns import LONG_TABLE_COLUMNS
+from analysis.columns import AFTER_FIXED_COLUMNS, LONG_TABLE_COLUMNS
 from analysis.csvsafe import safe_frame
 from study.db import transaction
 from study.errors import StudyError
@@ -40,6 +41,7 @@ from study.trajectory import Frames
 # The long-table contract is defined once, beside the analysis that reads it (stdlib only).
 LONG_COLUMNS: tuple[str, ...] = LONG_TABLE_COLUMNS
 EXTRA_COLUMNS: tuple[str, ...] = (
+    *AFTER_FIXED_COLUMNS,
     "is_bot",
     "synthetic",
     "is_practice",
@@ -130,6 +132,7 @@ def long_table(
                 "correct_drawer": t.correct_drawer,
                 "correct_object": t.correct_object,
                 **{key: a.get(key) for key in ITEM_KEYS},
+                **{key: getattr(t, key) for key in AFTER_FIXED_COLUMNS},
                 "is_bot": bool(p.is_bot),
                 "synthetic": bool(a.get("synthetic", False)) or bool(p.is_bot),
                 "is_practice": bool(t.is_practice),
@@ -162,7 +165,7 @@ def _iso(value: Any) -> str | None:
 def _typed(frame: pd.DataFrame) -> pd.DataFrame:
     ints = ("study_id", "round", "trial_index", "collisions", *ITEM_KEYS, "session_id")
     ints += ("trial_id", "planned_index", "attempt", "retry_of", "repetition", "seed")
-    ints += ("n_frames", "stutters", "participant_index")
+    ints += ("n_frames", "stutters", "participant_index", "input_late_frames")
     bools = ("is_pilot", "success", "wrong", "correct_drawer", "correct_object", "is_bot")
     bools += ("synthetic", "is_practice")
     out = frame.copy()
@@ -172,7 +175,8 @@ def _typed(frame: pd.DataFrame) -> pd.DataFrame:
     for col in bools:
         if col in out:
             out[col] = pd.array(out[col].astype(object).where(out[col].notna(), None), "boolean")
-    for col in ("gamma", "rho", "beta", "time_s"):
+    floats = ("gamma", "rho", "beta", "time_s", "input_rtt_p50_ms", "input_rtt_p95_ms")
+    for col in (*floats, "input_msgs_per_s"):
         out[col] = pd.to_numeric(out[col], errors="coerce").astype("Float64")
     return out
 

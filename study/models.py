@@ -172,6 +172,9 @@ class StudySession(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, onupdate=utcnow)
     completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    # The pre-study check (revision 0005): {"passed": bool, "attempts": [one per attempt, see
+    # study.session.check.attempt_record]}; null when the session had no check (yet)
+    check_result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
 
     participant: Mapped[Participant] = relationship()
 
@@ -228,6 +231,13 @@ class Trial(Base):
     n_frames: Mapped[int | None] = mapped_column(Integer)
     stutters: Mapped[int | None] = mapped_column(Integer)
     metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    # The input channel's network quality during the trial (revision 0005; measured by the
+    # server, app.input.network): round trips p50 / p95, accepted input frames per second, and
+    # input frames that reached the server over one control period after they were sampled
+    input_rtt_p50_ms: Mapped[float | None] = mapped_column(Float)
+    input_rtt_p95_ms: Mapped[float | None] = mapped_column(Float)
+    input_msgs_per_s: Mapped[float | None] = mapped_column(Float)
+    input_late_frames: Mapped[int | None] = mapped_column(Integer)
 
     condition: Mapped[Condition] = relationship()
 

@@ -87,7 +87,7 @@ def test_each_migration_goes_up_and_down_and_keeps_the_data(db_url: str) -> None
     assert "ix_trial_status" not in {ix["name"] for ix in inspect(engine).get_indexes("trial")}
     with transaction(engine) as db:
         assert db.get(Study, study_id) is not None  # 0002 down kept the 0001 data
-    assert upgrade(engine) == head_revision() == "0003"
+    assert upgrade(engine, "0003") == "0003"
     assert DEMO_TABLES <= set(inspect(engine).get_table_names())
     with transaction(engine) as db:
         db.add(

@@ -76,6 +76,7 @@ def test_the_step_table_is_the_stored_state_set_and_skips_what_a_study_lacks() -
         == (
             "consent",
             "demographics",
+            "check",
             "practice",
             "instructions",
             "trial",
@@ -86,11 +87,14 @@ def test_the_step_table_is_the_stored_state_set_and_skips_what_a_study_lacks() -
     assert [s.name for s in STEPS if s.per_trial] == ["trial", "questionnaire"]
     full = quick_study(practice={"duration_s": 5})
     bare = quick_study(demographics=[])
-    assert [step_after(full, n) for n in STEP_NAMES[:3]] == [
+    assert [step_after(full, n) for n in ("consent", "demographics", "practice")] == [
         "demographics",
-        "practice",
+        "practice",  # the pre-study check is off by default
         "instructions",
     ]
+    checked = quick_study(check={"enabled": True})
+    assert step_after(checked, "demographics") == "check"
+    assert step_after(checked, "check") == "instructions"
     assert step_after(bare, "consent") == "instructions"
     assert step_after(bare, "instructions") == "trial"
     assert step_after(bare, "questionnaire") == "done"

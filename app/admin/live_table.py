@@ -1,5 +1,6 @@
 """The live sessions' table (admin page and API): each live session's snapshot, its goal in
-words, and the cells the page shows (copilot latency, stutters, where and how the loop runs)."""
+words, and the cells the page shows (copilot latency, stutters, where and how the loop runs,
+the input's network quality)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ def live_rows(manager: LiveManager, ticks_last: int | None = None) -> list[dict[
         r["stutters_total"] = int(last.get(r["session_id"]) or 0)
         r["copilot_text"], r["stutters_text"] = _copilot_texts(r)
         r["loop_text"] = _loop_text(r)
+        r["network_text"] = network_text((r.get("run") or {}).get("network"))
     return rows
 
 
@@ -74,3 +76,15 @@ def _loop_text(row: dict[str, Any]) -> str:
     else:
         sched = "normal priority" + (", short slice" if "slice" in priority else "")
     return f"{'–' if hz is None else hz} · {loop.get('where', 'thread')}, {sched}"
+
+
+def network_text(net: dict[str, Any] | None) -> str:
+    """The live table's network cell for a trial in flight or the last one: the input's round
+    trip p50 / p95, accepted messages per second and late frames (``–`` before any data)."""
+    if not net:
+        return "–"
+    p50, p95 = net.get("rtt_p50_ms"), net.get("rtt_p95_ms")
+    rtt = "RTT –" if p50 is None else f"RTT {p50:.0f} / {p95:.0f} ms"
+    rate = net.get("msgs_per_s")
+    msgs = "– msg/s" if rate is None else f"{rate:.0f} msg/s"
+    return f"{rtt} · {msgs} · {net.get('late_frames', 0)} late"

@@ -15,7 +15,10 @@ wrong types are rejected.
 :class:`InputChannel` checks every frame in order — size (> ``max_bytes`` dropped unparsed), rate
 (a token bucket per connection, default 240 frames/s sustained, burst 240), JSON, schema, then
 sequence (a ``seq`` not above the connection's last is dropped as out of order; a jump counts
-the missing numbers as gaps) — and counts each drop by reason; it never raises. The control
+the missing numbers as gaps) — and counts each drop by reason; it never raises. A frame
+``{"pong": N, "t": ms}`` is the page's answer to the server's ping (:mod:`app.input.network`:
+round trips, clock offset, late frames); it passes the same size, rate and JSON checks, then
+its own schema, and is counted in ``pongs``, never as input. The control
 loop calls :meth:`InputChannel.latest` (no lock: it reads one reference). The websocket that
 feeds it is :mod:`app.input.websocket`; what a sample means for a task is
 :mod:`app.input.mapping`.
@@ -35,12 +38,15 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from app.input.network import NetworkMeter, PingState, PongMessage
+from core.kinds import InputDevice
+
 log = logging.getLogger(__name__)
 
 MAX_FRAME_BYTES = 4096
 MAX_AXES = 16
 MAX_BUTTONS = 32
-Device = Literal["gamepad", "spacemouse", "keyboard"]
+Device = InputDevice
 DropReason = Literal["oversize", "invalid_json", "validation", "rate_limit", "out_of_order"]
 DROP_REASONS: tuple[DropReason, ...] = (
     "oversize",
@@ -136,6 +142,7 @@ class InputStats:
     connections: int = 0  # open now
     last_seq: int | None = None
     last_error: str = ""
+    pongs: int = 0  # accepted answers to the server's pings (not input)
 
 
 @dataclass
@@ -146,6 +153,7 @@ class Connection:
     tokens: float
     t_tokens: float
     last_seq: int | None = None
+    pings: PingState = field(default_factory=PingState)
 
 
 class InputChannel:
@@ -160,6 +168,7 @@ class InputChannel:
         rate_window_s: window of :attr:`InputStats.rate_hz`.
         history: how many accepted samples :meth:`recent` keeps.
         clock: monotonic seconds (injectable for tests).
+        wall_clock: Unix seconds (read once: :class:`~app.input.network.NetworkMeter`).
     """
 
     def __init__(
@@ -171,6 +180,7 @@ class InputChannel:
         rate_window_s: float = 1.0,
         history: int = 512,
         clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
     ) -> None:
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
@@ -195,6 +205,7 @@ class InputChannel:
         self._open: set[int] = set()
         self.last_disconnect: float | None = None
         self.on_sample: Callable[[], None] | None = None  # called after each accepted sample
+        self.network = NetworkMeter(clock, wall_clock)
 
     # --- connections
     def connect(self) -> Connection:
@@ -248,6 +259,8 @@ class InputChannel:
             return self._drop("invalid_json", f"invalid JSON: {exc}")
         if not isinstance(obj, dict):
             return self._drop("validation", f"expected a JSON object, got {type(obj).__name__}")
+        if "pong" in obj:
+            return self._pong(obj, conn, now)
         try:
             msg = InputMessage.model_validate(obj)
         except ValidationError as exc:
@@ -279,10 +292,32 @@ class InputChannel:
             self._trim(now)
             self._history.append(sample)
         self._latest = sample  # one reference store: what latest() reads without a lock
+        self.network.frame(msg.t, now)
         hook = self.on_sample
         if hook is not None:
             hook()  # (an exception is caught by submit and counted)
         return None
+
+    def _pong(self, obj: dict, conn: Connection | None, now: float) -> DropReason | None:
+        try:
+            msg = PongMessage.model_validate(obj)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            loc = ".".join(str(x) for x in first.get("loc", ())) or "<root>"
+            return self._drop("validation", f"pong {loc}: {first.get('msg', 'invalid')}")
+        if conn is None:
+            return self._drop("validation", "a pong outside a connection")
+        why = self.network.pong(conn.pings, msg, now)
+        if why is not None:
+            return self._drop("validation", why)
+        with self._lock:
+            self._stats.pongs += 1
+        return None
+
+    def ping(self, conn: Connection) -> str | None:
+        """The ping frame to send on ``conn`` now, if one is due (the websocket task asks after
+        every frame it receives; see :mod:`app.input.network`)."""
+        return self.network.ping(conn.pings)
 
     def _drop(self, reason: DropReason, why: str) -> DropReason:
         with self._lock:

@@ -1,5 +1,6 @@
 """The input websocket: a FastAPI endpoint and router that feed each frame to a session's
-:class:`~app.input.channel.InputChannel` and send the page its counters back."""
+:class:`~app.input.channel.InputChannel`, ping the page (:mod:`app.input.network`) and send it
+its counters back."""
 
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ from app.input.channel import InputChannel
 
 log = logging.getLogger(__name__)
 
+ACK_RTT_WINDOW_S = 10.0  # the round trips an acknowledgement summarises
+
 
 async def _deny(websocket: WebSocket, reason: str) -> None:
     if "websocket.http.response" in websocket.scope.get("extensions", {}):
@@ -32,7 +35,10 @@ def input_websocket_endpoint(
     """A FastAPI websocket endpoint ``(websocket, token)`` feeding ``resolve(token)``'s channel.
 
     ``None`` from ``resolve`` refuses the handshake (403). Every ``ack_interval_s`` (on an
-    accepted frame) the page gets ``{"type": "stats", ...}`` back (for the device check).
+    accepted frame) the page gets ``{"type": "stats", ...}`` back (for the device check and the
+    pre-study check: the counters and the round trips of the last :data:`ACK_RTT_WINDOW_S`).
+    After every frame it receives, the task sends the connection's ping when one is due
+    (:meth:`InputChannel.ping`): all on this task, nothing on the trial's loop.
     """
 
     async def endpoint(websocket: WebSocket, token: str) -> None:
@@ -56,10 +62,14 @@ def input_websocket_endpoint(
                 if data is None:
                     data = msg.get("bytes")
                 dropped = channel.submit(data, conn)
+                ping = channel.ping(conn)
+                if ping is not None:
+                    await websocket.send_text(ping)
                 now = time.monotonic()
                 if dropped is None and now - last_ack >= ack_interval_s:
                     last_ack = now
                     s = channel.stats()
+                    net = channel.network.recent(ACK_RTT_WINDOW_S)
                     ack = {
                         "type": "stats",
                         "seq": conn.last_seq,
@@ -67,6 +77,11 @@ def input_websocket_endpoint(
                         "rate_hz": s.rate_hz,
                         "dropped": s.dropped,
                         "gaps": s.gaps,
+                        "pongs": s.pongs,
+                        "rtt_p50_ms": net.rtt_p50_ms,
+                        "rtt_p95_ms": net.rtt_p95_ms,
+                        "rtt_samples": net.rtt_samples,
+                        "clock_offset_ms": net.clock_offset_ms,
                     }
                     await websocket.send_text(json.dumps(ack))
         except (asyncio.CancelledError, KeyboardInterrupt):

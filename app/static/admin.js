@@ -63,6 +63,7 @@
       9: run ? String(run.late_frames) : "",
       10: r.copilot_text,
       11: r.stutters_text,
+      12: r.network_text,
     };
   }
   function refresh() {

@@ -9,7 +9,8 @@
  *   input.stop();
  *
  * Options: url (required), hz (send rate, 1-250, default 100), display (element for the live
- * device check), onStats(stats) (the server's acknowledgements, ~4/s), onSample(msg, state)
+ * device check), onStats(stats) (the server's acknowledgements, ~4/s, with its round-trip
+ * times: the server pings, the page answers each ping at once), onSample(msg, state)
  * (each sent message), onPoll(state) (each animation frame), onStatus(text), reconnectMs.
  *
  * Sending runs on a timer at `hz` (default 100 Hz, so >= 60 Hz even when the display runs at
@@ -95,7 +96,10 @@
       socket.onmessage = function (ev) {
         try {
           const m = JSON.parse(ev.data);
-          if (m && m.type === "stats") {
+          if (m && m.type === "ping" && Number.isInteger(m.n)) {
+            // the server times the round trip (app/input/network.py): answer at once
+            socket.send(JSON.stringify({ pong: m.n, t: round4(performance.timeOrigin + performance.now()) }));
+          } else if (m && m.type === "stats") {
             lastStats = m;
             if (opts.onStats) opts.onStats(m);
           }

@@ -84,6 +84,7 @@
   }
 
   function moved(s) {
+    if (window.discoHold) return false; // the check page shows its result until Continue
     if (s.state !== d.state) return true;
     if (d.step === "wait") return !s.paused;
     if (d.step === "trial" && String(s.trial_id || "") !== (d.trial || "")) return true;

@@ -28,13 +28,14 @@ practice period of 0 s, a trial with no questionnaire due).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine, func, select, update
 from sqlalchemy.orm import Session
 
+from analysis.columns import NETWORK_COLUMNS
 from study.config import ConditionConfig, StudyConfig
 from study.db import read_transaction, transaction
 from study.errors import NotAwaitingError, NotFoundError, StateError
@@ -55,9 +56,19 @@ from study.order import plan_sequence
 from study.questionnaires import ECE, ITEMS_BY_KEY, TLX, check_answers, check_demographics
 from study.registry import engine_checkpoint_roots
 from study.runner import TrialPlan, TrialResult
+from study.session.check import (
+    SCREEN_OUT_PREFIX,
+    CheckNetwork,
+    CheckReport,
+    Failure,
+    attempt_record,
+    evaluate,
+    screen_out_reason,
+)
 from study.session.owners import Lease, database_now, orphan_reason, runner_id
 from study.session.seeds import derive_order_seed, main_trial_seed, practice_trial_seed
 from study.session.steps import (
+    CHECK,
     CONSENT,
     DEMOGRAPHICS,
     DONE,
@@ -90,6 +101,32 @@ def _opt_bool(value: Any) -> bool | None:
 
 def _opt_int(value: Any) -> int | None:
     return None if value is None else int(value)
+
+
+NETWORK_FIELDS: tuple[str, ...] = NETWORK_COLUMNS
+"""The trial's network-quality columns, filled from ``TrialResult.extra["network"]`` (the web
+layer's measurement of the input channel, :mod:`app.input.network`) when the trial is stored."""
+
+
+def _store_network(t: Trial, result: TrialResult | None) -> None:
+    net = (result.extra or {}).get("network") if result is not None else None
+    if not net:
+        return
+    for name in NETWORK_FIELDS:
+        value = net.get(name)
+        setattr(t, name, _opt_int(value) if name == "input_late_frames" else value)
+
+
+@dataclass(frozen=True)
+class CheckOutcome:
+    """What one attempt of the pre-study check came to."""
+
+    passed: bool
+    failures: tuple[Failure, ...]
+    attempt: int  # 1, 2, ...
+    attempts_left: int
+    screened_out: bool
+    state: str
 
 
 # --- the flow ------------------------------------------------------------------------------
@@ -387,6 +424,66 @@ class Flow:
             s.state = step_after(cfg, DEMOGRAPHICS)
             return True
 
+    def submit_check(
+        self,
+        session_id: int,
+        report: CheckReport,
+        network: CheckNetwork,
+        synthetic: bool = False,
+        actor: str = "participant",
+    ) -> CheckOutcome:
+        """One attempt of the pre-study check: the study's thresholds applied here
+        (:func:`study.session.check.evaluate`), the attempt stored in ``check_result`` and the
+        event log. A pass moves on; a failure stays for another attempt, or — with
+        ``on_failure = "screen-out"`` or the attempts used up — ends the session with reason
+        ``screened out: pre-study check failed (<codes>)``. Raises
+        :class:`~study.errors.NotAwaitingError` when the session is not at the check."""
+        with transaction(self.engine) as db:
+            s = self._session(db, session_id)
+            cfg = self._config(db, s.study_id)
+            if s.state != CHECK:
+                raise NotAwaitingError(f"session {s.id} is at step {s.state!r}, not the check")
+            attempts = list(dict(s.check_result or {}).get("attempts", []))
+            limit = cfg.check.max_attempts
+            if len(attempts) >= limit:
+                # used up by an earlier attempt whose screen-out did not commit: end it now
+                failures = [Failure(code, "") for code in attempts[-1]["failures"]]
+                passed, screen_out = False, True
+            else:
+                failures = evaluate(cfg.check, report, network)
+                record = attempt_record(report, network, failures, utcnow().isoformat(), synthetic)
+                attempts.append(record)
+                s.check_result = {"passed": not failures, "attempts": attempts}
+                kind = "check-failed" if failures else "check-passed"
+                self._event(db, s, kind, actor, attempt=len(attempts), **record)
+                passed = not failures
+                if passed:
+                    s.state = step_after(cfg, CHECK)
+                repeat = cfg.check.on_failure == "retry" and len(attempts) < limit
+                screen_out = not passed and not repeat
+            state, left = s.state, max(0, limit - len(attempts))
+        if screen_out:
+            state = self.end_session(session_id, screen_out_reason(failures), actor=actor).state
+        return CheckOutcome(passed, tuple(failures), len(attempts), left, screen_out, state)
+
+    def check_status(self, session_id: int) -> dict[str, Any]:
+        """The stored check (``check_result``: ``passed``, ``attempts``) with the study's
+        ``max_attempts`` (what the check page shows); ``{}`` stored becomes no attempts."""
+        with read_transaction(self.engine) as db:
+            s = db.get(StudySession, session_id)
+            if s is None:
+                raise NotFoundError(f"no session with id {session_id}")
+            cfg = self._config(db, s.study_id)
+            stored = dict(s.check_result or {})
+            attempts = list(stored.get("attempts", []))
+            return {
+                "passed": bool(stored.get("passed", False)),
+                "attempts": attempts,
+                "max_attempts": cfg.check.max_attempts,
+                "attempts_left": max(0, cfg.check.max_attempts - len(attempts)),
+                "screened_out": (s.end_reason or "").startswith(SCREEN_OUT_PREFIX),
+            }
+
     def acknowledge_instructions(self, session_id: int, actor: str = "participant") -> SessionView:
         """The participant has read the instructions: the trials begin."""
         with transaction(self.engine) as db:
@@ -541,6 +638,7 @@ class Flow:
             t.correct_object = _opt_bool(m.get("correct_object"))
             t.reached_goal = m.get("reached_goal")
             t.n_frames, t.stutters, t.metrics = result.n_frames, result.stutters, m
+            _store_network(t, result)
             db.add(
                 Trajectory(
                     trial_id=t.id,
@@ -608,6 +706,7 @@ class Flow:
         if t.status != "running":
             raise StateError(f"trial {t.id} is {t.status}; only a running trial can be aborted")
         t.status, t.abort_reason, t.ended_at = "aborted", reason, utcnow()
+        _store_network(t, result)
         if result is not None and result.n_frames:
             t.n_frames = result.n_frames
             db.add(

@@ -19,6 +19,7 @@ if TYPE_CHECKING:
 
 CONSENT = "consent"
 DEMOGRAPHICS = "demographics"
+CHECK = "check"
 PRACTICE = "practice"
 INSTRUCTIONS = "instructions"
 TRIAL = "trial"
@@ -47,6 +48,13 @@ STEPS: tuple[Step, ...] = (
         DEMOGRAPHICS,
         "the demographics form (skipped when the study asks none)",
         lambda cfg: bool(cfg.demographics),
+    ),
+    Step(
+        CHECK,
+        "a passing pre-study check of the browser, device and network (skipped unless "
+        "check.enabled; failing it too often, or once with on_failure = screen-out, ends the "
+        "session)",
+        lambda cfg: cfg.check.enabled,
     ),
     Step(
         PRACTICE,

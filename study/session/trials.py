@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from study.errors import StateError
 from study.runner import (
@@ -40,6 +40,7 @@ def run_next_trial(
     on_frame: FrameCallback | None = None,
     actor: str = "participant",
     isolate: Callable[[TrialProcess], None] | None = None,
+    network: Callable[[], dict[str, Any] | None] | None = None,
 ) -> TrialResult:
     """Prepare, start, run and commit the session's next trial (practice or main).
 
@@ -51,6 +52,10 @@ def run_next_trial(
     gets the :class:`~study.trial_process.TrialProcess` before the trial starts, so the caller
     can have its input channel call ``publish`` on every sample; ``clock`` supplies the
     :class:`~study.runner.TickStats` the periods are recorded in.
+
+    ``network``: called once the loop has ended, before the result is stored; what it returns
+    (the input channel's network quality, ``input_rtt_p50_ms`` …) is stored with the trial
+    (``result.extra["network"]``).
     """
     clock = clock or VirtualClock()
     if isolate is not None and clock.kind != "wall":
@@ -90,6 +95,8 @@ def run_next_trial(
     except BaseException as exc:
         flow.abort_trial(plan.trial_id, f"error: {type(exc).__name__}: {exc}", actor="system")
         raise
+    if network is not None:
+        result = replace(result, extra={**result.extra, "network": network()})
     try:
         if result.status == "completed":
             flow.complete_trial(plan.trial_id, result)

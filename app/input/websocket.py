@@ -62,9 +62,6 @@ def input_websocket_endpoint(
                 if data is None:
                     data = msg.get("bytes")
                 dropped = channel.submit(data, conn)
-                ping = channel.ping(conn)
-                if ping is not None:
-                    await websocket.send_text(ping)
                 now = time.monotonic()
                 if dropped is None and now - last_ack >= ack_interval_s:
                     last_ack = now
@@ -84,6 +81,9 @@ def input_websocket_endpoint(
                         "clock_offset_ms": net.clock_offset_ms,
                     }
                     await websocket.send_text(json.dumps(ack))
+                ping = channel.ping(conn)
+                if ping is not None:
+                    await websocket.send_text(ping)
         except (asyncio.CancelledError, KeyboardInterrupt):
             raise
         except Exception as exc:  # disconnect mid-send, transport errors: end this socket only

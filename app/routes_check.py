@@ -28,6 +28,11 @@ from study.session.check import CheckNetwork, CheckReport
 from study.store import get_study, study_config
 
 MAX_REPORT_BYTES = 4096  # a report is a few hundred bytes
+WAYS = {
+    "gamepad": "move your gamepad's sticks",
+    "spacemouse": "push your SpaceMouse's cap",
+    "keyboard": "hold a control key (for example W)",
+}  # what the page asks a participant to do during the check, per allowed device
 
 
 def check_page(request: Request, live: LiveSession, ctx: dict[str, Any]) -> Response:
@@ -75,7 +80,9 @@ def check_router(live_of: Callable[[Request, str], LiveSession]) -> APIRouter:
         manager = request.app.state.disco.manager
         with transaction(manager.engine) as db:
             cfg = study_config(get_study(db, live.study_id)).check
-        network = _network(live, cfg.measure_s + 1.0)
+        # the round trips of the page's measuring time (its own figure, bounded by the study's:
+        # a shorter one only leaves fewer round trips to judge)
+        network = _network(live, max(1.0, min(report.measured_s, cfg.measure_s)))
         try:
             out = manager.flow.submit_check(live.session_id, report, network)
         except NotAwaitingError as exc:

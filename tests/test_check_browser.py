@@ -34,7 +34,7 @@ def test_a_participant_passes_the_check_and_practice_stores_network_stats(
         time_limit_s=2.0,
         demographics=[],
         practice={"duration_s": 1.0},
-        check={"enabled": True, "measure_s": 2.0, "min_frame_rate_hz": 1.0, "max_rtt_ms": 2000.0},
+        check={"enabled": True, "measure_s": 3.0, "min_frame_rate_hz": 1.0, "max_rtt_ms": 2000.0},
     )
     page = browser.new_page(viewport={"width": 1000, "height": 900})
     errors: list[str] = []

@@ -225,7 +225,8 @@ def client(served: ThreadedUvicorn) -> Iterator[httpx.Client]:
 
 
 def _participant(server: DiscoServer, client: httpx.Client, **check: Any) -> str:
-    cfg = quick_study(check={"enabled": True, "measure_s": 2.0, **check}, demographics=[])
+    check = {"enabled": True, "measure_s": 2.0, **check}
+    cfg = quick_study(check=check, demographics=[])
     token = add_participant(server.engine, create_study(server.engine, cfg)).token
     client.post(f"/p/{token}/consent", data={"agree": "yes"})
     return token
@@ -273,7 +274,7 @@ def test_the_check_page_and_bad_reports(server: DiscoServer, client: httpx.Clien
 def test_a_check_with_the_servers_own_round_trips_passes(
     server: DiscoServer, client: httpx.Client, served: ThreadedUvicorn
 ) -> None:
-    token = _participant(server, client)
+    token = _participant(server, client, measure_s=5.0)  # the round trips of the last 5 s
     pongs = 0
     with connect(f"ws://127.0.0.1:{served.port}/input/{token}") as ws:
         seq = 0

@@ -41,7 +41,10 @@ def check_page(request: Request, live: LiveSession, ctx: dict[str, Any]) -> Resp
     with transaction(manager.engine) as db:
         cfg = study_config(get_study(db, live.study_id)).check
     status = manager.flow.check_status(live.session_id)
-    return render(request, "p_check.html", check=cfg, attempts_used=len(status["attempts"]), **ctx)
+    ways = [WAYS[d] for d in cfg.devices]
+    text = ways[0] if len(ways) == 1 else ", ".join(ways[:-1]) + " or " + ways[-1]
+    used = len(status["attempts"])
+    return render(request, "p_check.html", check=cfg, attempts_used=used, ways=text, **ctx)
 
 
 def _network(live: LiveSession, seconds: float) -> CheckNetwork:

@@ -243,6 +243,9 @@ def test_the_check_page_and_bad_reports(server: DiscoServer, client: httpx.Clien
     page = client.get(f"/p/{token}")
     assert page.status_code == 200 and "Checking your setup" in page.text
     assert 'id="run-check"' in page.text and 'id="device-check"' in page.text
+    assert (
+        "move your gamepad's sticks, push your SpaceMouse's cap or hold a control key" in page.text
+    )
     good = GOOD.model_dump()
     assert _post(client, "not-a-token", good).status_code == 404
     r = client.post(f"/p/{token}/api/check", data={"secure_context": "true"})

@@ -7,6 +7,7 @@ right after the fixed 29 columns, and the analysis reads exports with and withou
 
 from __future__ import annotations
 
+import html
 import json
 import time
 from collections.abc import Iterator
@@ -16,14 +17,22 @@ from typing import Any
 import httpx
 import pandas as pd
 import pytest
-from sqlalchemy import select
+from sqlalchemy import inspect, select, text
 from websockets.sync.client import connect
 
 from analysis.columns import AFTER_FIXED_COLUMNS, LONG_TABLE_COLUMNS, NETWORK_COLUMNS
 from analysis.load import clean, read_long_table_csv
 from app.server import DiscoServer, ServerSettings, build_server, create_app
 from study.bots import run_bot_session
-from study.db import open_database, transaction
+from study.db import (
+    check_database,
+    downgrade,
+    head_revision,
+    make_engine,
+    open_database,
+    transaction,
+    upgrade,
+)
 from study.errors import NotAwaitingError
 from study.export import long_table, write_table
 from study.models import Event, StudySession, Trial
@@ -243,9 +252,8 @@ def test_the_check_page_and_bad_reports(server: DiscoServer, client: httpx.Clien
     page = client.get(f"/p/{token}")
     assert page.status_code == 200 and "Checking your setup" in page.text
     assert 'id="run-check"' in page.text and 'id="device-check"' in page.text
-    assert (
-        "move your gamepad's sticks, push your SpaceMouse's cap or hold a control key" in page.text
-    )
+    ways = "move your gamepad's sticks, push your SpaceMouse's cap or hold a control key"
+    assert ways in html.unescape(page.text)
     good = GOOD.model_dump()
     assert _post(client, "not-a-token", good).status_code == 404
     r = client.post(f"/p/{token}/api/check", data={"secure_context": "true"})
@@ -315,3 +323,25 @@ def test_a_screened_out_participant_lands_on_the_end_page(
     j = r.json()
     assert r.status_code == 200 and j["screened_out"] and j["state"] == "done"
     assert client.get(f"/p/{token}/api/status").json()["state"] == "done"
+
+
+def test_migration_0005_adds_the_check_and_the_network_columns(db_url: str) -> None:
+    engine = make_engine(db_url)
+    assert upgrade(engine, "0003") == "0003"
+    study_id = create_study(engine, quick_study(check={"enabled": True}, demographics=[]))
+    assert "check_result" not in {c["name"] for c in inspect(engine).get_columns("study_session")}
+    assert upgrade(engine) == head_revision()
+    trial_columns = {c["name"] for c in inspect(engine).get_columns("trial")}
+    assert set(NETWORK_COLUMNS) <= trial_columns
+    flow = Flow(engine)
+    sid = flow.open_session(add_participant(engine, study_id).participant_id).session_id
+    flow.consent(sid, True)
+    assert flow.view(sid).state == "check"  # the new state passes the CHECK constraint
+    assert downgrade(engine, "0003") == "0003"  # a session at the check goes on at instructions
+    with engine.connect() as conn:
+        assert conn.execute(text(f"SELECT state FROM study_session WHERE id = {sid}")).scalar() == (
+            "instructions"
+        )
+    assert not set(NETWORK_COLUMNS) & {c["name"] for c in inspect(engine).get_columns("trial")}
+    assert upgrade(engine) == head_revision()
+    check_database(engine)

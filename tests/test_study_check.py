@@ -163,7 +163,7 @@ def test_a_bot_passes_a_synthetic_check(db_url: str) -> None:
 
 
 def test_network_columns_are_stored_and_exported_after_the_fixed_29(
-    db_url: str, tmp_path: Path
+    db_url: str, tmp_path: Path, run_cli: Any
 ) -> None:
     engine = open_database(db_url)
     study_id = create_study(engine, quick_study(corruption={"kind": "none"}, demographics=[]))
@@ -201,6 +201,8 @@ def test_network_columns_are_stored_and_exported_after_the_fixed_29(
     for path in (with_net, without):
         cleaned = clean(read_long_table_csv(path))
         assert len(cleaned) == 1 and tuple(cleaned.columns[:n]) == LONG_TABLE_COLUMNS
+        code, out, err = run_cli("analyze", "--csv", str(path), "--format", "json")
+        assert code == 0 and json.loads(out), err
 
 
 # ----------------------------------------------------------------------------- HTTP

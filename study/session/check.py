@@ -57,6 +57,18 @@ class Failure:
     message: str
 
 
+@dataclass(frozen=True)
+class CheckOutcome:
+    """What one attempt came to (:meth:`study.session.flow.Flow.submit_check`)."""
+
+    passed: bool
+    failures: tuple[Failure, ...]
+    attempt: int  # 1, 2, ...
+    attempts_left: int
+    screened_out: bool
+    state: str  # the session's step after it
+
+
 def _devices_text(devices: tuple[str, ...]) -> str:
     names = {"gamepad": "gamepad", "spacemouse": "SpaceMouse", "keyboard": "keyboard"}
     words = [names[d] for d in devices]

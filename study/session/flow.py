@@ -28,7 +28,7 @@ practice period of 0 s, a trial with no questionnaire due).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -59,6 +59,7 @@ from study.runner import TrialPlan, TrialResult
 from study.session.check import (
     SCREEN_OUT_PREFIX,
     CheckNetwork,
+    CheckOutcome,
     CheckReport,
     Failure,
     attempt_record,
@@ -103,30 +104,15 @@ def _opt_int(value: Any) -> int | None:
     return None if value is None else int(value)
 
 
-NETWORK_FIELDS: tuple[str, ...] = NETWORK_COLUMNS
-"""The trial's network-quality columns, filled from ``TrialResult.extra["network"]`` (the web
-layer's measurement of the input channel, :mod:`app.input.network`) when the trial is stored."""
-
-
 def _store_network(t: Trial, result: TrialResult | None) -> None:
+    """The trial's network-quality columns from ``result.extra["network"]`` (the web layer's
+    measurement of the input channel, :mod:`app.input.network`), when it has one."""
     net = (result.extra or {}).get("network") if result is not None else None
     if not net:
         return
-    for name in NETWORK_FIELDS:
+    for name in NETWORK_COLUMNS:
         value = net.get(name)
         setattr(t, name, _opt_int(value) if name == "input_late_frames" else value)
-
-
-@dataclass(frozen=True)
-class CheckOutcome:
-    """What one attempt of the pre-study check came to."""
-
-    passed: bool
-    failures: tuple[Failure, ...]
-    attempt: int  # 1, 2, ...
-    attempts_left: int
-    screened_out: bool
-    state: str
 
 
 # --- the flow ------------------------------------------------------------------------------
@@ -463,7 +449,10 @@ class Flow:
                 screen_out = not passed and not repeat
             state, left = s.state, max(0, limit - len(attempts))
         if screen_out:
-            state = self.end_session(session_id, screen_out_reason(failures), actor=actor).state
+            try:
+                state = self.end_session(session_id, screen_out_reason(failures), actor).state
+            except StateError:  # ended meanwhile (the experimenter): that end stands
+                state = self.view(session_id).state
         return CheckOutcome(passed, tuple(failures), len(attempts), left, screen_out, state)
 
     def check_status(self, session_id: int) -> dict[str, Any]:

@@ -35,6 +35,7 @@ from study.models import (
     Trial,
 )
 from study.questionnaires import ITEM_KEYS
+from study.session.check import CHECK_EXPORT_COLUMNS, check_summary
 from study.store import get_study, study_config
 from study.trajectory import Frames
 
@@ -236,7 +237,8 @@ def trajectory_table(
 
 
 def participant_table(engine: Engine, study_id: int, include_pilot: bool = False) -> pd.DataFrame:
-    """One row per participant with a session: flags, progress, and the demographics answers."""
+    """One row per participant with a session: flags, progress, the pre-study check
+    (:data:`~study.session.check.CHECK_EXPORT_COLUMNS`), and the demographics answers."""
     with transaction(engine) as db:
         study = get_study(db, study_id)
         form = [f.name for f in study_config(study).demographics]
@@ -266,6 +268,7 @@ def participant_table(engine: Engine, study_id: int, include_pilot: bool = False
                 "created_at": _iso(p.created_at),
                 "completed_at": _iso(s.completed_at) if s else None,
                 "practice_s": s.practice_s if s else None,
+                **check_summary(s.check_result if s else None),
             }
             counts = {"completed": 0, "aborted": 0}
             demo: dict[str, Any] = {}
@@ -307,6 +310,7 @@ def participant_table(engine: Engine, study_id: int, include_pilot: bool = False
             "created_at",
             "completed_at",
             "practice_s",
+            *CHECK_EXPORT_COLUMNS,
             "trials_completed",
             "trials_aborted",
             "synthetic",

@@ -34,7 +34,7 @@ from study.db import (
     upgrade,
 )
 from study.errors import NotAwaitingError
-from study.export import long_table, write_table
+from study.export import long_table, participant_table, write_table
 from study.models import Event, StudySession, Trial
 from study.runner import ScriptedInput
 from study.session.check import (
@@ -114,6 +114,9 @@ def test_a_failure_says_what_to_fix_and_another_attempt_may_pass(db_url: str) ->
     assert "move a stick" in out.failures[0].message
     out = flow.submit_check(sid, GOOD, FAST)
     assert out.passed and flow.view(sid).state == "instructions"
+    (row,) = participant_table(flow.engine, _stored(flow, sid).study_id).to_dict("records")
+    assert row["check_passed"] is True and row["check_attempts"] == 3
+    assert row["check_failures"] == "" and row["check_rtt_p95_ms"] == 20.0
     attempts = _stored(flow, sid).check_result["attempts"]
     assert [a["failures"] for a in attempts] == [["secure-context", "frame-rate"], ["device"], []]
     assert _events(flow, sid).count("check-failed") == 2

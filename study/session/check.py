@@ -167,6 +167,42 @@ def attempt_record(
     }
 
 
+CHECK_EXPORT_COLUMNS: tuple[str, ...] = (
+    "check_passed",
+    "check_attempts",
+    "check_failures",
+    "check_device",
+    "check_frame_rate_hz",
+    "check_rtt_p50_ms",
+    "check_rtt_p95_ms",
+    "check_clock_offset_ms",
+    "check_synthetic",
+)
+"""The participants export's columns for the check: whether it passed, how many attempts, and
+the last attempt's failed checks (``;``-separated codes), device, frame rate, round trips and
+clock offset (all empty for a session that had no check)."""
+
+
+def check_summary(stored: dict[str, Any] | None) -> dict[str, Any]:
+    """A session's ``check_result`` as :data:`CHECK_EXPORT_COLUMNS`."""
+    attempts = list((stored or {}).get("attempts", []))
+    if not attempts:
+        return dict.fromkeys(CHECK_EXPORT_COLUMNS)
+    last = attempts[-1]
+    report, network = last.get("report", {}), last.get("network", {})
+    return {
+        "check_passed": bool((stored or {}).get("passed", False)),
+        "check_attempts": len(attempts),
+        "check_failures": ";".join(last.get("failures", [])),
+        "check_device": report.get("device"),
+        "check_frame_rate_hz": report.get("frame_rate_hz"),
+        "check_rtt_p50_ms": network.get("rtt_p50_ms"),
+        "check_rtt_p95_ms": network.get("rtt_p95_ms"),
+        "check_clock_offset_ms": network.get("clock_offset_ms"),
+        "check_synthetic": bool(last.get("synthetic", False)),
+    }
+
+
 def synthetic_check(cfg: CheckConfig) -> tuple[CheckReport, CheckNetwork]:
     """A passing check for a bot (stored flagged ``synthetic``, like its answers): a secure
     page, the first allowed device moved, and figures inside every threshold."""

@@ -1,7 +1,8 @@
 """Exports: the long table (one row per trial), the trajectory frames, and the participants.
 
-The long table starts with exactly :data:`LONG_COLUMNS` (the contract the analysis reads) and
-continues with more columns (ids, flags, seeds, timestamps). Rows are the *run* trials —
+The long table starts with exactly :data:`LONG_COLUMNS` (the contract the analysis reads), then
+:data:`analysis.columns.AFTER_FIXED_COLUMNS` (the input's network quality), and continues with
+more columns (ids, flags, seeds, timestamps). Rows are the *run* trials —
 ``completed`` and ``aborted`` — of main trials; pending trials of an ended session and practice
 trials are left out (practice with ``include_practice``). Pilot and bot sessions are left out
 unless ``include_pilot``; a participant who withdrew is in no table, ever. ``trial_index`` is
@@ -21,7 +22,7 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import Engine, select
 
-from analysis.columns import LONG_TABLE_COLUMNS
+from analysis.columns import AFTER_FIXED_COLUMNS, LONG_TABLE_COLUMNS
 from analysis.csvsafe import safe_frame
 from study.db import transaction
 from study.errors import StudyError
@@ -35,12 +36,14 @@ from study.models import (
     Trial,
 )
 from study.questionnaires import ITEM_KEYS
+from study.session.check import CHECK_EXPORT_COLUMNS, check_summary
 from study.store import get_study, study_config
 from study.trajectory import Frames
 
 # The long-table contract is defined once, beside the analysis that reads it (stdlib only).
 LONG_COLUMNS: tuple[str, ...] = LONG_TABLE_COLUMNS
 EXTRA_COLUMNS: tuple[str, ...] = (
+    *AFTER_FIXED_COLUMNS,
     "is_bot",
     "synthetic",
     "is_practice",
@@ -132,6 +135,7 @@ def long_table(
                 "correct_drawer": t.correct_drawer,
                 "correct_object": t.correct_object,
                 **{key: a.get(key) for key in ITEM_KEYS},
+                **{key: getattr(t, key) for key in AFTER_FIXED_COLUMNS},
                 "is_bot": bool(p.is_bot),
                 "synthetic": bool(a.get("synthetic", False)) or bool(p.is_bot),
                 "is_practice": bool(t.is_practice),
@@ -164,7 +168,7 @@ def _iso(value: Any) -> str | None:
 def _typed(frame: pd.DataFrame) -> pd.DataFrame:
     ints = ("study_id", "round", "trial_index", "collisions", *ITEM_KEYS, "session_id")
     ints += ("trial_id", "planned_index", "attempt", "retry_of", "repetition", "seed")
-    ints += ("n_frames", "stutters", "participant_index")
+    ints += ("n_frames", "stutters", "participant_index", "input_late_frames")
     bools = ("is_pilot", "success", "wrong", "correct_drawer", "correct_object", "is_bot")
     bools += ("synthetic", "is_practice")
     out = frame.copy()
@@ -174,7 +178,8 @@ def _typed(frame: pd.DataFrame) -> pd.DataFrame:
     for col in bools:
         if col in out:
             out[col] = pd.array(out[col].astype(object).where(out[col].notna(), None), "boolean")
-    for col in ("gamma", "rho", "beta", "time_s"):
+    floats = ("gamma", "rho", "beta", "time_s", "input_rtt_p50_ms", "input_rtt_p95_ms")
+    for col in (*floats, "input_msgs_per_s"):
         out[col] = pd.to_numeric(out[col], errors="coerce").astype("Float64")
     return out
 
@@ -234,7 +239,8 @@ def trajectory_table(
 
 
 def participant_table(engine: Engine, study_id: int, include_pilot: bool = False) -> pd.DataFrame:
-    """One row per participant with a session: flags, progress, and the demographics answers."""
+    """One row per participant with a session: flags, progress, the pre-study check
+    (:data:`~study.session.check.CHECK_EXPORT_COLUMNS`), and the demographics answers."""
     with transaction(engine) as db:
         study = get_study(db, study_id)
         form = [f.name for f in study_config(study).demographics]
@@ -264,6 +270,7 @@ def participant_table(engine: Engine, study_id: int, include_pilot: bool = False
                 "created_at": _iso(p.created_at),
                 "completed_at": _iso(s.completed_at) if s else None,
                 "practice_s": s.practice_s if s else None,
+                **check_summary(s.check_result if s else None),
             }
             counts = {"completed": 0, "aborted": 0}
             demo: dict[str, Any] = {}
@@ -310,6 +317,7 @@ def participant_table(engine: Engine, study_id: int, include_pilot: bool = False
             "created_at",
             "completed_at",
             "practice_s",
+            *CHECK_EXPORT_COLUMNS,
             "trials_completed",
             "trials_aborted",
             "synthetic",

@@ -38,10 +38,11 @@ from app.goals import goal_prompt
 from app.input.channel import InputChannel
 from app.input.mapping import BrowserInput
 from app.live import MAX_INPUT_CONNECTIONS, TrialRun
+from app.viewer.pacing import frame_view
 from app.viewer.process import ViewerProcess
 from app.viewer.server import LiveViewer
 from sim.tasks import task_spec
-from study.config import ConditionConfig
+from study.config import ConditionConfig, ViewConfig
 from study.corruption import CorruptionConfig
 from study.demo_sets import (
     DemoSetInfo,
@@ -225,7 +226,9 @@ class DemoManager:
             if old is not None:
                 old.stop()
             kind = ViewerProcess if self.loop_process else LiveViewer
-            station.viewer = kind.start(env.scene(), **self.viewer_options)
+            # the task's default view: a set is recorded under no study
+            cues = ViewConfig().depth_cues
+            station.viewer = kind.start(env.scene(), depth_cues=cues, **self.viewer_options)
         return station.viewer
 
     def _show(self, station: DemoStation, task: str, goal: str, seed: int, limit: float) -> None:
@@ -410,8 +413,7 @@ class DemoManager:
             if viewer is None or current is None or not current.running:
                 return
             try:
-                poses = info["poses"] if "poses" in info else holder["env"].poses()
-                current.update(poses)
+                current.update_frames(frame_view(info, holder.get("env"), plan.control_dt))
             except Exception:
                 run.viewer_errors += 1
 
@@ -423,6 +425,8 @@ class DemoManager:
 
             def factory(task: str) -> Any:
                 holder["env"] = make_trial_env(task, plan.time_limit_s)
+                if hasattr(holder["env"], "display_steps"):
+                    holder["env"].display_steps = plan.view.display_steps(plan.control_dt)
                 return holder["env"]
 
             copilot = make_copilot(plan.condition, plan.task, plan.seeds.copilot, "wall")

@@ -51,9 +51,11 @@ from sqlalchemy import select
 from app.admission import Admission
 from app.input.channel import InputChannel
 from app.input.mapping import BrowserInput
+from app.viewer.pacing import frame_view
 from app.viewer.process import ViewerProcess
 from app.viewer.server import LiveViewer
 from sim.tasks import task_spec
+from study.config import ViewConfig
 from study.db import transaction
 from study.errors import CopilotUnavailableError, NotFoundError, StateError, StudyError
 from study.models import Participant, Study, Trial
@@ -223,6 +225,7 @@ class LiveSession:
     control: TrialControl | None = None
     thread: threading.Thread | None = None
     preview_key: tuple | None = None
+    viewer_cues: bool | None = None  # whether the viewer draws the depth cues
     trials_run: int = 0
     last_active: float = field(default_factory=time.monotonic)
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -389,13 +392,18 @@ class LiveManager:
                 # off the request thread that noticed: a stop waits for the viewer's process
                 threading.Thread(target=self.stop_viewer, args=(live,), daemon=True).start()
 
-    def _ensure_viewer(self, live: LiveSession, env: Any) -> LiveViewer | ViewerProcess:
-        if live.viewer is None or not live.viewer.running:
+    def _ensure_viewer(
+        self, live: LiveSession, env: Any, view: ViewConfig
+    ) -> LiveViewer | ViewerProcess:
+        """The session's viewer, started if needed, drawing the study's depth cues."""
+        cues = bool(view.depth_cues)
+        if live.viewer is None or not live.viewer.running or live.viewer_cues != cues:
             old, live.viewer = live.viewer, None
             if old is not None:
                 old.stop()  # a viewer process that died: free its pipes
             kind = ViewerProcess if self.loop_process else LiveViewer
-            live.viewer = kind.start(env.scene(), **self.viewer_options)
+            live.viewer = kind.start(env.scene(), depth_cues=cues, **self.viewer_options)
+            live.viewer_cues = cues
         return live.viewer
 
     def _revive_viewer(self, live: LiveSession, plan: TrialPlan, last: list[float]) -> None:
@@ -434,7 +442,7 @@ class LiveManager:
             env = make_trial_env(plan.task, plan.time_limit_s)
             try:
                 env.reset(seed=plan.seeds.env, options={"goal": plan.goal})
-                viewer = self._ensure_viewer(live, env)
+                viewer = self._ensure_viewer(live, env, plan.view)
                 if viewer.has_markers:
                     viewer.set_goal(plan.goal)
                 viewer.update(env.poses())
@@ -538,8 +546,10 @@ class LiveManager:
         revived = [0.0]  # when a dead viewer was last restarted
         slow = 1.5 * plan.control_dt
 
-        def factory(task: str) -> Any:
+        def factory(task: str) -> Any:  # the loop on a thread of this process only
             env = make_trial_env(task, plan.time_limit_s)
+            if hasattr(env, "display_steps"):
+                env.display_steps = plan.view.display_steps(plan.control_dt)
             holder["env"] = env
             return env
 
@@ -565,8 +575,7 @@ class LiveManager:
                         self._revive_viewer(live, plan, revived)
                         current = live.viewer
                     if current is not None and current.running:
-                        poses = info["poses"] if "poses" in info else holder["env"].poses()
-                        current.update(poses)
+                        current.update_frames(frame_view(info, holder.get("env"), plan.control_dt))
                 except Exception:
                     run.viewer_errors += 1
                     if run.viewer_errors == 1:

@@ -42,6 +42,16 @@ class Body:
     static: bool = False  # static bodies never move; their pose is reported once
 
 
+@dataclass(frozen=True)
+class ToolPoint:
+    """The point a task's user steers (the arm's end effector): a point fixed in ``body``'s
+    frame, ``offset`` metres from its origin. A viewer marks it (its depth cue); the
+    simulation never reads it."""
+
+    body: str
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
 @dataclass
 class SceneDescription:
     """Everything needed to build the view once; poses then stream with :class:`Poses`."""
@@ -50,7 +60,31 @@ class SceneDescription:
     bodies: list[Body]
     # e.g. {"mode": "fixed", "position": ..., "look_at": ...} or {"mode": "chase", "body": "car"}
     camera: dict = field(default_factory=dict)
+    tool: ToolPoint | None = None  # the steered point, where there is one (the arm's tasks)
 
 
 # Per-frame poses: body name -> (position (3,), quaternion wxyz (4,)).
 Poses = dict[str, tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass
+class ViewFrames:
+    """One control frame's pose batches for a viewer, oldest first, the frame's end last.
+
+    Batch ``i`` shows the world ``i + 1`` shares of the period into the frame; a viewer
+    displays it at ``t0 + i * spacing_s`` (``t0``: ``time.monotonic()`` when the frame was
+    stepped, a clock every process on the machine shares), so the motion between two control
+    frames is spread over the period instead of arriving in one burst."""
+
+    t0: float
+    spacing_s: float
+    poses: list[Poses]
+
+
+def frame_poses(env: object) -> list[Poses]:
+    """``env``'s pose batches of its last frame (:meth:`frame_poses` where it has one, else
+    its current :meth:`poses` alone)."""
+    batches = getattr(env, "frame_poses", None)
+    if batches is not None:
+        return list(batches())
+    return [env.poses()]  # type: ignore[attr-defined]

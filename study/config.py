@@ -247,6 +247,28 @@ class ConsentConfig(BaseModel):
     """A version name for ``text``, stored with each consent."""
 
 
+class ViewConfig(BaseModel):
+    """What the participant's 3-D view shows and how often it moves. Depth cues change what
+    the participant sees of the task, so they are part of the study (stored with it); neither
+    field changes the simulation or the recorded trajectory."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+
+    depth_cues: bool = True
+    """The arm's tasks: mark the point under the gripper on the table (a dark disc at the
+    table's height, following the gripper's x and y) and a line dropping from the gripper to
+    it, so its height above the table can be judged. The intersection has no such cue."""
+    update_hz: float = Field(default=30.0, ge=10.0, le=60.0)
+    """How often the view moves, per second: each 10 Hz control frame sends
+    ``round(update_hz × 0.1 s)`` pose batches (the arm's intermediate physics states, the car's
+    pose interpolated between frames), shown spread over the period; 10 shows only each
+    frame's end."""
+
+    def display_steps(self, control_dt: float) -> int:
+        """Pose batches per control frame of ``control_dt`` seconds (at least 1)."""
+        return max(1, int(round(self.update_hz * control_dt)))
+
+
 class StudyConfig(BaseModel):
     """A whole study: the top level of the config file. Only ``task`` is required.
 
@@ -296,6 +318,8 @@ class StudyConfig(BaseModel):
     instructions: str | None = None
     """The instructions page's text, paragraphs separated by blank lines; left out: a generic
     text naming the number of trials. The controls and a device check are always shown."""
+    view: ViewConfig = Field(default_factory=ViewConfig)
+    """The participant's 3-D view: depth cues and update rate (a ``[view]`` table)."""
     seed: int | None = Field(default=None, ge=0, lt=2**63)
     """The study's random seed, from which each participant's order, goals and trial scenes are
     derived; give one to make a study reproducible."""

@@ -36,7 +36,7 @@ import numpy as np
 
 from sim.actions import sanitize_action
 from sim.tasks import make_env
-from study.config import ConditionConfig
+from study.config import ConditionConfig, ViewConfig
 from study.corruption import CorruptionConfig, Corruptor
 from study.errors import CopilotUnavailableError
 from study.pilots import HumanModel, PilotConfig, SurrogatePilots
@@ -84,6 +84,9 @@ class TrialPlan:
     checkpoint_roots: tuple[Path, ...] | None = None
     """The checkpoint folders of the database the plan came from (its registry folder among
     them: :func:`study.registry.engine_checkpoint_roots`); None: the settings' folders."""
+    view: ViewConfig = ViewConfig()
+    """The participant's view (the study's ``[view]``): how many pose batches a live trial
+    sends per frame, and the depth cues its viewer draws; it never changes the trajectory."""
 
     @property
     def max_frames(self) -> int:

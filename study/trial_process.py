@@ -21,7 +21,9 @@ environment, and runs :func:`study.runner.run_trial` with
   :data:`PUBLISH_PERIOD_S`; :class:`MirroredInput` reads it in the child without a lock);
 * each frame's ``(frame, obs, executed, info, copilot frame, tick, poses)`` sent back on a
   one-way pipe by a sender thread (just below the loop's priority), so the loop never waits on
-  it; the parent calls the usual frame hook and records the tick;
+  it; the parent calls the usual frame hook and records the tick. ``info["view_poses"]`` holds
+  the frame's pose batches for the viewer (:class:`~sim.scene.ViewFrames`: the study's
+  ``[view] update_hz`` per second, stamped with the time the frame was stepped);
 * an abort flag the parent sets from the :class:`~study.runner.TrialControl`.
 
 Children fork from a ``forkserver`` that has imported the simulator, torch and the copilots once,
@@ -50,6 +52,7 @@ from policies.realtime import (
     raise_priority,
     shorten_switch_interval,
 )
+from sim.scene import ViewFrames, frame_poses
 from study.errors import CopilotUnavailableError
 from study.runner import (
     CopilotFrame,
@@ -284,8 +287,11 @@ def _child(plan: TrialPlan, array: Any, dim: int, conn: Any, go: Any, abort: Any
             return
         env = make_trial_env(plan.task, plan.time_limit_s)
         has_poses = hasattr(env, "poses")
+        steps = plan.view.display_steps(plan.control_dt)
         if has_poses:
             env.poses()  # builds and caches the scene now, not at frame 0
+            if hasattr(env, "display_steps"):
+                env.display_steps = steps  # read-only copies of the poses: same trajectory
         # what the build made (the copilot's network, the simulator) is never garbage: keep a
         # full collection during the trial from walking it while holding the lock the loop needs
         freeze_heap()
@@ -309,7 +315,12 @@ def _child(plan: TrialPlan, array: Any, dim: int, conn: Any, go: Any, abort: Any
         def on_frame(
             frame: int, obs: Any, executed: Any, info: dict[str, Any], cframe: CopilotFrame
         ) -> None:
-            poses = env.poses() if has_poses else None
+            poses = None
+            if has_poses:
+                batches = frame_poses(env)
+                poses = batches[-1]
+                view = ViewFrames(time.monotonic(), plan.control_dt / len(batches), batches)
+                info = {**info, "view_poses": view}
             planner = copilot.planner_obtained
             msg = ("frame", frame, obs, executed, info, cframe, ticks.last, poses, clock.obtained)
             msg += (planner,)
@@ -516,7 +527,7 @@ class TrialProcess:
         """Run ``plan`` (the started one, with its trial id) to its end; returns the result.
 
         Frames reach ``on_frame`` with ``info["poses"]`` set to the environment's poses (when it
-        has them); a hook that raises is counted and does not stop the trial. A child that
+        has them) and ``info["view_poses"]`` to the frame's :class:`~sim.scene.ViewFrames`; a hook that raises is counted and does not stop the trial. A child that
         sends nothing for :data:`ABORT_GRACE_S` after an abort, or runs
         :data:`RUN_MARGIN_S` past the trial's time limit, is killed (:class:`TrialProcessError`).
         """

@@ -22,8 +22,9 @@ from sim.scene import SceneDescription
 @dataclass
 class ChaseCamera:
     """Follow a body from behind and above; ``smoothing`` is the share of the old camera kept
-    per update (0 = rigidly attached; the lag's time constant is ``-dt / ln(smoothing)``, so the
-    default 0.7 at 10 Hz updates is about 0.28 s)."""
+    per control period (0 = rigidly attached; the lag's time constant is ``-dt / ln(smoothing)``,
+    so the default 0.7 at a 0.1 s period is about 0.28 s); a batch covering a share ``f`` of
+    the period keeps ``smoothing ** f`` (:meth:`app.viewer.scene.SceneView.update`)."""
 
     distance: float = 10.0
     height: float = 5.0

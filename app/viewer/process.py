@@ -16,7 +16,9 @@ What crosses between the server and the viewer process:
   shared-memory block under a seqlock (one writer: this side, serialised by a thread lock) and a
   one-byte *doorbell* is written to a non-blocking pipe. A viewer that is behind finds the bell
   rung already (a full pipe is fine) and applies only the newest batch, as viser itself sends
-  only the newest pose of a body;
+  only the newest pose of a body. A control frame's batches (:class:`~sim.scene.ViewFrames`)
+  are handed over together and shown here at their times, spread over the period
+  (:class:`~app.viewer.pacing.PosePacer`: the view moves at the study's ``[view] update_hz``);
 * **commands** (the goal marker, stop) and the start-up answer (the port, whether the scene has
   goal markers, the view heading) on a small pipe;
 * **counters** the viewer process writes into shared memory (batches applied, browsers
@@ -38,8 +40,9 @@ import time
 from multiprocessing.connection import wait
 from typing import Any
 
+from app.viewer.pacing import PosePacer
 from app.viewer.server import LiveViewer, viewer_secret
-from sim.scene import Poses, SceneDescription
+from sim.scene import Poses, SceneDescription, ViewFrames
 from study import trial_process
 
 log = logging.getLogger(__name__)
@@ -124,11 +127,24 @@ def _child(
     except BaseException as exc:
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
+    pacer = PosePacer()
+
+    def receive(blob: bytes) -> None:
+        batch = pickle.loads(blob)
+        if isinstance(batch, ViewFrames):
+            pacer.push(batch)  # shown at their times, below
+        else:
+            viewer.update(batch)
+
     try:
         conn.send(("ready", viewer.port, viewer.has_markers, viewer.heading_deg()))
         seen, pending = 0, False
         while True:
-            ready = wait([conn, bell], timeout=RETRY_S if pending else COUNTER_PERIOD_S)
+            timeout = RETRY_S if pending else COUNTER_PERIOD_S
+            due = pacer.next_due()
+            if due is not None:
+                timeout = min(timeout, max(0.0, due - time.monotonic()))
+            ready = wait([conn, bell], timeout=timeout)
             if conn in ready:
                 msg = conn.recv()  # EOFError: the server is gone
                 if msg[0] == "stop":
@@ -140,9 +156,13 @@ def _child(
                 seen, blob = _PoseSlot.read(header, data, seen)
                 pending = blob is None and _PoseSlot.writing(header)
                 if blob is not None:
-                    _apply(lambda b: viewer.update(pickle.loads(b)), blob, counters)
+                    _apply(receive, blob, counters)
+            paced = pacer.take(time.monotonic())
+            if paced is not None:
+                _apply(lambda b: viewer.update(*b), paced, counters)
             counters[0] = viewer.updates
             counters[1] = viewer.clients
+            counters[3] = pacer.skipped
     except (EOFError, OSError):
         pass
     finally:
@@ -190,7 +210,8 @@ class ViewerProcess:
         conn, child_conn = ctx.Pipe(duplex=True)
         bell_r, bell_w = ctx.Pipe(duplex=False)
         slot = _PoseSlot(ctx)
-        counters = ctx.RawArray("d", 3)  # batches applied, browsers connected, failures
+        # batches applied, browsers connected, failures, batches the pacer skipped
+        counters = ctx.RawArray("d", 4)
         proc = ctx.Process(
             target=_child,
             args=(
@@ -253,8 +274,10 @@ class ViewerProcess:
             except (OSError, ValueError):
                 pass
 
-    def update(self, poses: Poses) -> None:
-        """Hand ``poses`` to the viewer; never blocks on it (a viewer behind gets the newest)."""
+    def update(self, poses: Poses | ViewFrames) -> None:
+        """Hand ``poses`` to the viewer; never blocks on it (a viewer behind gets the newest).
+        A control frame's :class:`~sim.scene.ViewFrames` are shown at their times, spread over
+        the period (:class:`~app.viewer.pacing.PosePacer`, in the viewer process)."""
         blob = pickle.dumps(poses, protocol=pickle.HIGHEST_PROTOCOL)
         with self._lock:
             if self._stopped:
@@ -266,6 +289,10 @@ class ViewerProcess:
                 pass  # rung already and not yet answered: it will read the newest batch
             except OSError as exc:  # the viewer died: the caller counts it and starts another
                 raise ViewerProcessError(f"the viewer process is gone ({exc})") from None
+
+    def update_frames(self, frames: ViewFrames) -> None:
+        """Hand a control frame's batches to the viewer (see :meth:`update`)."""
+        self.update(frames)
 
     def set_goal(self, goal: str | None) -> None:
         """Mark ``goal`` (see :meth:`~app.viewer.scene.SceneView.set_goal`)."""
@@ -290,6 +317,12 @@ class ViewerProcess:
     def clients(self) -> int:
         """Browsers connected to the viewer (as of its last counter refresh)."""
         return int(self._counters[1])
+
+    @property
+    def skipped(self) -> int:
+        """Pose batches of control frames never shown: a newer one was already due (the
+        viewer was behind) or the next frame came first."""
+        return int(self._counters[3])
 
     @property
     def failures(self) -> int:

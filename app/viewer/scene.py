@@ -16,6 +16,10 @@ the setters' messages without their orientation solve). A scene with a fixed cam
 Panda tasks) is shown from :class:`~app.viewer.cameras.TableCamera` instead
 (:meth:`SceneView.heading_deg` tells the input map which way "forward" is).
 
+Depth cue (optional, ``depth_cues=True``; the study's ``[view] depth_cues``): a disc on the table
+under the scene's steered point and a line dropping to it (:mod:`app.viewer.depth_cue`), moved
+with the tool body in every batch.
+
 Goal marker (optional): geoms named ``<prefix><goal>`` (the intersection's ``exit:<goal>``) are
 shown in a highlight colour and the other ``<prefix>*`` geoms are hidden; see
 :meth:`SceneView.set_goal`.
@@ -36,6 +40,7 @@ import viser
 
 from app.viewer.camera_moves import move_camera
 from app.viewer.cameras import ChaseCamera, TableCamera, view_heading_deg
+from app.viewer.depth_cue import DepthCue
 from app.viewer.geometry import (
     SceneBuildError,
     all_close,
@@ -106,6 +111,9 @@ class SceneView:
             :meth:`TableCamera.camera <app.viewer.cameras.TableCamera.camera>` instead — the
             whole table in view; ``None`` keeps the scene's own camera.
         ground: add a ground quad under the scene; ``None`` = only if the scene has no plane.
+        depth_cues: draw the depth cue (:mod:`app.viewer.depth_cue`) where the scene has a
+            steered point over a table; off unless asked (the study's ``[view] depth_cues``
+            holds the default).
     """
 
     def __init__(
@@ -119,6 +127,7 @@ class SceneView:
         chase: ChaseCamera | None = None,
         table_camera: TableCamera | None = TableCamera(),
         ground: bool | None = None,
+        depth_cues: bool = False,
     ) -> None:
         if not isinstance(scene, SceneDescription):
             raise TypeError(f"scene must be a SceneDescription, got {type(scene).__name__}")
@@ -152,6 +161,7 @@ class SceneView:
                 self._add_ground()
             for body in scene.bodies:
                 self.bodies[body.name] = self._build_body(body)
+            self.depth_cue = DepthCue.build(server, scene) if depth_cues else None
         if goal is not None:
             self.set_goal(goal)
         self._apply_initial_camera()
@@ -352,8 +362,11 @@ class SceneView:
             self.goal = goal
 
     # --- streaming
-    def update(self, poses: Poses) -> int:
+    def update(self, poses: Poses, share: float = 1.0) -> int:
         """Move every body whose pose changed (one atomic batch); returns how many moved.
+        ``share``: the part of a control period this batch moves the view on by (a frame's
+        intermediate batches: 1/k each), so the chase camera's lag is the same in seconds at
+        any update rate.
 
         Never raises on bad poses: an unknown body, a wrong shape or a non-finite value skips
         that body and is counted in :attr:`rejected`.
@@ -390,8 +403,10 @@ class SceneView:
                 h.frame.wxyz = quat
                 h.last_pos, h.last_quat = pos, quat
                 moved += 1
+                if self.depth_cue is not None and name == self.depth_cue.body:
+                    self.depth_cue.follow(pos, quat)
             if self._camera["mode"] == "chase":
-                self._update_chase()
+                self._update_chase(share)
         self.updates += 1
         return moved
 
@@ -429,7 +444,7 @@ class SceneView:
             return self.chase.target(pos, quat)
         return self._cam
 
-    def _update_chase(self) -> None:
+    def _update_chase(self, share: float = 1.0) -> None:
         h = self.bodies[self._camera["body"]]
         if h.last_pos is None or h.last_quat is None:
             return
@@ -438,7 +453,7 @@ class SceneView:
         if self._cam is None or float(np.linalg.norm(look - self._cam[1])) > jump:
             self._cam = (cam, look)  # first pose, or a reset teleported the body: snap
         else:
-            s = self.chase.smoothing
+            s = self.chase.smoothing ** min(max(share, 0.0), 1.0)  # per control period
             self._cam = (s * self._cam[0] + (1 - s) * cam, s * self._cam[1] + (1 - s) * look)
         for client in self.server.get_clients().values():
             try:

@@ -15,15 +15,21 @@ client build, the same files as in the wheel — stay open.
 
 from __future__ import annotations
 
+import logging
 import os
 import secrets
+import threading
+import time
 from types import TracebackType
 from typing import Any
 
 import viser
 
+from app.viewer.pacing import PosePacer
 from app.viewer.scene import SceneView
-from sim.scene import Poses, SceneDescription
+from sim.scene import Poses, SceneDescription, ViewFrames
+
+log = logging.getLogger(__name__)
 
 VIEWER_SECRET_HEADER = "X-Disco-Viewer-Secret"
 _SECRET = secrets.token_urlsafe(32)  # per process: made at import, never written anywhere
@@ -63,6 +69,9 @@ class LiveViewer:
         self.view = view
         self.pid = os.getpid()  # where it runs: this process
         self._stopped = False
+        self.pacer = PosePacer()
+        self._pace_lock = threading.Condition()
+        self._pace_thread: threading.Thread | None = None
 
     @classmethod
     def start(
@@ -120,9 +129,36 @@ class LiveViewer:
         """False once :meth:`stop` was called."""
         return not self._stopped
 
-    def update(self, poses: Poses) -> int:
+    def update(self, poses: Poses, share: float = 1.0) -> int:
         """See :meth:`SceneView.update`."""
-        return self.view.update(poses)
+        return self.view.update(poses, share)
+
+    def update_frames(self, frames: ViewFrames) -> None:
+        """Show a control frame's batches at their times (:class:`~app.viewer.pacing.PosePacer`)
+        from a thread of this viewer; returns at once."""
+        with self._pace_lock:
+            self.pacer.push(frames)
+            if self._pace_thread is None:
+                self._pace_thread = threading.Thread(
+                    target=self._pace, name="viewer-pacer", daemon=True
+                )
+                self._pace_thread.start()
+            self._pace_lock.notify()
+
+    def _pace(self) -> None:
+        while not self._stopped:
+            with self._pace_lock:
+                due = self.pacer.next_due()
+                wait = None if due is None else due - time.monotonic()
+                if wait is None or wait > 0:
+                    self._pace_lock.wait(timeout=wait)
+                    continue
+            batch = self.pacer.take(time.monotonic())
+            if batch is not None:
+                try:
+                    self.view.update(*batch)
+                except Exception:  # a viewer that fails one batch shows the next
+                    log.exception("viewer: a pose batch failed")
 
     @property
     def has_markers(self) -> bool:
@@ -151,6 +187,8 @@ class LiveViewer:
         """Stop the server (idempotent); connected clients are disconnected."""
         if not self._stopped:
             self._stopped = True
+            with self._pace_lock:
+                self._pace_lock.notify()
             self.server.stop()
 
     def __enter__(self) -> LiveViewer:

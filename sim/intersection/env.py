@@ -7,11 +7,18 @@ that reaches the correct exit, 0.0 otherwise (the task is judged by its outcome)
 ``terminated`` on success, wrong exit or crash; ``truncated`` on timeout. ``info``: ``outcome``
 (label), ``goal``, ``metrics`` (:meth:`sim.outcome.EpisodeMetrics.as_dict`; ``collisions`` is
 None for this task).
+
+The view: with :attr:`IntersectionEnv.display_steps` = k > 1 (a live trial's view),
+:meth:`IntersectionEnv.frame_poses` gives k poses of the car between the last two control frames,
+interpolated for display only (position linearly, heading along the shorter turn); the simulated
+state is never touched.
 """
 
 from __future__ import annotations
 
 from typing import Any
+
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -21,7 +28,7 @@ from sim.outcome import Outcome
 from sim.scene import Poses, SceneDescription
 
 from .geometry import GOALS, RANGE_ANGLES_DEG, RANGE_MAX_M, goal_index
-from .world import ACTION_DIM, OBS_DIM, IntersectionConfig, IntersectionWorld
+from .world import ACTION_DIM, OBS_DIM, IntersectionConfig, IntersectionWorld, car_poses
 
 _GOAL_STREAM = 0x60A1  # spawn key of the goal draw, apart from the start-pose jitter
 
@@ -48,6 +55,10 @@ class IntersectionEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.goal: str = GOALS[0]
         self._started = False
+        self.display_steps = 1
+        """Poses per control frame for a viewer (:meth:`frame_poses`); 1: only the frame's
+        end."""
+        self._before: tuple[float, float, float] | None = None  # the car before the last step
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -62,6 +73,7 @@ class IntersectionEnv(gym.Env):
         self.goal = str(goal)
         obs = self.world.reset([self.goal], seed=[car_seed])
         self._started = True
+        self._before = None
         return self._clip(obs[0]), self._info()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -70,6 +82,8 @@ class IntersectionEnv(gym.Env):
         if self.world.done[0]:
             raise RuntimeError("the episode has ended; call reset")
         a = sanitize_action(action, ACTION_DIM)  # wrong shape: ActionShapeError (a ValueError)
+        w = self.world
+        self._before = (float(w.x[0]), float(w.y[0]), float(w.yaw[0]))
         obs, outcomes, _ = self.world.step(a[None])
         outcome = Outcome(int(outcomes[0]))
         reward = 1.0 if outcome == Outcome.SUCCESS else 0.0
@@ -92,6 +106,23 @@ class IntersectionEnv(gym.Env):
     def poses(self) -> Poses:
         """Current poses of ``road`` and ``car``."""
         return self.world.poses(0)
+
+    def frame_poses(self) -> list[Poses]:
+        """The last frame's :attr:`display_steps` poses, oldest first, the current pose last
+        (the current pose alone for k = 1 or before the first step)."""
+        k = int(self.display_steps)
+        if k <= 1 or self._before is None:
+            return [self.poses()]
+        x0, y0, yaw0 = self._before
+        w = self.world
+        x1, y1, yaw1 = float(w.x[0]), float(w.y[0]), float(w.yaw[0])
+        turn = (yaw1 - yaw0 + math.pi) % (2 * math.pi) - math.pi
+        out = []
+        for i in range(1, k):
+            f = i / k
+            out.append(car_poses(x0 + f * (x1 - x0), y0 + f * (y1 - y0), yaw0 + f * turn))
+        out.append(self.poses())
+        return out
 
     def tracked_position(self) -> np.ndarray:
         """The car's (x, y), for trajectory plots."""

@@ -21,7 +21,10 @@ Control (one call to :meth:`PandaEnv.step` = one 100 ms control frame):
    ``gripper_rate`` per frame at full deflection (positive closes, negative opens, 0 holds); both
    finger position actuators get ``0.04 * (1 - g)`` metres. With an object between the fingers
    the servo squeezes it with up to ~500 N/m × the remaining travel — a real friction grasp.
-5. Physics runs ``substeps`` steps of ``timestep`` (default 50 × 2 ms).
+5. Physics runs ``substeps`` steps of ``timestep`` (default 50 × 2 ms). With
+   :attr:`PandaEnv.display_steps` = k > 1 (a live trial's view), the bodies' poses are also
+   copied after each k-th share of the substeps (:meth:`PandaEnv.frame_poses`): reading them
+   changes nothing in the simulation, so the trajectory is the same bit for bit.
 
 Collisions metric: MuJoCo's contact list is read every ``contact_check_every`` substeps (default
 5, i.e. at 100 Hz; a contact is any pair MuJoCo generated, i.e. closer than the geoms' margin —
@@ -51,7 +54,7 @@ from gymnasium import spaces
 from sim.actions import sanitize_action
 from sim.outcome import EpisodeMetrics, Outcome
 from sim.panda import mjcf
-from sim.scene import Body, Poses, SceneDescription
+from sim.scene import Body, Poses, SceneDescription, ToolPoint
 from sim.tasks import UnknownGoalError
 
 ACTION_DIM = 7
@@ -454,6 +457,10 @@ class PandaEnv(gym.Env[np.ndarray, np.ndarray]):
         self._grip = 0.0
         self._lo = np.asarray(panda.workspace_low, dtype=np.float64)
         self._hi = np.asarray(panda.workspace_high, dtype=np.float64)
+        self.display_steps = 1
+        """Pose batches per control frame for a viewer (:meth:`frame_poses`); 1: only the
+        frame's end."""
+        self._frame_poses: list[Poses] = []
 
     # ----------------------------------------------------------------- subclass hooks
     def _collision_parts(self) -> list[CollisionPart]:
@@ -507,6 +514,7 @@ class PandaEnv(gym.Env[np.ndarray, np.ndarray]):
         self._reset_robot(rng)
         mujoco.mj_forward(self.model, self.data)
         self.collisions.reset()
+        self._frame_poses = []
         self._frame = 0
         self._outcome = Outcome.RUNNING
         self._reached = None
@@ -544,9 +552,20 @@ class PandaEnv(gym.Env[np.ndarray, np.ndarray]):
         chunks = cfg.substeps // cfg.contact_check_every
         q0, dq = self._q_ik_prev, self._q_ik - self._q_ik_prev
         feed = self._servo_lag * dq / cfg.control_dt  # velocity feed-forward of the ramp
+        marks = self._display_marks()
+        done = 0  # substeps run so far in this frame
         for c in range(chunks):
             self.data.ctrl[self._arm_act] = q0 + dq * ((c + 1) / chunks) + feed
-            mujoco.mj_step(self.model, self.data, cfg.contact_check_every)
+            end = done + cfg.contact_check_every
+            while marks and marks[0] <= end:  # a display pose inside this chunk
+                mark = marks.pop(0)
+                if mark > done:
+                    mujoco.mj_step(self.model, self.data, mark - done)
+                    done = mark
+                self._frame_poses.append(self._pose_copy())
+            if end > done:
+                mujoco.mj_step(self.model, self.data, end - done)
+                done = end
             self.collisions.check(self.data)
         self.collisions.end_frame()
         self._frame += 1
@@ -673,7 +692,14 @@ class PandaEnv(gym.Env[np.ndarray, np.ndarray]):
                     continue
                 static = int(m.body_weldid[b]) == 0 and name not in self._moving_static_bodies
                 bodies.append(Body(name=name, geoms=geoms, static=static))
-            self._scene = SceneDescription(task=self.TASK, bodies=bodies, camera=self._camera())
+            site_body = int(m.site_bodyid[self._site])
+            tool = ToolPoint(
+                body=mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, site_body) or "world",
+                offset=tuple(float(x) for x in m.site_pos[self._site]),  # type: ignore[arg-type]
+            )
+            self._scene = SceneDescription(
+                task=self.TASK, bodies=bodies, camera=self._camera(), tool=tool
+            )
             self._pose_ids = [
                 (body.name, 0 if body.name == "world" else self._body_id(body.name))
                 for body in bodies
@@ -692,8 +718,31 @@ class PandaEnv(gym.Env[np.ndarray, np.ndarray]):
     def poses(self) -> Poses:
         """World pose (position, quaternion wxyz) of every body :meth:`scene` lists."""
         self.scene()
+        return self._pose_copy()
+
+    def _pose_copy(self) -> Poses:
         d = self.data
         return {name: (d.xpos[b].copy(), d.xquat[b].copy()) for name, b in self._pose_ids}
+
+    def _display_marks(self) -> list[int]:
+        """The substeps after which this frame's display poses are copied (none for k = 1);
+        starts the frame's list. ``mj_step(m, d, n)`` is n single steps, so splitting a chunk
+        there runs the same arithmetic."""
+        self._frame_poses = []
+        k = int(self.display_steps)
+        if k <= 1:
+            return []
+        self.scene()  # the pose ids
+        n = self.panda.substeps
+        return sorted({max(1, round(n * i / k)) for i in range(1, k + 1)})
+
+    def frame_poses(self) -> list[Poses]:
+        """The last frame's pose batches, oldest first, the frame's end last: the
+        :attr:`display_steps` copies taken during :meth:`step` (as many as there are distinct
+        substep marks), or the current poses alone."""
+        if int(self.display_steps) > 1 and self._frame_poses:
+            return list(self._frame_poses)
+        return [self.poses()]
 
 
 @dataclass

@@ -444,6 +444,7 @@ class Flow:
             control_dt=float(study.task_facts["control_dt"]),
             is_practice=is_practice,
             checkpoint_roots=engine_checkpoint_roots(self.engine),
+            view=cfg.view,
         )
 
     def prepare(self, session_id: int) -> TrialPlan:

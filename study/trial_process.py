@@ -527,9 +527,10 @@ class TrialProcess:
         """Run ``plan`` (the started one, with its trial id) to its end; returns the result.
 
         Frames reach ``on_frame`` with ``info["poses"]`` set to the environment's poses (when it
-        has them) and ``info["view_poses"]`` to the frame's :class:`~sim.scene.ViewFrames`; a hook that raises is counted and does not stop the trial. A child that
-        sends nothing for :data:`ABORT_GRACE_S` after an abort, or runs
-        :data:`RUN_MARGIN_S` past the trial's time limit, is killed (:class:`TrialProcessError`).
+        has them) and ``info["view_poses"]`` to the frame's :class:`~sim.scene.ViewFrames`; a
+        hook that raises is counted and does not stop the trial. A child that sends nothing for
+        :data:`ABORT_GRACE_S` after an abort, or runs :data:`RUN_MARGIN_S` past the trial's time
+        limit, is killed (:class:`TrialProcessError`).
         """
         try:
             self.source.begin(plan, np.zeros(0))

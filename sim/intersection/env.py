@@ -16,9 +16,8 @@ state is never touched.
 
 from __future__ import annotations
 
-from typing import Any
-
 import math
+from typing import Any
 
 import gymnasium as gym
 import numpy as np

@@ -56,7 +56,8 @@ class DepthCue:
             f"{CUE_ROOT}/drop",
             np.zeros((1, 2, 3), dtype=np.float32),
             colors=CUE_RGB,
-            line_width=LINE_WIDTH,
+            thickness=LINE_WIDTH,
+            thickness_units="screen",
             visible=False,
         )
 

@@ -2,18 +2,24 @@
 
 It starts ``disco serve`` as a child process (free loopback ports, a temporary SQLite database
 through ``DISCO_DATABASE_URL``, ``DISCO_ADMIN_PASSWORD`` set), logs in to the admin pages and
-creates an intersection study (one No Copilot trial, no practice, no demographics) and a
+creates a study (``--task``, intersection by default: one No Copilot trial, no practice, no
+demographics, the default ``[view]``) and a
 participant link through the admin forms, then a headless Chromium (Debian's, through
 Playwright; a fake gamepad from an init script overriding ``navigator.getGamepads``) opens the
-link, starts the trial and drives it for ``seconds`` (the pad holds the brake, so the car stops
-and the trial runs to its time limit).
+link, starts the trial and drives it for ``seconds`` (:class:`app.bench_view.BrowserPad`: the
+car brakes, then creeps along its lane, so its view keeps moving and the trial runs to its time
+limit; the arm circles above the table), measured once the view moves steadily.
 
 What it reports (one JSON object), measured between two reads of the admin API
 ``/api/admin/live`` taken ``seconds`` apart once the trial runs:
 
 * ``input_hz``: input messages the server accepted for the session per second;
-* ``scene_updates_per_s``: pose batches pushed to the session's viser view per second (one
-  ``server.atomic()`` batch per control period; a browser is connected to that view);
+* ``scene_updates_per_s``: scene updates *delivered to the browser* per second — websocket
+  messages with a body's pose that the participant page's view received, counted in the
+  browser's page (:class:`app.bench_view.ViewCounter`), with the gaps between them
+  (``scene_update_gap_p50_ms`` / ``_p95_ms`` / ``_max_ms``); ``viewer_batches_applied_per_s``:
+  the same on the server's side, pose batches the session's viewer applied (one
+  ``server.atomic()`` batch each: the study's ``[view] update_hz``);
 * ``control_loop_jitter_p50_ms`` / ``_p99_ms`` / ``_max_ms``: ``|Δt − 100 ms|`` over the trial's
   control periods (:class:`study.runner.TickStats`, recorded by the loop's clock), and
   ``control_loop_late_p99_ms``: how late periods began behind their schedule;
@@ -22,7 +28,8 @@ What it reports (one JSON object), measured between two reads of the admin API
   sum of the processes' proportional set sizes; ``serve_rss_hwm_sum_mb``: the sum of each
   process's own peak (``VmHWM``), which counts the libraries they share once per process;
 * ``control_loop``: where the loop ran (``process`` / ``thread``), its pid and scheduling;
-* ``targets`` / ``meets_targets`` (input ≥ 60 Hz, jitter p99 ≤ 2 ms, RSS ≤ 1 GB) and the settings;
+* ``targets`` / ``meets_targets`` (input ≥ 60 Hz, scene updates ≥ 30/s, jitter p99 ≤ 2 ms,
+  RSS ≤ 1 GB) and the settings (``--task``: the study's task, intersection by default);
 * with ``--training-job yield|run``: ``training_job``, what a training job started before the
   session did (steps before the trial, steps and paused time during the measurement;
   :mod:`app.bench_training`).
@@ -46,6 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from app.bench_view import FAKE_GAMEPAD, BrowserPad, ViewCounter
 from core.settings import env_name, get_settings
 
 CHROMIUM_ENV = env_name("test_chromium")  # the variable the browser tests read
@@ -58,22 +66,15 @@ CHROMIUM_ARGS = (
     "--disable-sync",
 )
 VIEWPORT = {"width": 1100, "height": 650}
-TARGETS = {"input_hz": 60.0, "control_loop_jitter_p99_ms": 2.0, "serve_peak_rss_mb": 1024.0}
+TARGETS = {
+    "input_hz": 60.0,
+    "scene_updates_per_s": 30.0,
+    "control_loop_jitter_p99_ms": 2.0,
+    "serve_peak_rss_mb": 1024.0,
+}
+BENCH_TASKS = ("intersection", "block-choice", "drawers")
 MAX_SECONDS = 3000.0
 WAIT_S = 180.0  # start-up bounds on a busy 2-core machine (imports, software WebGL)
-
-# A standard-mapping gamepad: brake held (right stick down), the left stick sweeping a little.
-FAKE_GAMEPAD = """
-(() => {
-  const t0 = performance.now();
-  navigator.getGamepads = () => {
-    const t = (performance.now() - t0) / 1000;
-    const buttons = Array.from({ length: 17 }, () => ({ pressed: false, value: 0 }));
-    return [{ id: "bench pad (STANDARD GAMEPAD)", index: 0, connected: true, mapping: "standard",
-              timestamp: performance.now(), axes: [0.1 * Math.sin(t), 0, 0, 0.8], buttons }];
-  };
-})();
-"""
 
 
 class BenchError(ValueError):
@@ -229,12 +230,20 @@ def summarize(
     settings: dict[str, Any],
     viewer_clients: int | None = None,
     memory: PeakMemory | None = None,
+    delivered: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The benchmark's JSON object from two samples, the last live-row ``run`` and the peak."""
+    """The benchmark's JSON object from two samples, the last live-row ``run``, the peak and
+    what the browser's view received over the same window (``delivered``:
+    :meth:`app.bench_view.ViewCounter.window`; None: not counted)."""
     ticks = run.get("ticks") or {}
+    seen = delivered or {}
     out: dict[str, Any] = {
         "input_hz": _rate(first, last, "input_received"),
-        "scene_updates_per_s": _rate(first, last, "viewer_updates"),
+        "scene_updates_per_s": seen.get("scene_updates_per_s"),
+        "scene_update_gap_p50_ms": seen.get("scene_update_gap_p50_ms"),
+        "scene_update_gap_p95_ms": seen.get("scene_update_gap_p95_ms"),
+        "scene_update_gap_max_ms": seen.get("scene_update_gap_max_ms"),
+        "viewer_batches_applied_per_s": _rate(first, last, "viewer_updates"),
         "control_loop_hz": _rate(first, last, "frames"),
         "control_loop_jitter_p50_ms": ticks.get("jitter_p50_ms"),
         "control_loop_jitter_p99_ms": ticks.get("jitter_p99_ms"),
@@ -251,12 +260,15 @@ def summarize(
     }
     out["targets"] = {
         "input_hz": f">= {TARGETS['input_hz']:g}",
+        "scene_updates_per_s": f">= {TARGETS['scene_updates_per_s']:g}",
         "control_loop_jitter_p99_ms": f"<= {TARGETS['control_loop_jitter_p99_ms']:g}",
         "serve_peak_rss_mb": f"<= {TARGETS['serve_peak_rss_mb']:g}",
     }
     jitter = out["control_loop_jitter_p99_ms"]
+    scene = out["scene_updates_per_s"]
     out["meets_targets"] = {
         "input_hz": out["input_hz"] >= TARGETS["input_hz"],
+        "scene_updates_per_s": scene is not None and scene >= TARGETS["scene_updates_per_s"],
         "control_loop_jitter_p99_ms": jitter is not None
         and jitter <= TARGETS["control_loop_jitter_p99_ms"],
         "serve_peak_rss_mb": peak_mb <= TARGETS["serve_peak_rss_mb"],
@@ -274,8 +286,8 @@ def free_port() -> int:
 
 
 #: The trial's condition per ``--copilot``. DiSCo plans at its task defaults (a plan every
-#: frame) but blends with β = 1 — the executed action is the pad's — so the braked car waits out
-#: the measurement instead of being driven into a crash. State-Based has no β in a study (the
+#: frame) but blends with β = 1 — the executed action is the pad's — so the creeping car waits
+#: out the measurement instead of being driven into a crash. State-Based has no β in a study (the
 #: paper's): it drives, and the trial may end before ``seconds`` (``measured_s`` says so).
 BENCH_CONDITIONS = {
     "none": 'label = "No Copilot"\ncopilot = "none"\n',
@@ -284,13 +296,15 @@ BENCH_CONDITIONS = {
 }
 
 
-def study_toml(time_limit_s: float, copilot: str = "none") -> str:
-    """The benchmark's study: intersection, one trial of ``copilot`` (:data:`BENCH_CONDITIONS`),
-    no practice or demographics."""
+def study_toml(time_limit_s: float, copilot: str = "none", task: str = "intersection") -> str:
+    """The benchmark's study: ``task`` (:data:`BENCH_TASKS`), one trial of ``copilot``
+    (:data:`BENCH_CONDITIONS`), no practice or demographics, the default ``[view]``."""
     if copilot not in BENCH_CONDITIONS:
         raise BenchError(f"--copilot must be one of {sorted(BENCH_CONDITIONS)}, got {copilot!r}")
+    if task not in BENCH_TASKS:
+        raise BenchError(f"--task must be one of {', '.join(BENCH_TASKS)}, got {task!r}")
     return (
-        'task = "intersection"\n'
+        f'task = "{task}"\n'
         'name = "disco bench web"\n'
         "trials_per_condition = 1\n"
         f"time_limit_s = {time_limit_s:g}\n"
@@ -393,11 +407,16 @@ def admin_login(client: Any, password: str) -> str:
 
 
 def create_links(
-    client: Any, csrf: str, time_limit_s: float, copilot: str = "none", n: int = 1
+    client: Any,
+    csrf: str,
+    time_limit_s: float,
+    copilot: str = "none",
+    n: int = 1,
+    task: str = "intersection",
 ) -> tuple[int, dict[str, str]]:
     """Create the study and ``n`` participants through the admin forms: (study id,
     {participant code: link}) in the order the links page lists them."""
-    toml = study_toml(time_limit_s, copilot)
+    toml = study_toml(time_limit_s, copilot, task)
     r = client.post("/admin/studies", data={"csrf": csrf, "toml": toml})
     if r.status_code != 303:
         raise BenchError(f"creating the study failed ({r.status_code}): {r.text[:300]}")
@@ -410,10 +429,10 @@ def create_links(
 
 
 def create_link(
-    client: Any, csrf: str, time_limit_s: float, copilot: str = "none"
+    client: Any, csrf: str, time_limit_s: float, copilot: str = "none", task: str = "intersection"
 ) -> tuple[int, str]:
     """Create the study and one participant through the admin forms: (study id, link)."""
-    study_id, links = create_links(client, csrf, time_limit_s, copilot, 1)
+    study_id, links = create_links(client, csrf, time_limit_s, copilot, 1, task)
     return study_id, next(iter(links.values()))
 
 
@@ -447,9 +466,10 @@ def _open_trial(page: Any, link: str) -> None:
 
 
 @contextlib.contextmanager
-def participant_page(link: str) -> Iterator[Any]:
+def participant_page(link: str, view: ViewCounter | None = None) -> Iterator[Any]:
     """A headless Chromium page (the fake gamepad installed) that has opened the participant
-    ``link``, agreed, read the instructions and pressed Start; closed on exit."""
+    ``link``, agreed, read the instructions and pressed Start; closed on exit. ``view`` counts
+    what the page's 3-D view receives from the start."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
@@ -457,6 +477,8 @@ def participant_page(link: str) -> Iterator[Any]:
         try:
             page = browser.new_page(viewport=VIEWPORT)
             page.add_init_script(FAKE_GAMEPAD)
+            if view is not None:
+                view.attach(page)
             _open_trial(page, link)
             yield page
         finally:
@@ -483,6 +505,7 @@ def bench_web(
     loop_process: bool = True,
     loop_priority: int | None = None,
     training_job: str = "none",
+    task: str = "intersection",
 ) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); returns the JSON object. ``copilot``: the
     trial's condition; ``loop_process``: ``disco serve --loop-process`` or not;
@@ -490,14 +513,15 @@ def bench_web(
     ``training_job``: ``none``, or a training job on a scripted-expert set started before the
     session — ``yield`` (it pauses while the trial is live: the server's default) or ``run``
     (``--no-training-pause``: it trains through the trial at idle priority) — whose steps and
-    paused time are reported beside the loop's jitter (``training_job``)."""
+    paused time are reported beside the loop's jitter (``training_job``); ``task``: the
+    study's task (:data:`BENCH_TASKS`)."""
     from app.bench_training import TRAINING_MODES
 
     if not (0 < seconds <= MAX_SECONDS):
         raise BenchError(f"--seconds must be in (0, {MAX_SECONDS:g}], got {seconds:g}")
     if training_job not in TRAINING_MODES:
         raise BenchError(f"--training-job must be one of {', '.join(TRAINING_MODES)}")
-    study_toml(1.0, copilot)  # refuses an unknown copilot before anything starts
+    study_toml(1.0, copilot, task)  # refuses an unknown copilot or task before anything starts
     problems = browser_problems()
     if problems:
         raise BenchError("; ".join(problems))
@@ -507,7 +531,7 @@ def bench_web(
         if progress:
             print(msg, file=sys.stderr, flush=True)
 
-    time_limit_s = float(seconds) + 15.0  # the car waits braked until the measurement is over
+    time_limit_s = float(seconds) + 20.0  # the car settles to its creep, then outlasts the window
     job: dict[str, Any] | None = None
     with tempfile.TemporaryDirectory(prefix="disco-bench-web-") as tmp:
         set_id = None
@@ -537,7 +561,7 @@ def bench_web(
                 say(f"starting disco serve on ports {serve.port} / {serve.view_port} ...")
                 serve.wait_ready(client)
                 csrf = admin_login(client, serve.password)
-                study_id, link = create_link(client, csrf, time_limit_s, copilot)
+                study_id, link = create_link(client, csrf, time_limit_s, copilot, task)
                 job_id = before = job_first = None
                 if set_id is not None:
                     from app.bench_training import start_web_job, web_job
@@ -547,8 +571,13 @@ def bench_web(
                     _poll("the training job trains", lambda: web_job(client, job_id)["step"] >= 10)
                     before = web_job(client, job_id)
                 say("browser: consent, instructions, start ...")
-                with participant_page(link):
+                view = ViewCounter()
+                with participant_page(link, view) as page:
                     row = _wait_running(client, study_id, min_frames=10)
+                    started = time.monotonic() - row["run"]["frames"] * 0.1
+                    pad = BrowserPad(task, view, started)
+                    pad.drive(page, until=started + pad.settle_s)
+                    row = live_row(client, study_id) or row
                     first = sample_from_row(row, time.monotonic())
                     if job_id is not None:
                         job_first = web_job(client, job_id)
@@ -556,7 +585,7 @@ def bench_web(
                     say(f"measuring for {seconds:g} s ...")
                     end = first.t + seconds
                     while time.monotonic() < end:
-                        time.sleep(min(1.0, max(0.0, end - time.monotonic())))
+                        pad.drive(page, until=min(end, time.monotonic() + 1.0))
                         row = live_row(client, study_id) or {}
                         if (row.get("run") or {}).get("phase") != "running":
                             break
@@ -564,6 +593,8 @@ def bench_web(
                         run, clients = row["run"], row.get("viewer_clients")
                     if last.t <= first.t:
                         raise BenchError("the trial ended before a second sample")
+                    pad.drive(page, until=time.monotonic() + 0.2)  # events still on their way
+                    delivered = view.window(first.t, last.t)
                     memory.sample()
                     if job_id is not None:
                         from app.bench_training import web_job, web_job_report
@@ -575,7 +606,7 @@ def bench_web(
             serve.stop()
     settings = {
         "seconds": float(seconds),
-        "task": "intersection",
+        "task": task,
         "copilot": copilot,
         "loop_process": loop_process,
         "loop_priority": loop_priority,
@@ -592,8 +623,17 @@ def bench_web(
         "training_job": training_job,
     }
     out = summarize(
-        first, last, run, memory.peak_mb, settings, viewer_clients=clients, memory=memory
+        first,
+        last,
+        run,
+        memory.peak_mb,
+        settings,
+        viewer_clients=clients,
+        memory=memory,
+        delivered=delivered,
     )
+    out["view_sockets"] = view.sockets
+    out["view_decode_errors"] = view.decode_errors
     if job is not None:
         out["training_job"] = job
     return out

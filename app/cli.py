@@ -565,6 +565,12 @@ def bench_web(
             "(serve --no-training-pause); one browser participant only"
         ),
     ] = "none",
+    task: Annotated[
+        str,
+        typer.Option(
+            help="the study's task (one browser participant): intersection | block-choice | drawers"
+        ),
+    ] = "intersection",
 ) -> None:
     """The study app under live sessions: input Hz, scene updates/s, loop jitter, memory, CPU."""
     with_browser = participants == 1 if browser is None else browser
@@ -580,8 +586,11 @@ def bench_web(
             loop_process=loop_process,
             loop_priority=loop_priority,
             training_job=training_job,
+            task=task,
         )
     else:
+        if task != "intersection":
+            raise CliError("--task runs with one browser participant (--participants 1)")
         from app.bench_load import bench_load
 
         out = bench_load(

@@ -258,7 +258,7 @@ class ViewConfig(BaseModel):
     """The arm's tasks: mark the point under the gripper on the table (a dark disc at the
     table's height, following the gripper's x and y) and a line dropping from the gripper to
     it, so its height above the table can be judged. The intersection has no such cue."""
-    update_hz: float = Field(default=30.0, ge=10.0, le=60.0)
+    update_hz: float = Field(default=40.0, ge=10.0, le=60.0)
     """How often the view moves, per second: each 10 Hz control frame sends
     ``round(update_hz × 0.1 s)`` pose batches (the arm's intermediate physics states, the car's
     pose interpolated between frames), shown spread over the period; 10 shows only each

@@ -30,6 +30,9 @@ from study.runner import TickStats, WallClock
 KEYS = {
     "input_hz",
     "scene_updates_per_s",
+    "scene_update_gap_p50_ms",
+    "scene_update_gap_p95_ms",
+    "viewer_batches_applied_per_s",
     "control_loop_hz",
     "control_loop_jitter_p50_ms",
     "control_loop_jitter_p99_ms",
@@ -76,17 +79,23 @@ def test_summarize_gives_rates_targets_and_settings() -> None:
     assert first == Sample(t=10.0, input_received=100, viewer_updates=7, frames=12)
     last = Sample(t=12.0, input_received=300, viewer_updates=27, frames=32)
     run = {"ticks": {"n": 32, "jitter_p50_ms": 0.1, "jitter_p99_ms": 1.5, "jitter_max_ms": 3.0}}
-    out = summarize(first, last, run, 512.0, {"seconds": 2.0}, viewer_clients=1)
+    seen = {"scene_updates_per_s": 31.5, "scene_update_gap_p50_ms": 33.0}
+    out = summarize(first, last, run, 512.0, {"seconds": 2.0}, viewer_clients=1, delivered=seen)
     assert KEYS <= set(out)
-    assert out["input_hz"] == 100.0 and out["scene_updates_per_s"] == 10.0
+    assert out["input_hz"] == 100.0 and out["viewer_batches_applied_per_s"] == 10.0
+    assert out["scene_updates_per_s"] == 31.5 and out["scene_update_gap_p50_ms"] == 33.0
     assert out["control_loop_hz"] == 10.0 and out["measured_s"] == 2.0
     assert out["meets_targets"] == {
         "input_hz": True,
+        "scene_updates_per_s": True,
         "control_loop_jitter_p99_ms": True,
         "serve_peak_rss_mb": True,
     }
     slow = summarize(first, Sample(12.0, 150, 9, 20), {"ticks": {}}, 2048.0, {})
     assert not any(slow["meets_targets"].values())
+    assert slow["scene_updates_per_s"] is None  # the browser's count is missing: not met
+    ten = summarize(first, last, run, 512.0, {}, delivered={"scene_updates_per_s": 10.0})
+    assert not ten["meets_targets"]["scene_updates_per_s"]
     assert set(slow["targets"]) == set(TARGETS)
     json.dumps(out)
     with pytest.raises(ValueError):
@@ -105,6 +114,10 @@ def test_the_bench_study_is_a_valid_intersection_study() -> None:
             assert cfg.conditions[0].beta == 1.0  # plans run, the braking pad is what executes
     with pytest.raises(BenchError, match="--copilot"):
         study_toml(35.0, "autopilot")
+    arm = StudyConfig.parse(tomllib.loads(study_toml(35.0, "none", "drawers")))
+    assert arm.task == "drawers" and arm.view.update_hz >= TARGETS["scene_updates_per_s"]
+    with pytest.raises(BenchError, match="--task"):
+        study_toml(35.0, "none", "juggling")
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
@@ -142,6 +155,7 @@ def test_disco_bench_web_end_to_end(needs_browser: None) -> None:
     print({k: out[k] for k in sorted(KEYS - {"settings", "targets"})})
     assert KEYS <= set(out)
     assert out["input_hz"] > 0 and out["scene_updates_per_s"] > 0
+    assert out["viewer_batches_applied_per_s"] > 0 and out["view_decode_errors"] == 0
     assert out["control_loop_hz"] > 0 and out["serve_peak_rss_mb"] > 0
     assert out["viewer_clients"] >= 1, "the browser's viewer was connected"
     assert out["settings"]["seconds"] == 3.0
@@ -301,3 +315,31 @@ def test_a_browser_participant_beside_protocol_ones_is_measured_for_the_whole_wi
     assert sorted(s["client"] for s in out["sessions"]) == ["chromium", "protocol"]
     assert out["live_sessions"] == 2
     assert out["measured_s"] >= seconds - 0.5
+
+
+def test_the_view_counter_counts_pose_messages_of_the_bodies_only() -> None:
+    """What the browser's view receives, decoded as viser's wire format (the real encoder):
+    a message with a body's pose counts, a camera move or the depth cue alone does not."""
+    import msgspec
+    import zstandard
+
+    from app.bench_view import ViewCounter
+
+    def wire(*messages: dict) -> bytes:
+        inner = msgspec.msgpack.encode({"messages": list(messages), "timestampSec": 0.0})
+        packed = zstandard.ZstdCompressor(level=1).compress(inner)
+        return len(inner).to_bytes(8, "little") + len(packed).to_bytes(8, "little") + packed
+
+    car = {"type": "SetPositionMessage", "name": "/disco/car", "position": [1.0, 2.0, 0.0]}
+    cue = {"type": "SetPositionMessage", "name": "/disco_cue/disc", "position": [0, 0, 0]}
+    cam = {"type": "SetCameraPositionMessage", "position": [0, 0, 5]}
+    counter = ViewCounter()
+    for payload in (wire(car, cam), wire(cue), wire(cam), "ack", b"short", wire(car)):
+        counter._on_frame(payload)
+    assert len(counter.times) == 2 and counter.decode_errors == 1 and counter.messages == 5
+    assert counter.car_track[-1][1:] == (1.0, 2.0)
+    t0, t1 = counter.times[0] - 0.5, counter.times[-1] + 0.5
+    w = counter.window(t0, t1)
+    assert w["scene_updates"] == 2 and w["scene_updates_per_s"] == round(2 / (t1 - t0), 2)
+    with pytest.raises(ValueError):
+        counter.window(t1, t0)

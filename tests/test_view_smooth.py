@@ -32,7 +32,7 @@ from study.runner import (
     run_trial,
 )
 
-SMOOTH = ViewConfig()  # the study's default: 30 Hz
+SMOOTH = ViewConfig()  # the study's default
 STEPS = SMOOTH.display_steps(0.1)
 
 

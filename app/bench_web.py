@@ -48,6 +48,7 @@ import sys
 import tempfile
 import threading
 import time
+import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +56,8 @@ from typing import Any
 
 from app.bench_view import FAKE_GAMEPAD, BrowserPad, ViewCounter
 from core.settings import env_name, get_settings
+from study.config import StudyConfig
+from study.errors import StudyConfigError
 
 CHROMIUM_ENV = env_name("test_chromium")  # the variable the browser tests read
 CHROMIUM_ARGS = (
@@ -296,9 +299,15 @@ BENCH_CONDITIONS = {
 }
 
 
-def study_toml(time_limit_s: float, copilot: str = "none", task: str = "intersection") -> str:
+def study_toml(
+    time_limit_s: float,
+    copilot: str = "none",
+    task: str = "intersection",
+    update_hz: float | None = None,
+) -> str:
     """The benchmark's study: ``task`` (:data:`BENCH_TASKS`), one trial of ``copilot``
-    (:data:`BENCH_CONDITIONS`), no practice or demographics, the default ``[view]``."""
+    (:data:`BENCH_CONDITIONS`), no practice or demographics, the ``[view]`` at its defaults
+    or at ``update_hz``."""
     if copilot not in BENCH_CONDITIONS:
         raise BenchError(f"--copilot must be one of {sorted(BENCH_CONDITIONS)}, got {copilot!r}")
     if task not in BENCH_TASKS:
@@ -311,7 +320,9 @@ def study_toml(time_limit_s: float, copilot: str = "none", task: str = "intersec
         "demographics = []\n"
         "[practice]\nduration_s = 0\n"
         '[corruption]\nkind = "none"\n'
-        "[[conditions]]\n" + BENCH_CONDITIONS[copilot]
+        + ("" if update_hz is None else f"[view]\nupdate_hz = {update_hz:g}\n")
+        + "[[conditions]]\n"
+        + BENCH_CONDITIONS[copilot]
     )
 
 
@@ -413,10 +424,11 @@ def create_links(
     copilot: str = "none",
     n: int = 1,
     task: str = "intersection",
+    update_hz: float | None = None,
 ) -> tuple[int, dict[str, str]]:
     """Create the study and ``n`` participants through the admin forms: (study id,
     {participant code: link}) in the order the links page lists them."""
-    toml = study_toml(time_limit_s, copilot, task)
+    toml = study_toml(time_limit_s, copilot, task, update_hz)
     r = client.post("/admin/studies", data={"csrf": csrf, "toml": toml})
     if r.status_code != 303:
         raise BenchError(f"creating the study failed ({r.status_code}): {r.text[:300]}")
@@ -429,10 +441,15 @@ def create_links(
 
 
 def create_link(
-    client: Any, csrf: str, time_limit_s: float, copilot: str = "none", task: str = "intersection"
+    client: Any,
+    csrf: str,
+    time_limit_s: float,
+    copilot: str = "none",
+    task: str = "intersection",
+    update_hz: float | None = None,
 ) -> tuple[int, str]:
     """Create the study and one participant through the admin forms: (study id, link)."""
-    study_id, links = create_links(client, csrf, time_limit_s, copilot, 1, task)
+    study_id, links = create_links(client, csrf, time_limit_s, copilot, 1, task, update_hz)
     return study_id, next(iter(links.values()))
 
 
@@ -506,6 +523,7 @@ def bench_web(
     loop_priority: int | None = None,
     training_job: str = "none",
     task: str = "intersection",
+    update_hz: float | None = None,
 ) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); returns the JSON object. ``copilot``: the
     trial's condition; ``loop_process``: ``disco serve --loop-process`` or not;
@@ -514,14 +532,18 @@ def bench_web(
     session — ``yield`` (it pauses while the trial is live: the server's default) or ``run``
     (``--no-training-pause``: it trains through the trial at idle priority) — whose steps and
     paused time are reported beside the loop's jitter (``training_job``); ``task``: the
-    study's task (:data:`BENCH_TASKS`)."""
+    study's task (:data:`BENCH_TASKS`); ``update_hz``: its ``[view] update_hz`` (None: the
+    default)."""
     from app.bench_training import TRAINING_MODES
 
     if not (0 < seconds <= MAX_SECONDS):
         raise BenchError(f"--seconds must be in (0, {MAX_SECONDS:g}], got {seconds:g}")
     if training_job not in TRAINING_MODES:
         raise BenchError(f"--training-job must be one of {', '.join(TRAINING_MODES)}")
-    study_toml(1.0, copilot, task)  # refuses an unknown copilot or task before anything starts
+    try:  # refuses an unknown copilot, task or rate before anything starts
+        study = StudyConfig.parse(tomllib.loads(study_toml(1.0, copilot, task, update_hz)))
+    except StudyConfigError as exc:
+        raise BenchError(f"--update-hz: {exc}") from None
     problems = browser_problems()
     if problems:
         raise BenchError("; ".join(problems))
@@ -561,7 +583,7 @@ def bench_web(
                 say(f"starting disco serve on ports {serve.port} / {serve.view_port} ...")
                 serve.wait_ready(client)
                 csrf = admin_login(client, serve.password)
-                study_id, link = create_link(client, csrf, time_limit_s, copilot, task)
+                study_id, link = create_link(client, csrf, time_limit_s, copilot, task, update_hz)
                 job_id = before = job_first = None
                 if set_id is not None:
                     from app.bench_training import start_web_job, web_job
@@ -607,6 +629,7 @@ def bench_web(
     settings = {
         "seconds": float(seconds),
         "task": task,
+        "view_update_hz": study.view.update_hz,
         "copilot": copilot,
         "loop_process": loop_process,
         "loop_priority": loop_priority,

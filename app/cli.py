@@ -571,6 +571,12 @@ def bench_web(
             help="the study's task (one browser participant): intersection | block-choice | drawers"
         ),
     ] = "intersection",
+    update_hz: Annotated[
+        float | None,
+        typer.Option(
+            help="the study's [view] update_hz (one browser participant; default: the config's)"
+        ),
+    ] = None,
 ) -> None:
     """The study app under live sessions: input Hz, scene updates/s, loop jitter, memory, CPU."""
     with_browser = participants == 1 if browser is None else browser
@@ -587,10 +593,11 @@ def bench_web(
             loop_priority=loop_priority,
             training_job=training_job,
             task=task,
+            update_hz=update_hz,
         )
     else:
-        if task != "intersection":
-            raise CliError("--task runs with one browser participant (--participants 1)")
+        if task != "intersection" or update_hz is not None:
+            raise CliError("--task and --update-hz run with one browser participant")
         from app.bench_load import bench_load
 
         out = bench_load(

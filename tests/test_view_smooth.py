@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import viser
 
-from app.viewer.depth_cue import CUE_ROOT
+from app.viewer.depth_cue import CUE_ROOT, LIFT
+from app.viewer.geometry import quat_rotate
 from app.viewer.pacing import PosePacer, frame_view
 from app.viewer.scene import SceneView
 from sim.scene import ViewFrames, frame_poses
@@ -222,13 +223,38 @@ def test_the_depth_cue_follows_the_gripper_over_the_table(
         ee = env.tracked_position()
         x, y, z = cue.disc.position
         assert (x, y) == pytest.approx((ee[0], ee[1]), abs=1e-5)
-        assert z == pytest.approx(cue.z) and z < ee[2]
+        assert z == pytest.approx(cue.surface_z + LIFT) and cue.surface_z < ee[2]
         top, foot = np.asarray(cue.line.points)[0]
         assert top == pytest.approx(ee, abs=1e-5) and foot == pytest.approx((x, y, z), abs=1e-6)
     assert cue.disc.visible and cue.line.visible
     obs_before = env._obs().copy()
     view.update(env.poses())
     assert np.array_equal(env._obs(), obs_before)  # the cue is the viewer's alone
+    cue.disc.remove()
+    cue.line.remove()
+
+
+def test_the_depth_cue_lands_on_the_block_under_the_gripper(server: viser.ViserServer) -> None:
+    env = make_env("block-choice")
+    env.reset(seed=5)
+    scene = env.scene()
+    view = SceneView(server, scene, depth_cues=True)
+    cue = view.depth_cue
+    assert cue is not None
+    poses = env.poses()
+    block = next(g for b in scene.bodies if b.name == "red_block" for g in b.geoms)
+    centre = poses["red_block"][0]
+    top = float(centre[2] + block.size[2])
+    tool_pos, tool_quat = poses[cue.body]
+    for height, expected in ((0.05, top), (-0.5 * block.size[2], cue.table_z)):
+        # the tool body posed (in the view only) so the tool point is over the block's centre
+        point = np.array([centre[0], centre[1], top + height])
+        moved = {**poses, cue.body: (point - quat_rotate(tool_quat, cue.offset), tool_quat)}
+        view.update(moved)
+        assert cue.surface_z == pytest.approx(expected)  # inside the block: the table below
+        assert np.asarray(cue.disc.position) == pytest.approx((*point[:2], expected + LIFT))
+    view.update({**poses, cue.body: (tool_pos, tool_quat)})
+    assert cue.surface_z == pytest.approx(cue.table_z)  # beside the blocks: the table
     cue.disc.remove()
     cue.line.remove()
 

@@ -16,9 +16,9 @@ the setters' messages without their orientation solve). A scene with a fixed cam
 Panda tasks) is shown from :class:`~app.viewer.cameras.TableCamera` instead
 (:meth:`SceneView.heading_deg` tells the input map which way "forward" is).
 
-Depth cue (optional, ``depth_cues=True``; the study's ``[view] depth_cues``): a disc on the table
+Depth cue (optional, ``depth_cues=True``; the study's ``[view] depth_cues``): a disc on the surface
 under the scene's steered point and a line dropping to it (:mod:`app.viewer.depth_cue`), moved
-with the tool body in every batch.
+in every batch that moved a body.
 
 Goal marker (optional): geoms named ``<prefix><goal>`` (the intersection's ``exit:<goal>``) are
 shown in a highlight colour and the other ``<prefix>*`` geoms are hidden; see
@@ -403,12 +403,23 @@ class SceneView:
                 h.frame.wxyz = quat
                 h.last_pos, h.last_quat = pos, quat
                 moved += 1
-                if self.depth_cue is not None and name == self.depth_cue.body:
-                    self.depth_cue.follow(pos, quat)
+            if moved and self.depth_cue is not None:
+                self._follow_cue(self.depth_cue)
             if self._camera["mode"] == "chase":
                 self._update_chase(share)
         self.updates += 1
         return moved
+
+    def _follow_cue(self, cue: DepthCue) -> None:
+        tool = self.bodies.get(cue.body)
+        if tool is None or tool.last_pos is None or tool.last_quat is None:
+            return
+        poses = {
+            h.name: (h.last_pos, h.last_quat)
+            for h in self.bodies.values()
+            if h.last_pos is not None and h.last_quat is not None
+        }
+        cue.follow(tool.last_pos, tool.last_quat, poses)
 
     @staticmethod
     def _check_pose(pose: Any) -> tuple[np.ndarray, np.ndarray] | None:

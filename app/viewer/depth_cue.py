@@ -4,7 +4,8 @@ From one fixed camera a participant cannot tell how high the gripper is, nor how
 block or a drawer. :class:`DepthCue` draws, in the viewer only (the simulation and its
 observations never see it), a dark disc on the first surface straight under the scene's
 steered point (:class:`~sim.scene.ToolPoint`: the end effector between the fingers) and a thin
-line dropping from that point to the disc: the disc says where in x and y the gripper is (on
+line dropping from that point to the disc (a light rim keeps the disc visible on a dark
+object): the disc says where in x and y the gripper is (on
 the table, or on the top of the block or the cabinet it is over), the line's length how high
 above it.
 
@@ -33,6 +34,9 @@ DISC_HEIGHT = 0.002
 DISC_OPACITY = 0.7
 LIFT = 0.0015  # above the surface, so the disc is never inside it
 LINE_PX = 3.0  # the drop line's width on screen
+RING_RGB = (240, 240, 235)  # the disc's rim: the disc shows on a dark object too
+RING_PX = 2.0
+RING_SEGMENTS = 32
 UPRIGHT = 0.99  # a box axis this close to vertical makes the box a surface
 
 
@@ -68,6 +72,17 @@ class DepthCue:
             position=(0.0, 0.0, self.table_z + LIFT),
             cast_shadow=False,
             visible=False,  # until the first pose
+        )
+        angle = np.linspace(0.0, 2.0 * np.pi, RING_SEGMENTS + 1)
+        rim = np.column_stack(
+            [DISC_RADIUS * np.cos(angle), DISC_RADIUS * np.sin(angle), np.full_like(angle, LIFT)]
+        )
+        self.ring = sc.add_line_segments(  # a child of the disc: it moves with it
+            f"{CUE_ROOT}/disc/rim",
+            np.stack([rim[:-1], rim[1:]], axis=1).astype(np.float32),
+            colors=RING_RGB,
+            thickness=RING_PX,
+            thickness_units="screen",
         )
         self.line = sc.add_line_segments(
             f"{CUE_ROOT}/drop",

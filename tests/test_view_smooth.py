@@ -127,7 +127,9 @@ def test_the_cars_batches_are_interpolated_between_two_frames() -> None:
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs a fork server")
-@pytest.mark.parametrize(("update_hz", "expected"), [(30.0, STEPS), (10.0, 1)])
+@pytest.mark.parametrize(
+    ("update_hz", "expected"), [(SMOOTH.update_hz, STEPS), (30.0, 3), (10.0, 1)]
+)
 def test_the_live_path_sends_the_studys_batches_with_every_control_frame(
     update_hz: float, expected: int
 ) -> None:
@@ -180,6 +182,8 @@ def test_a_pacer_behind_hands_out_the_newest_due_batch_and_a_new_frame_replaces_
     assert pacer.skipped == 1
     pacer.push(_frames(100.1))  # the third of the last frame was never shown
     assert pacer.skipped == 2 and _x(pacer.take(100.1)) == 0.0
+    pacer.clear()  # a pose shown at once: the rest of the frame never follows it
+    assert pacer.next_due() is None and pacer.take(200.0) is None and pacer.skipped == 4
 
 
 def test_frame_view_takes_the_trial_processs_batches_or_makes_them() -> None:
@@ -215,7 +219,11 @@ def test_the_depth_cue_follows_the_gripper_over_the_table(
     env.reset(seed=3)
     view = SceneView(server, env.scene(), depth_cues=True)
     cue = view.depth_cue
-    assert cue is not None and _cue_nodes(server) == {f"{CUE_ROOT}/disc", f"{CUE_ROOT}/drop"}
+    assert cue is not None and _cue_nodes(server) == {
+        f"{CUE_ROOT}/disc",
+        f"{CUE_ROOT}/disc/rim",
+        f"{CUE_ROOT}/drop",
+    }
     for action in ([1.0, 0.6, -1.0], [-0.5, -1.0, 0.5]):
         for _ in range(4):
             env.step(np.array([*action, 0, 0, 0, 0]))
@@ -290,3 +298,34 @@ def test_the_view_section_round_trips_with_the_study() -> None:
 def test_a_bad_view_section_names_the_field(view: dict[str, Any]) -> None:
     with pytest.raises(StudyConfigError, match=r"view\."):
         StudyConfig.parse({"task": "block-choice", "view": view})
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs a fork server")
+def test_the_viewer_process_paces_a_frames_batches_and_skips_the_overdue() -> None:
+    """Through the real hand-over (the seqlock block and the doorbell): a frame's batches are
+    all applied or counted as skipped; a frame whose time is long past shows its newest batch
+    only."""
+    import time
+
+    from app.viewer.process import ViewerProcess
+
+    env = make_env("intersection")
+    env.display_steps = STEPS
+    env.reset(seed=1, options={"goal": "left"})
+    with ViewerProcess.start(env.scene(), shadows=False) as viewer:
+
+        def settled(total: int) -> tuple[int, int]:
+            deadline = time.monotonic() + 30.0
+            while viewer.updates + viewer.skipped < total and time.monotonic() < deadline:
+                time.sleep(0.05)
+            return viewer.updates, viewer.skipped
+
+        env.step(np.array([0.0, 1.0]))
+        batches = env.frame_poses()
+        viewer.update(ViewFrames(time.monotonic(), 0.2, batches))  # spread over 0.6 s
+        applied, skipped = settled(STEPS)
+        assert applied + skipped == STEPS and applied >= 1
+        env.step(np.array([0.0, 1.0]))
+        viewer.update(ViewFrames(time.monotonic() - 10.0, 0.025, env.frame_poses()))
+        assert settled(2 * STEPS) == (applied + 1, skipped + STEPS - 1)
+        assert viewer.failures == 0

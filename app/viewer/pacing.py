@@ -39,6 +39,12 @@ class PosePacer:
                 for i, poses in enumerate(frames.poses)
             ]
 
+    def clear(self) -> None:
+        """Drop what is left of the last frame (a pose shown at once replaces it)."""
+        with self._lock:
+            self.skipped += len(self._due)
+            self._due = []
+
     def next_due(self) -> float | None:
         """When the next batch is due (None: nothing pending)."""
         with self._lock:

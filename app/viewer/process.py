@@ -133,7 +133,8 @@ def _child(
         batch = pickle.loads(blob)
         if isinstance(batch, ViewFrames):
             pacer.push(batch)  # shown at their times, below
-        else:
+        else:  # a pose to show now (a trial's start): nothing older may follow it
+            pacer.clear()
             viewer.update(batch)
 
     try:

@@ -130,7 +130,8 @@ class LiveViewer:
         return not self._stopped
 
     def update(self, poses: Poses, share: float = 1.0) -> int:
-        """See :meth:`SceneView.update`."""
+        """See :meth:`SceneView.update` (what is left of a paced frame is dropped)."""
+        self.pacer.clear()
         return self.view.update(poses, share)
 
     def update_frames(self, frames: ViewFrames) -> None:

@@ -329,3 +329,24 @@ def test_the_viewer_process_paces_a_frames_batches_and_skips_the_overdue() -> No
         viewer.update(ViewFrames(time.monotonic() - 10.0, 0.025, env.frame_poses()))
         assert settled(2 * STEPS) == (applied + 1, skipped + STEPS - 1)
         assert viewer.failures == 0
+
+
+def test_a_viewer_on_this_processs_threads_paces_a_frame_too() -> None:
+    """Without a fork server the viewer runs here; its pacer thread applies the newest due
+    batch of a frame and skips the overdue ones."""
+    import time
+
+    from app.viewer.server import LiveViewer
+
+    env = make_env("intersection")
+    env.display_steps = STEPS
+    env.reset(seed=1, options={"goal": "left"})
+    env.step(np.array([0.0, 1.0]))
+    with LiveViewer.start(env.scene(), shadows=False) as viewer:
+        before = viewer.updates
+        viewer.update_frames(ViewFrames(time.monotonic() - 10.0, 0.025, env.frame_poses()))
+        deadline = time.monotonic() + 30.0
+        while viewer.updates == before and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert viewer.updates == before + 1 and viewer.pacer.skipped == STEPS - 1
+        assert viewer.view.bodies["car"].last_pos[0] == pytest.approx(float(env.world.x[0]))

@@ -882,6 +882,15 @@ def serve(
         int | None,
         typer.Option(help="port of the 3-D views (default PORT+1; 0 = the same port)"),
     ] = None,
+    public_view_port: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            max=65535,
+            help="the port browsers reach the 3-D views on, where a reverse proxy listens on "
+            "another port than --view-port (docs/deployment.md)",
+        ),
+    ] = None,
     db: DbOption = None,
     demo: Annotated[
         bool, typer.Option(help="create a demo study per task on an empty database")
@@ -942,6 +951,30 @@ def serve(
             "(--no-training-pause: it keeps training at idle priority; for measurements)"
         ),
     ] = True,
+    tls: Annotated[
+        str | None,
+        typer.Option(
+            metavar="self-signed",
+            help="self-signed: HTTPS with a local CA and a certificate for this machine's names "
+            "and addresses, made on first start beside the database (DISCO_TLS_DIR); trust the "
+            "printed CA file on the participant PCs (docs/deployment.md)",
+        ),
+    ] = None,
+    tls_cert: Annotated[
+        Path | None,
+        typer.Option(help="HTTPS with this PEM certificate (chain) on every port; with --tls-key"),
+    ] = None,
+    tls_key: Annotated[
+        Path | None, typer.Option(help="the unencrypted PEM key of --tls-cert")
+    ] = None,
+    tls_regenerate: Annotated[
+        bool,
+        typer.Option(
+            "--tls-regenerate",
+            help="with --tls self-signed: where the server certificate no longer covers this "
+            "machine's names (or has expired), issue a new one from the same CA in its place",
+        ),
+    ] = False,
 ) -> None:
     """Run the study web app: participant pages, admin pages, API, 3-D views (one server
     process; each live trial's control loop in a child process of it)."""
@@ -950,6 +983,8 @@ def serve(
     from app.server import ServerSettings
     from app.server import serve as run_server
 
+    if tls not in (None, "self-signed"):
+        raise CliError(f"--tls takes self-signed (or use --tls-cert/--tls-key), got {tls!r}")
     logging.basicConfig(
         level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
@@ -957,6 +992,7 @@ def serve(
         host=host,
         port=port,
         view_port=view_port,
+        public_view_port=public_view_port,
         database_url=db,
         demo_studies=demo,
         loop_process=loop_process,
@@ -964,6 +1000,10 @@ def serve(
         max_live=max_live,
         training_jobs=training_jobs,
         training_pause=training_pause,
+        tls_self_signed=tls == "self-signed",
+        tls_cert=tls_cert,
+        tls_key=tls_key,
+        tls_regenerate=tls_regenerate,
         **({} if loop_priority is None else {"loop_priority": loop_priority}),
         **({} if slot_idle is None else {"slot_idle_s": slot_idle}),
     )

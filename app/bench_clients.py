@@ -168,6 +168,14 @@ _zstd = zstandard.ZstdDecompressor()
 def viser_messages(data: bytes) -> list[dict[str, Any]]:
     """The messages (dicts with their ``type``) of one server → client websocket message of
     viser (see the module docstring); ``ValueError`` on a malformed one."""
+    messages = viser_payload(data).get("messages", ())
+    return [m for m in messages if isinstance(m, dict)]
+
+
+def viser_payload(data: bytes) -> dict[str, Any]:
+    """The decoded payload of one server → client websocket message of viser: its
+    ``messages`` and ``timestampSec`` (the server's ``time.perf_counter()`` when it was sent);
+    ``ValueError`` on a malformed one."""
     if len(data) < 16:
         raise ValueError(f"a viser message has a 16-byte header, got {len(data)} bytes")
     size = int.from_bytes(data[0:8], "little")
@@ -179,8 +187,7 @@ def viser_messages(data: bytes) -> list[dict[str, Any]]:
         payload = msgspec.msgpack.decode(inner)
     except (zstandard.ZstdError, msgspec.DecodeError) as exc:
         raise ValueError(f"undecodable viser message: {exc}") from exc
-    messages = payload.get("messages", ()) if isinstance(payload, dict) else ()
-    return [m for m in messages if isinstance(m, dict)]
+    return payload if isinstance(payload, dict) else {}
 
 
 def yaw_of(wxyz: Any) -> float:

@@ -4,9 +4,10 @@
 every websocket the page (its view iframe included) opens is watched, and each binary message
 received is decoded as viser's wire format (:func:`app.bench_clients.viser_messages`). A
 message holding a pose of one of the scene's bodies (``SetPositionMessage`` /
-``SetOrientationMessage`` of a ``/disco/…`` node) is one *scene update delivered*, stamped when
+``SetOrientationMessage`` of a ``/disco/…`` node) is one *scene update delivered*, counted when
 the page's event reached this process (Playwright hands events over while the caller waits in a
-Playwright call, so the benchmark waits with ``page.wait_for_timeout``). Camera moves and the
+Playwright call, so the benchmark waits with ``page.wait_for_timeout``) and kept with the time
+viser sent it (the message's own stamp). Camera moves and the
 depth cue's nodes are not counted.
 
 :class:`BrowserPad` is the page's fake gamepad (``window.__discoPad``, read by the init script
@@ -34,7 +35,7 @@ from app.bench_clients import (
     SPEED_WINDOW_S,
     CreepPad,
     _wrap,
-    viser_messages,
+    viser_payload,
     yaw_of,
 )
 
@@ -67,7 +68,8 @@ class ViewCounter:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self.times: list[float] = []
+        self.times: list[float] = []  # when each scene update reached this process
+        self.sent: list[float] = []  # when viser sent it (its server's perf_counter)
         self.sockets = 0
         self.messages = 0  # binary messages received on any of the page's websockets
         self.decode_errors = 0
@@ -88,16 +90,18 @@ class ViewCounter:
             return  # text: the input channel's acks
         self.messages += 1
         try:
-            messages = viser_messages(bytes(payload))
+            decoded = viser_payload(bytes(payload))
         except ValueError:
             self.decode_errors += 1
             return
+        messages = [m for m in decoded.get("messages", ()) if isinstance(m, dict)]
         if any(
             m.get("type") in POSE_MESSAGES and str(m.get("name", "")).startswith(BODY_NODES)
             for m in messages
         ):
             with self._lock:
                 self.times.append(now)
+                self.sent.append(float(decoded.get("timestampSec", float("nan"))))
         for m in messages:
             if m.get("name") != CAR_NODE:
                 continue
@@ -118,20 +122,23 @@ class ViewCounter:
 
     def window(self, t0: float, t1: float) -> dict[str, Any]:
         """Scene updates received in ``[t0, t1]`` (monotonic seconds): ``scene_updates``, their
-        rate ``scene_updates_per_s`` and the gaps between them (``scene_update_gap_p50_ms`` /
-        ``_p95_ms`` / ``_max_ms``)."""
+        rate ``scene_updates_per_s`` and the gaps between the times viser sent them
+        (``scene_update_gap_p50_ms`` / ``_p95_ms`` / ``_max_ms``: how evenly the updates the
+        browser got were spread; the times they reached this process come in Playwright's
+        bursts)."""
         if t1 <= t0:
             raise ValueError(f"the window must end after it starts ({t0} .. {t1})")
         with self._lock:
-            times = np.array([t for t in self.times if t0 <= t <= t1], dtype=np.float64)
-        gaps = np.diff(times) * 1e3
+            kept = [(t, s) for t, s in zip(self.times, self.sent, strict=True) if t0 <= t <= t1]
+        sent = np.array([s for _, s in kept], dtype=np.float64)
+        gaps = np.diff(sent[np.isfinite(sent)]) * 1e3
 
         def pct(q: float) -> float | None:
             return round(float(np.percentile(gaps, q)), 1) if len(gaps) else None
 
         return {
-            "scene_updates": int(len(times)),
-            "scene_updates_per_s": round(len(times) / (t1 - t0), 2),
+            "scene_updates": len(kept),
+            "scene_updates_per_s": round(len(kept) / (t1 - t0), 2),
             "scene_update_gap_p50_ms": pct(50.0),
             "scene_update_gap_p95_ms": pct(95.0),
             "scene_update_gap_max_ms": round(float(gaps.max()), 1) if len(gaps) else None,

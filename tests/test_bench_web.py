@@ -325,8 +325,11 @@ def test_the_view_counter_counts_pose_messages_of_the_bodies_only() -> None:
 
     from app.bench_view import ViewCounter
 
+    stamp = [100.0]
+
     def wire(*messages: dict) -> bytes:
-        inner = msgspec.msgpack.encode({"messages": list(messages), "timestampSec": 0.0})
+        inner = msgspec.msgpack.encode({"messages": list(messages), "timestampSec": stamp[0]})
+        stamp[0] += 0.025
         packed = zstandard.ZstdCompressor(level=1).compress(inner)
         return len(inner).to_bytes(8, "little") + len(packed).to_bytes(8, "little") + packed
 
@@ -341,5 +344,6 @@ def test_the_view_counter_counts_pose_messages_of_the_bodies_only() -> None:
     t0, t1 = counter.times[0] - 0.5, counter.times[-1] + 0.5
     w = counter.window(t0, t1)
     assert w["scene_updates"] == 2 and w["scene_updates_per_s"] == round(2 / (t1 - t0), 2)
+    assert w["scene_update_gap_p50_ms"] == pytest.approx(75.0)  # viser's send stamps
     with pytest.raises(ValueError):
         counter.window(t1, t0)

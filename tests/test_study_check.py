@@ -35,7 +35,7 @@ from study.db import (
 )
 from study.errors import NotAwaitingError
 from study.export import long_table, participant_table, write_table
-from study.models import Event, StudySession, Trial
+from study.models import Event, Study, StudySession, Trial
 from study.runner import ScriptedInput
 from study.session.check import (
     MIN_RTT_SAMPLES,
@@ -350,3 +350,27 @@ def test_migration_0005_adds_the_check_and_the_network_columns(db_url: str) -> N
     assert not set(NETWORK_COLUMNS) & {c["name"] for c in inspect(engine).get_columns("trial")}
     assert upgrade(engine) == head_revision()
     check_database(engine)
+
+
+def test_a_link_participant_failing_the_check_lands_on_the_screenout_url(
+    server: DiscoServer, client: httpx.Client
+) -> None:
+    screen = "https://app.prolific.com/submissions/complete?cc=SCREENED"
+    recruitment = {"open_link": True, "participant_id_param": "PROLIFIC_PID"}
+    cfg = quick_study(
+        check={"enabled": True, "measure_s": 2.0, "on_failure": "screen-out"},
+        demographics=[],
+        recruitment={**recruitment, "screenout_url": screen},
+    )
+    study_id = create_study(server.engine, cfg)
+    with transaction(server.engine) as db:
+        slug = db.get(Study, study_id).open_slug
+    r = client.get(f"/s/{slug}", params={"PROLIFIC_PID": "pid-check-1"}, follow_redirects=False)
+    assert r.status_code == 303, r.text
+    token = r.headers["location"].removeprefix("/p/")
+    client.post(f"/p/{token}/consent", data={"agree": "yes"})
+    assert "Checking your setup" in client.get(f"/p/{token}").text
+    r = _post(client, token, {**GOOD.model_dump(), "secure_context": False})
+    assert r.status_code == 200 and r.json()["screened_out"], r.text
+    end = html.unescape(client.get(f"/p/{token}").text)
+    assert f"url={screen}" in end and f'href="{screen}"' in end

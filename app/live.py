@@ -58,7 +58,7 @@ from sim.tasks import task_spec
 from study.config import ViewConfig
 from study.db import transaction
 from study.errors import CopilotUnavailableError, NotFoundError, StateError, StudyError
-from study.models import Participant, Study, Trial
+from study.models import Participant, Study, StudySession, Trial
 from study.runner import (
     CopilotFrame,
     TickStats,
@@ -787,22 +787,25 @@ class LiveManager:
     def reconcile(self) -> None:
         """Stop the trials in flight here that the database says were aborted meanwhile: by
         the experimenter on another server's admin page, or recovered by another server after
-        this one's lease lapsed. Their results are then discarded, never stored twice."""
-        busy = {
-            live.run.trial_id: live
-            for live in self.sessions()
-            if live.busy and live.run is not None and live.run.trial_id is not None
-        }
+        this one's lease lapsed — or whose session is gone (its participant withdrew and was
+        deleted from another process: ``disco participant delete``, another server's page).
+        Their results are then discarded, never stored twice."""
+        busy = [live for live in self.sessions() if live.busy and live.run is not None]
         if not busy:
             return
+        trials = {live.run.trial_id: live for live in busy if live.run and live.run.trial_id}
         with transaction(self.engine) as db:
-            rows = db.execute(select(Trial.id, Trial.status).where(Trial.id.in_(busy)))
-            aborted = [trial_id for trial_id, status in rows if status == "aborted"]
-        for trial_id in aborted:
-            live = busy[trial_id]
-            if live.control is not None:
-                live.control.abort("aborted elsewhere")
-            self.forget_view(live)
+            sessions = [live.session_id for live in busy]
+            kept = set(db.scalars(select(StudySession.id).where(StudySession.id.in_(sessions))))
+            rows = db.execute(select(Trial.id, Trial.status).where(Trial.id.in_(trials)))
+            aborted = {trial_id for trial_id, status in rows if status == "aborted"}
+        for live in busy:
+            run = live.run
+            gone = live.session_id not in kept
+            if gone or (run is not None and run.trial_id in aborted):
+                if live.control is not None:
+                    live.control.abort("deleted elsewhere" if gone else "aborted elsewhere")
+                self.forget_view(live)
 
     def changed(self, session_id: int) -> None:
         """Something outside changed the session (pause / resume): drop cached steps."""

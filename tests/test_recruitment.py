@@ -60,13 +60,15 @@ PASSWORD = "recruit-test-password"
 WITHDRAWAL_KINDS = ("participant-withdrawn", "participant-deleted")
 
 
-def _config(withdrawal: str = "delete", **recruitment: Any) -> StudyConfig:
+def _config(
+    withdrawal: str = "delete", time_limit_s: float = 30.0, **recruitment: Any
+) -> StudyConfig:
     return StudyConfig.parse(
         {
             "task": "intersection",
             "conditions": [{"label": "A"}],
             "trials_per_condition": 1,
-            "time_limit_s": 30.0,
+            "time_limit_s": time_limit_s,
             "practice": {"duration_s": 0},
             "demographics": [],
             "corruption": {"kind": "none"},
@@ -506,6 +508,42 @@ def test_withdrawing_stops_a_live_trial(client: TestClient, server: DiscoServer)
     assert server.manager.lookup(token) is None  # forgotten: the next request asks the database
     assert "You have withdrawn" in client.get(page).text
     assert _rows(server.engine, study_id)["sessions"] == 0  # deleted, the aborted trial too
+
+
+def test_a_deletion_elsewhere_stops_the_live_trial_here(
+    client: TestClient, server: DiscoServer
+) -> None:
+    """``disco participant delete`` (another process) while the trial runs on this server: the
+    rows are gone, not aborted, and the next lease renewal's reconcile stops the trial (long
+    before its time limit, which is longer than the wait)."""
+    study_id = create_study(server.engine, _config(withdrawal="delete", time_limit_s=600.0))
+    page = _enter(client, _slug(server.engine, study_id), PROLIFIC_PID="live-cli")
+    token = page.removeprefix("/p/")
+    client.post(f"{page}/consent", data={"agree": "yes"})
+    client.post(f"{page}/instructions")
+    live = server.manager.lookup(token)
+    assert live is not None
+    frame = {"t": 0.0, "axes": [0.0, 0.0, 0.0, 1.0], "buttons": [], "device": "gamepad"}
+    with client.websocket_connect(f"/input/{token}") as ws:
+        ws.send_text(json.dumps({**frame, "seq": 0}))
+        assert client.post(f"{page}/api/begin").status_code == 200
+        seq, deadline = 1, time.monotonic() + WAIT_S
+        while time.monotonic() < deadline and not (live.run and live.run.frames >= 3):
+            ws.send_text(json.dumps({**frame, "seq": seq, "t": float(seq)}))
+            seq += 1
+            time.sleep(0.02)
+        assert live.busy
+        withdraw_participant(server.engine, study_id, "live-cli", actor="admin")
+        assert _rows(server.engine, study_id)["sessions"] == 0
+        server.after_renewal()
+        deadline = time.monotonic() + WAIT_S
+        while live.busy and time.monotonic() < deadline:
+            ws.send_text(json.dumps({**frame, "seq": seq, "t": float(seq)}))
+            seq += 1
+            time.sleep(0.02)
+        assert not live.busy, "the deleted participant's trial still runs"
+    assert live.run is not None and live.run.status != "completed"
+    assert _rows(server.engine, study_id)["sessions"] == 0
 
 
 def test_the_experimenter_withdraws_and_deletes_from_the_cli(run_cli: Any, db_url: str) -> None:

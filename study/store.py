@@ -19,7 +19,7 @@ from sim.version import code_version
 from study.config import ConditionConfig, StudyConfig, task_facts
 from study.db import transaction
 from study.errors import NotFoundError, StateError, StudyError
-from study.models import Condition, Event, Participant, Study, StudySession
+from study.models import MAX_ID, Condition, Event, Participant, Study, StudySession
 
 
 def hash_token(token: str) -> str:
@@ -148,7 +148,10 @@ def get_study(db: Session, study_id: int, lock: bool = False) -> Study:
     """The study row; :class:`NotFoundError` if there is none. ``lock``: lock it for the
     transaction (PostgreSQL: ``SELECT ... FOR NO KEY UPDATE``, which still lets other
     transactions insert rows that refer to the study), so writers of the study's participants,
-    sessions and config go one at a time, on PostgreSQL as on SQLite."""
+    sessions and config go one at a time, on PostgreSQL as on SQLite. An id no row can have
+    (the CLI's ``--study 99999999999999999999``) is not found, not a driver error."""
+    if not 0 < study_id <= MAX_ID:
+        raise NotFoundError(f"no study with id {study_id}")
     study = db.get(Study, study_id, with_for_update=STUDY_LOCK if lock else None)
     if study is None:
         raise NotFoundError(f"no study with id {study_id}")

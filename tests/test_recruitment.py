@@ -594,6 +594,9 @@ def test_the_experimenter_withdraws_and_deletes_from_the_cli(run_cli: Any, db_ur
     assert "Traceback" not in err
     code, out, err = run_cli("participant", "withdraw", "--study", "999", "P001", "--db", db_url)
     assert code == 2 and "no study with id 999" in err
+    big = str(2**70)  # no row can have it: a message, not the driver's overflow
+    code, out, err = run_cli("participant", "delete", "--study", big, "P001", "--db", db_url)
+    assert code == 2 and f"no study with id {big}" in err and "Traceback" not in err
     with transaction(engine) as db:
         events = [
             (e.kind, e.actor, e.detail["participant"], e.detail["mode"])

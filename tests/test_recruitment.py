@@ -26,8 +26,15 @@ from sqlalchemy import func, select
 
 from app.server import DiscoServer, ServerSettings, build_server, create_app
 from study.config import StudyConfig
-from study.db import open_database, transaction
-from study.errors import StudyConfigError, StudyFullError
+from study.db import (
+    current_revision,
+    downgrade,
+    head_revision,
+    open_database,
+    transaction,
+    upgrade,
+)
+from study.errors import DatabaseError, StudyConfigError, StudyFullError
 from study.export import long_table, participant_table
 from study.models import (
     Event,
@@ -610,6 +617,26 @@ def test_the_experimenter_withdraws_and_deletes_from_the_cli(run_cli: Any, db_ur
         ("participant-withdrawn", "admin", "P001", "keep"),
         ("participant-deleted", "admin", "P001", "delete"),
     ]
+
+
+def test_migrating_below_0004_refuses_while_withdrawn_data_is_kept(db_url: str) -> None:
+    """The schema before 0004 cannot mark a participant withdrawn: their kept session would be
+    back in exports and analyses, so the downgrade refuses until it is deleted."""
+    engine = open_database(db_url)
+    study_id = create_study(engine, _config(withdrawal="keep"))
+    flow = Flow(engine)
+    for _ in range(2):
+        flow.open_session(add_participant(engine, study_id).participant_id)
+    withdraw_participant(engine, study_id, "P001")
+    with pytest.raises(
+        DatabaseError, match=r"withdrawn participant\(s\).*P001.*participant delete"
+    ):
+        downgrade(engine, "0003")
+    assert current_revision(engine) == head_revision()  # nothing changed
+    assert list(participant_table(engine, study_id)["participant"]) == ["P002"]
+    withdraw_participant(engine, study_id, "P001", mode="delete")
+    assert downgrade(engine, "0003") == "0003"
+    assert upgrade(engine) == head_revision()
 
 
 # ----------------------------------------------------------------------------- a real browser

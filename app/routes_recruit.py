@@ -46,14 +46,13 @@ from study.recruitment import (
     withdraw_participant,
     withdrawal_mode,
 )
+from study.session.check import SCREENED_OUT
+from study.session.flow import CONSENT_DECLINED
 from study.session.views import SessionView
 from study.store import get_study, study_config
 
 REDIRECT_DELAY_S = 5
 """Seconds the end page shows (the completion code) before it redirects by itself."""
-SCREENED_OUT_PREFIX = "screened out:"
-"""The ``end_reason`` prefix of a session the pre-study check ended."""
-CONSENT_DECLINED = "consent declined"
 _SLUG = re.compile(r"^[A-Za-z0-9_-]{1,40}$")
 COOKIE_MAX_AGE_S = 30 * 24 * 3600
 
@@ -79,9 +78,7 @@ def _param(request: Request, name: str) -> str | None:
 def is_screened_out(view: SessionView) -> bool:
     """The session ended by declining consent or by failing the pre-study check."""
     reason = view.end_reason or ""
-    return view.ended_early and (
-        reason == CONSENT_DECLINED or reason.startswith(SCREENED_OUT_PREFIX)
-    )
+    return view.ended_early and (reason == CONSENT_DECLINED or reason.startswith(SCREENED_OUT))
 
 
 def end_page_context(request: Request, view: SessionView) -> dict[str, Any]:

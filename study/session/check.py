@@ -21,8 +21,11 @@ from study.config import CheckConfig
 
 MIN_RTT_SAMPLES = 4
 """Round trips the server must have measured during the check to judge the network."""
-SCREEN_OUT_PREFIX = "screened out: pre-study check failed"
-"""How a screened-out session's ``end_reason`` starts (the end page keys its redirect on it)."""
+SCREENED_OUT = "screened out:"
+"""How the ``end_reason`` of a screened-out session starts (the end page's screen-out redirect
+keys on it)."""
+SCREEN_OUT_PREFIX = f"{SCREENED_OUT} pre-study check failed"
+"""How the ``end_reason`` of a session the pre-study check screened out starts."""
 
 
 class CheckReport(BaseModel):

@@ -116,6 +116,10 @@ def _store_network(t: Trial, result: TrialResult | None) -> None:
         setattr(t, name, _opt_int(value) if name == "input_late_frames" else value)
 
 
+CONSENT_DECLINED = "consent declined"
+"""The ``end_reason`` of a session whose participant did not agree to the consent text."""
+
+
 # --- the flow ------------------------------------------------------------------------------
 
 
@@ -378,7 +382,7 @@ class Flow:
                 self._event(db, s, "consented", actor, version=cfg.consent.version)
             else:
                 s.state, s.ended_early, s.completed_at = DONE, True, utcnow()
-                s.end_reason = "consent declined"
+                s.end_reason = CONSENT_DECLINED
                 self._event(db, s, "consent-declined", actor)
             return self._view(db, s.id)
 

@@ -210,8 +210,8 @@ def recruit_router() -> APIRouter:
             if session_id is not None:
                 try:  # stops a live trial here first (one on another server: on its renewal)
                     manager.end_session(session_id, WITHDRAWN_REASON, actor="participant")
-                except StateError:
-                    pass  # done already
+                except (StateError, NotFoundError):
+                    pass  # done already, or deleted by a withdrawal meanwhile (a double click)
             withdraw_participant(server.engine, study_id, code, actor="participant")
             if session_id is not None:
                 manager.detach(session_id)

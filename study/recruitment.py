@@ -230,8 +230,8 @@ def withdraw_participant(
     if sid is not None and state != DONE:
         try:
             Flow(engine).end_session(sid, WITHDRAWN_REASON, actor=actor)
-        except StateError:
-            pass  # it ended meanwhile
+        except (StateError, NotFoundError):
+            pass  # it ended meanwhile, or a withdrawal at the same moment deleted it
     with transaction(engine) as db:
         get_study(db, study_id, lock=True)  # one at a time with the link's cap count
         p = db.get(Participant, pid, populate_existing=True)

@@ -32,7 +32,7 @@ from study.db import (
 from study.errors import DatabaseError
 from study.models import Base, DemoSet, Event, Participant, Study, StudySession, Trial
 from study.session.flow import Flow
-from study.store import add_participant, create_study
+from study.store import add_participant, create_study, study_config
 from study.testing import quick_study
 
 REPO = Path(__file__).resolve().parents[1]
@@ -335,3 +335,22 @@ def test_server_start_upgrades_and_recovers(db_url: str) -> None:
 
     engine, flow, recovered = server_start(db_url)
     assert recovered == [] and current_revision(engine) == head_revision()
+
+
+def test_migration_0006_keeps_the_view_of_studies_stored_before_it(db_url: str) -> None:
+    """A study stored without ``[view]`` keeps what its sessions saw (no depth cue, the 10 Hz
+    view) instead of today's defaults; one stored with ``[view]`` is left alone."""
+    engine = make_engine(db_url)
+    assert upgrade(engine, "0005") == "0005"
+    old_id = create_study(engine, quick_study())
+    new_id = create_study(engine, quick_study(view={"update_hz": 30}))
+    with transaction(engine) as db:
+        study = db.get(Study, old_id)
+        study.config = {k: v for k, v in study.config.items() if k != "view"}  # as 0004 stored
+    assert upgrade(engine) == head_revision()
+    with transaction(engine) as db:
+        old = study_config(db.get(Study, old_id)).view
+        new = study_config(db.get(Study, new_id)).view
+    assert (old.depth_cues, old.update_hz) == (False, 10.0)
+    assert (new.depth_cues, new.update_hz) == (True, 30.0)
+    assert downgrade(engine, "0005") == "0005"

@@ -110,7 +110,9 @@ def update_study(
             config = config.model_copy(update={"seed": int(study.seed)})
         resolved = config.resolved(roots)
         new = resolved.snapshot()
-        old = dict(study.config)
+        # the stored config as it is read (study_config): a section added to the config after
+        # the study was stored reads as its default, which an edit that leaves it alone keeps
+        old = study_config(study).snapshot()
         changed = sorted(k for k in set(new) | set(old) if new.get(k) != old.get(k))
         if not changed:
             return []

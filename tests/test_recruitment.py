@@ -234,6 +234,23 @@ def test_bad_links_and_parameters_get_a_page_that_says_why(
     _enter(client, slug, PROLIFIC_PID="ok")
 
 
+def test_a_study_stored_before_recruitment_opens_its_link_with_sessions(db_url: str) -> None:
+    """A study stored before ``[check]`` and ``[recruitment]`` existed, with sessions: turning
+    its link on is an edit of ``[recruitment]`` only (the sections it lacks read as their
+    defaults), not a refused change of ``check``."""
+    engine = open_database(db_url)
+    cfg = _config(open_link=False)
+    study_id = create_study(engine, cfg)
+    with transaction(engine) as db:
+        study = db.get(Study, study_id)
+        study.config = {k: v for k, v in study.config.items() if k not in ("check", "recruitment")}
+    Flow(engine).open_session(add_participant(engine, study_id).participant_id)
+    changed = update_study(engine, study_id, cfg.model_copy(update={"name": "renamed"}))
+    assert changed == ["name"]
+    assert update_study(engine, study_id, _config()) == ["name", "recruitment"]
+    assert _slug(engine, study_id)
+
+
 def test_without_an_id_parameter_a_cookie_keeps_the_visitor(
     server: DiscoServer, client: TestClient
 ) -> None:

@@ -806,6 +806,8 @@ class LiveManager:
                 if live.control is not None:
                     live.control.abort("deleted elsewhere" if gone else "aborted elsewhere")
                 self.forget_view(live)
+                if gone:  # nothing left to show: its viewer stops once the trial has ended
+                    self.detach(live.session_id)
 
     def changed(self, session_id: int) -> None:
         """Something outside changed the session (pause / resume): drop cached steps."""

@@ -31,6 +31,7 @@ from app.web import Form, check_same_origin, form_id, read_form, redirect, rende
 from study.db import transaction
 from study.errors import NotAwaitingError, NotFoundError, StateError, WithdrawnError
 from study.models import Trial
+from study.recruitment import participant_status
 from study.session.steps import (
     CHECK,
     CONSENT,
@@ -134,13 +135,21 @@ def participant_router() -> APIRouter:
 
     @router.get("/p/{token}", include_in_schema=False)
     def page(request: Request, token: str) -> Response:
+        manager = _manager(request)
+        found = participant_status(manager.engine, token)
+        if found is not None and found[2]:
+            # withdrawn, perhaps from elsewhere (the CLI, another server) while this server
+            # still holds the session: forget it here too
+            held = manager.lookup(token)
+            if held is not None:
+                manager.detach(held.session_id)
+            return withdrawn_page(request)
         try:
             live = _live(request, token)
         except HTTPException as exc:
             if exc.status_code == 410:
                 return withdrawn_page(request)
             raise
-        manager = _manager(request)
         view = manager.view(live, fresh=True)
         ctx = _context(request, live, token)
         ctx.update(view=view, state=view.state)

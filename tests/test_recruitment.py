@@ -560,6 +560,7 @@ def test_a_deletion_elsewhere_stops_the_live_trial_here(
         withdraw_participant(server.engine, study_id, "live-cli", actor="admin")
         assert _rows(server.engine, study_id)["sessions"] == 0
         server.after_renewal()
+        assert server.manager.lookup(token) is None  # forgotten at once
         deadline = time.monotonic() + WAIT_S
         while live.busy and time.monotonic() < deadline:
             ws.send_text(json.dumps({**frame, "seq": seq, "t": float(seq)}))
@@ -568,6 +569,21 @@ def test_a_deletion_elsewhere_stops_the_live_trial_here(
         assert not live.busy, "the deleted participant's trial still runs"
     assert live.run is not None and live.run.status != "completed"
     assert _rows(server.engine, study_id)["sessions"] == 0
+    assert "You have withdrawn" in client.get(page).text
+
+
+def test_a_withdrawal_from_the_cli_shows_on_the_participants_page(
+    client: TestClient, server: DiscoServer
+) -> None:
+    """Withdrawn in another process (``disco participant withdraw``, mode keep) while this server
+    holds the session: the participant's page says so, and the server forgets the session."""
+    study_id = create_study(server.engine, _config(withdrawal="keep"))
+    page = _enter(client, _slug(server.engine, study_id), PROLIFIC_PID="cli-keep")
+    assert "consent" in client.get(page).text.lower()
+    assert server.manager.lookup(page.removeprefix("/p/")) is not None
+    withdraw_participant(server.engine, study_id, "cli-keep", actor="admin")
+    assert "You have withdrawn" in client.get(page).text
+    assert server.manager.lookup(page.removeprefix("/p/")) is None
 
 
 def test_the_experimenter_withdraws_and_deletes_from_the_cli(run_cli: Any, db_url: str) -> None:

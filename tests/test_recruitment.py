@@ -26,8 +26,15 @@ from sqlalchemy import func, select
 
 from app.server import DiscoServer, ServerSettings, build_server, create_app
 from study.config import StudyConfig
-from study.db import open_database, transaction
-from study.errors import StudyConfigError, StudyFullError
+from study.db import (
+    current_revision,
+    downgrade,
+    head_revision,
+    open_database,
+    transaction,
+    upgrade,
+)
+from study.errors import DatabaseError, StudyConfigError, StudyFullError
 from study.export import long_table, participant_table
 from study.models import (
     Event,
@@ -60,13 +67,15 @@ PASSWORD = "recruit-test-password"
 WITHDRAWAL_KINDS = ("participant-withdrawn", "participant-deleted")
 
 
-def _config(withdrawal: str = "delete", **recruitment: Any) -> StudyConfig:
+def _config(
+    withdrawal: str = "delete", time_limit_s: float = 30.0, **recruitment: Any
+) -> StudyConfig:
     return StudyConfig.parse(
         {
             "task": "intersection",
             "conditions": [{"label": "A"}],
             "trials_per_condition": 1,
-            "time_limit_s": 30.0,
+            "time_limit_s": time_limit_s,
             "practice": {"duration_s": 0},
             "demographics": [],
             "corruption": {"kind": "none"},
@@ -223,6 +232,23 @@ def test_bad_links_and_parameters_get_a_page_that_says_why(
     update_study(server.engine, study_id, _config())  # on again: the same address
     assert _slug(server.engine, study_id) == slug
     _enter(client, slug, PROLIFIC_PID="ok")
+
+
+def test_a_study_stored_before_recruitment_opens_its_link_with_sessions(db_url: str) -> None:
+    """A study stored before ``[check]`` and ``[recruitment]`` existed, with sessions: turning
+    its link on is an edit of ``[recruitment]`` only (the sections it lacks read as their
+    defaults), not a refused change of ``check``."""
+    engine = open_database(db_url)
+    cfg = _config(open_link=False)
+    study_id = create_study(engine, cfg)
+    with transaction(engine) as db:
+        study = db.get(Study, study_id)
+        study.config = {k: v for k, v in study.config.items() if k not in ("check", "recruitment")}
+    Flow(engine).open_session(add_participant(engine, study_id).participant_id)
+    changed = update_study(engine, study_id, cfg.model_copy(update={"name": "renamed"}))
+    assert changed == ["name"]
+    assert update_study(engine, study_id, _config()) == ["name", "recruitment"]
+    assert _slug(engine, study_id)
 
 
 def test_without_an_id_parameter_a_cookie_keeps_the_visitor(
@@ -508,6 +534,58 @@ def test_withdrawing_stops_a_live_trial(client: TestClient, server: DiscoServer)
     assert _rows(server.engine, study_id)["sessions"] == 0  # deleted, the aborted trial too
 
 
+def test_a_deletion_elsewhere_stops_the_live_trial_here(
+    client: TestClient, server: DiscoServer
+) -> None:
+    """``disco participant delete`` (another process) while the trial runs on this server: the
+    rows are gone, not aborted, and the next lease renewal's reconcile stops the trial (long
+    before its time limit, which is longer than the wait)."""
+    study_id = create_study(server.engine, _config(withdrawal="delete", time_limit_s=600.0))
+    page = _enter(client, _slug(server.engine, study_id), PROLIFIC_PID="live-cli")
+    token = page.removeprefix("/p/")
+    client.post(f"{page}/consent", data={"agree": "yes"})
+    client.post(f"{page}/instructions")
+    live = server.manager.lookup(token)
+    assert live is not None
+    frame = {"t": 0.0, "axes": [0.0, 0.0, 0.0, 1.0], "buttons": [], "device": "gamepad"}
+    with client.websocket_connect(f"/input/{token}") as ws:
+        ws.send_text(json.dumps({**frame, "seq": 0}))
+        assert client.post(f"{page}/api/begin").status_code == 200
+        seq, deadline = 1, time.monotonic() + WAIT_S
+        while time.monotonic() < deadline and not (live.run and live.run.frames >= 3):
+            ws.send_text(json.dumps({**frame, "seq": seq, "t": float(seq)}))
+            seq += 1
+            time.sleep(0.02)
+        assert live.busy
+        withdraw_participant(server.engine, study_id, "live-cli", actor="admin")
+        assert _rows(server.engine, study_id)["sessions"] == 0
+        server.after_renewal()
+        assert server.manager.lookup(token) is None  # forgotten at once
+        deadline = time.monotonic() + WAIT_S
+        while live.busy and time.monotonic() < deadline:
+            ws.send_text(json.dumps({**frame, "seq": seq, "t": float(seq)}))
+            seq += 1
+            time.sleep(0.02)
+        assert not live.busy, "the deleted participant's trial still runs"
+    assert live.run is not None and live.run.status != "completed"
+    assert _rows(server.engine, study_id)["sessions"] == 0
+    assert "You have withdrawn" in client.get(page).text
+
+
+def test_a_withdrawal_from_the_cli_shows_on_the_participants_page(
+    client: TestClient, server: DiscoServer
+) -> None:
+    """Withdrawn in another process (``disco participant withdraw``, mode keep) while this server
+    holds the session: the participant's page says so, and the server forgets the session."""
+    study_id = create_study(server.engine, _config(withdrawal="keep"))
+    page = _enter(client, _slug(server.engine, study_id), PROLIFIC_PID="cli-keep")
+    assert "consent" in client.get(page).text.lower()
+    assert server.manager.lookup(page.removeprefix("/p/")) is not None
+    withdraw_participant(server.engine, study_id, "cli-keep", actor="admin")
+    assert "You have withdrawn" in client.get(page).text
+    assert server.manager.lookup(page.removeprefix("/p/")) is None
+
+
 def test_the_experimenter_withdraws_and_deletes_from_the_cli(run_cli: Any, db_url: str) -> None:
     engine = open_database(db_url)
     study_id = create_study(engine, _config(withdrawal="keep"))
@@ -556,6 +634,9 @@ def test_the_experimenter_withdraws_and_deletes_from_the_cli(run_cli: Any, db_ur
     assert "Traceback" not in err
     code, out, err = run_cli("participant", "withdraw", "--study", "999", "P001", "--db", db_url)
     assert code == 2 and "no study with id 999" in err
+    big = str(2**70)  # no row can have it: a message, not the driver's overflow
+    code, out, err = run_cli("participant", "delete", "--study", big, "P001", "--db", db_url)
+    assert code == 2 and f"no study with id {big}" in err and "Traceback" not in err
     with transaction(engine) as db:
         events = [
             (e.kind, e.actor, e.detail["participant"], e.detail["mode"])
@@ -569,6 +650,26 @@ def test_the_experimenter_withdraws_and_deletes_from_the_cli(run_cli: Any, db_ur
         ("participant-withdrawn", "admin", "P001", "keep"),
         ("participant-deleted", "admin", "P001", "delete"),
     ]
+
+
+def test_migrating_below_0004_refuses_while_withdrawn_data_is_kept(db_url: str) -> None:
+    """The schema before 0004 cannot mark a participant withdrawn: their kept session would be
+    back in exports and analyses, so the downgrade refuses until it is deleted."""
+    engine = open_database(db_url)
+    study_id = create_study(engine, _config(withdrawal="keep"))
+    flow = Flow(engine)
+    for _ in range(2):
+        flow.open_session(add_participant(engine, study_id).participant_id)
+    withdraw_participant(engine, study_id, "P001")
+    with pytest.raises(
+        DatabaseError, match=r"withdrawn participant\(s\).*P001.*participant delete"
+    ):
+        downgrade(engine, "0003")
+    assert current_revision(engine) == head_revision()  # nothing changed
+    assert list(participant_table(engine, study_id)["participant"]) == ["P002"]
+    withdraw_participant(engine, study_id, "P001", mode="delete")
+    assert downgrade(engine, "0003") == "0003"
+    assert upgrade(engine) == head_revision()
 
 
 # ----------------------------------------------------------------------------- a real browser

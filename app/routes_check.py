@@ -24,7 +24,7 @@ from app.live import LiveSession
 from app.web import check_same_origin, render
 from study.db import transaction
 from study.errors import NotAwaitingError
-from study.session.check import CheckNetwork, CheckReport
+from study.session.check import USER_AGENT_MAX, CheckNetwork, CheckReport
 from study.store import get_study, study_config
 
 MAX_REPORT_BYTES = 4096  # a report is a few hundred bytes
@@ -44,7 +44,15 @@ def check_page(request: Request, live: LiveSession, ctx: dict[str, Any]) -> Resp
     ways = [WAYS[d] for d in cfg.devices]
     text = ways[0] if len(ways) == 1 else ", ".join(ways[:-1]) + " or " + ways[-1]
     used = len(status["attempts"])
-    return render(request, "p_check.html", check=cfg, attempts_used=used, ways=text, **ctx)
+    return render(
+        request,
+        "p_check.html",
+        check=cfg,
+        attempts_used=used,
+        ways=text,
+        user_agent_max=USER_AGENT_MAX,
+        **ctx,
+    )
 
 
 def _network(live: LiveSession, seconds: float) -> CheckNetwork:

@@ -418,7 +418,7 @@ class CheckConfig(BaseModel):
     """The fewest animation frames per second the page must draw (0: not checked)."""
     max_rtt_ms: float = Field(default=200.0, gt=0.0, le=10_000.0)
     """The largest 95th percentile of the input channel's round trips (the server's own
-    measurement, over the page's measuring time: about two round trips a second)."""
+    measurement, over the page's measuring time)."""
     max_clock_offset_ms: float | None = Field(default=None, gt=0.0)
     """The largest difference between the participant's clock and the server's; left out, the
     offset is only stored (late input frames are counted with it either way)."""

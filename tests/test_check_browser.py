@@ -44,7 +44,8 @@ def test_a_participant_passes_the_check_and_practice_stores_network_stats(
         page.goto(app.link(study_id))
         page.click("#agree")
         page.wait_for_selector("#run-check", timeout=WAIT_MS)
-        assert page.locator("#c-secure").get_attribute("class") == "ok"
+        # the page marks the secure context once its script ran, after the button is there
+        page.wait_for_selector("#c-secure.ok", timeout=WAIT_MS)
         page.click("#run-check")
         page.wait_for_selector("#continue:not([hidden])", timeout=WAIT_MS)
         assert page.locator("#attempts").inner_text() == "All checks passed."

@@ -17,7 +17,7 @@
   const runBtn = $("run-check");
   const contBtn = $("continue");
   const box = $("check-messages");
-  const measureMs = 1000 * Number(d.measureS || 5);
+  const measureMs = 1000 * Number(d.measureS);  // the study's [check] measure_s
   const ITEM = { "secure-context": "secure", device: "device", "frame-rate": "frames", network: "network", clock: "network" };
 
   function item(name, state, text) {
@@ -89,7 +89,7 @@
         moved: moved,
         frame_rate_hz: Math.round(fps * 10) / 10,
         measured_s: Math.round(elapsed) / 1000,
-        user_agent: String(navigator.userAgent || "").slice(0, 400),
+        user_agent: String(navigator.userAgent || "").slice(0, Number(d.userAgentMax)),
       });
     }
     requestAnimationFrame(frame);

@@ -28,6 +28,10 @@ SCREEN_OUT_PREFIX = f"{SCREENED_OUT} pre-study check failed"
 """How the ``end_reason`` of a session the pre-study check screened out starts."""
 
 
+USER_AGENT_MAX = 400
+"""The longest user-agent string a check report may carry (the page cuts it to this)."""
+
+
 class CheckReport(BaseModel):
     """What the check page measured (strict: no coercion, no extra fields, finite)."""
 
@@ -38,7 +42,7 @@ class CheckReport(BaseModel):
     moved: bool
     frame_rate_hz: float = Field(ge=0.0, le=1000.0)
     measured_s: float = Field(ge=0.0, le=600.0)
-    user_agent: str = Field(default="", max_length=400)
+    user_agent: str = Field(default="", max_length=USER_AGENT_MAX)
 
 
 @dataclass(frozen=True)

@@ -38,19 +38,9 @@ from study.models import StudySession, Trajectory, Trial
 from study.store import add_participant, create_study
 from study.trajectory import Frames
 from tests.harness import WAIT_S, ServeChild, free_ports
+from tests.test_app_browser import FAKE_GAMEPAD  # the right stick a little up: throttle
 
 WAIT_MS = 90_000  # generous: software WebGL on two busy cores; never a speed check
-
-# A standard-mapping gamepad with the right stick pushed a little up (throttle), nothing else.
-FAKE_GAMEPAD = """
-(() => {
-  navigator.getGamepads = () => {
-    const buttons = Array.from({ length: 17 }, () => ({ pressed: false, value: 0 }));
-    return [{ id: "fake pad (STANDARD GAMEPAD)", index: 0, connected: true, mapping: "standard",
-              timestamp: performance.now(), axes: [0, 0, 0, -0.6], buttons }];
-  };
-})();
-"""
 
 
 def _certutil() -> str:

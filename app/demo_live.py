@@ -37,7 +37,7 @@ from app.admission import Admission
 from app.goals import goal_prompt
 from app.input.channel import InputChannel
 from app.input.mapping import BrowserInput
-from app.live import MAX_INPUT_CONNECTIONS, TrialRun
+from app.live import TokenRoutes, TrialRun
 from app.viewer.pacing import frame_view
 from app.viewer.process import ViewerProcess
 from app.viewer.server import LiveViewer
@@ -59,6 +59,7 @@ from study.runner import (
     TrialPlan,
     WallClock,
     make_copilot,
+    make_live_env,
     make_trial_env,
     run_trial,
 )
@@ -120,7 +121,7 @@ class DemoStation:
         return run is not None and run.phase in ("countdown", "starting", "running")
 
 
-class DemoManager:
+class DemoManager(TokenRoutes):
     """Every demonstrator station of this server; thread-safe.
 
     Args mirror :class:`~app.live.LiveManager`'s (and share its ``admission``)."""
@@ -182,21 +183,6 @@ class DemoManager:
     def busy(self) -> bool:
         """An episode is counting down or running somewhere on this server."""
         return any(s.busy for s in self.stations())
-
-    def channel_for(self, token: str) -> InputChannel | None:
-        """The input channel of the ``/input/{token}`` websocket (``None`` refuses it)."""
-        station = self.lookup(token)
-        if station is None or self._closing:
-            return None
-        if station.channel.connections >= MAX_INPUT_CONNECTIONS:
-            return None
-        return station.channel
-
-    def viewer_port_for(self, token: str) -> int | None:
-        station = self.lookup(token)
-        if station is None or station.viewer is None or not station.viewer.running:
-            return None
-        return station.viewer.port
 
     # --- the set's progress
     def info(self, set_id: int, fresh: bool = False) -> DemoSetInfo:
@@ -424,9 +410,7 @@ class DemoManager:
         if not self.loop_process:
 
             def factory(task: str) -> Any:
-                holder["env"] = make_trial_env(task, plan.time_limit_s)
-                if hasattr(holder["env"], "display_steps"):
-                    holder["env"].display_steps = plan.view.display_steps(plan.control_dt)
+                holder["env"] = make_live_env(plan)
                 return holder["env"]
 
             copilot = make_copilot(plan.condition, plan.task, plan.seeds.copilot, "wall")

@@ -65,6 +65,7 @@ from study.runner import (
     TrialControl,
     TrialPlan,
     WallClock,
+    make_live_env,
     make_trial_env,
 )
 from study.session.flow import Flow
@@ -245,7 +246,35 @@ class LiveSession:
         return run is not None and run.phase in ("countdown", "starting", "running")
 
 
-class LiveManager:
+class TokenRoutes:
+    """What the input websocket and the view proxy ask a manager of live pages (participants'
+    sessions, demonstrators' stations): the channel and the viewer port behind a token. A
+    subclass has ``lookup(token)`` (an object with ``channel`` and ``viewer``) and
+    ``_closing``."""
+
+    _closing: bool
+
+    def lookup(self, token: str) -> Any:
+        raise NotImplementedError
+
+    def channel_for(self, token: str) -> InputChannel | None:
+        """The input channel for the ``/input/{token}`` websocket (``None`` refuses it)."""
+        live = self.lookup(token)
+        if live is None or self._closing:
+            return None
+        if live.channel.connections >= MAX_INPUT_CONNECTIONS:
+            return None
+        return live.channel
+
+    def viewer_port_for(self, token: str) -> int | None:
+        """The viewer port for the viser proxy (``None`` refuses it)."""
+        live = self.lookup(token)
+        if live is None or live.viewer is None or not live.viewer.running:
+            return None
+        return live.viewer.port
+
+
+class LiveManager(TokenRoutes):
     """All live sessions of this server process; thread-safe.
 
     Args:
@@ -343,22 +372,6 @@ class LiveManager:
         """Every attached session, oldest first."""
         with self._lock:
             return list(self._by_session.values())
-
-    def channel_for(self, token: str) -> InputChannel | None:
-        """The input channel for the ``/input/{token}`` websocket (``None`` refuses it)."""
-        live = self.lookup(token)
-        if live is None or self._closing:
-            return None
-        if live.channel.connections >= MAX_INPUT_CONNECTIONS:
-            return None
-        return live.channel
-
-    def viewer_port_for(self, token: str) -> int | None:
-        """The viewer port for the viser proxy (``None`` refuses it)."""
-        live = self.lookup(token)
-        if live is None or live.viewer is None or not live.viewer.running:
-            return None
-        return live.viewer.port
 
     def view(self, live: LiveSession, fresh: bool = False) -> SessionView:
         """The session's step from the database (cached for a fraction of a second, for up to a
@@ -548,9 +561,7 @@ class LiveManager:
         slow = 1.5 * plan.control_dt
 
         def factory(task: str) -> Any:  # the loop on a thread of this process only
-            env = make_trial_env(task, plan.time_limit_s)
-            if hasattr(env, "display_steps"):
-                env.display_steps = plan.view.display_steps(plan.control_dt)
+            env = make_live_env(plan)
             holder["env"] = env
             return env
 

@@ -520,6 +520,16 @@ def make_trial_env(task: str, time_limit_s: float | None = None) -> Any:
     return env
 
 
+def make_live_env(plan: TrialPlan) -> Any:
+    """The environment of a live trial: :func:`make_trial_env`, with the study's view batches
+    per control frame (``[view] update_hz``) on the environments that make them. They are
+    read-only copies of the poses: the trajectory is the same."""
+    env = make_trial_env(plan.task, plan.time_limit_s)
+    if hasattr(env, "display_steps"):
+        env.display_steps = plan.view.display_steps(plan.control_dt)
+    return env
+
+
 @dataclass(frozen=True)
 class CopilotFrame:
     """What the copilot did at one frame, as the frame hook sees it (no plan array).

@@ -66,7 +66,7 @@ from study.runner import (
     TrialResult,
     WallClock,
     make_copilot,
-    make_trial_env,
+    make_live_env,
     run_trial,
 )
 
@@ -285,13 +285,10 @@ def _child(plan: TrialPlan, array: Any, dim: int, conn: Any, go: Any, abort: Any
         except CopilotUnavailableError as exc:
             out.put(("unavailable", str(exc)))
             return
-        env = make_trial_env(plan.task, plan.time_limit_s)
+        env = make_live_env(plan)
         has_poses = hasattr(env, "poses")
-        steps = plan.view.display_steps(plan.control_dt)
         if has_poses:
             env.poses()  # builds and caches the scene now, not at frame 0
-            if hasattr(env, "display_steps"):
-                env.display_steps = steps  # read-only copies of the poses: same trajectory
         # what the build made (the copilot's network, the simulator) is never garbage: keep a
         # full collection during the trial from walking it while holding the lock the loop needs
         freeze_heap()

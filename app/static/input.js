@@ -410,9 +410,28 @@
     return input;
   }
 
+  // The live view of a page: the #viewer iframe gets `src` on the first call only (once the
+  // server says the viewer runs), the keys are captured inside it, and #view-wait hides when it
+  // has loaded. Returns the function to call.
+  function viewLoader(src, input) {
+    const iframe = document.getElementById("viewer");
+    let loaded = false;
+    return function loadView() {
+      if (!iframe || loaded || !src) return;
+      loaded = true;
+      iframe.src = src;
+      if (input) input.captureFrame(iframe);
+      iframe.addEventListener("load", () => {
+        const wait = document.getElementById("view-wait");
+        if (wait) wait.hidden = true;
+      });
+    };
+  }
+
   window.DiscoInput = {
     start: start,
     startPage: startPage,
+    viewLoader: viewLoader,
     parseSpaceMouseReport: parseSpaceMouseReport,
     KEYBOARD_KEYS: KEYBOARD_KEYS.slice(),
   };

@@ -33,15 +33,7 @@
   }
 
   // --- the live page
-  const iframe = $("viewer");
-  let viewLoaded = false;
-  function loadView() {
-    if (!iframe || viewLoaded || !d.view) return;
-    viewLoaded = true;
-    iframe.src = d.view;
-    if (input) input.captureFrame(iframe);
-    iframe.addEventListener("load", () => show($("view-wait"), false));
-  }
+  const loadView = window.DiscoInput ? DiscoInput.viewLoader(d.view, input) : () => {};
 
   const startBtn = $("start");
   const msg = $("message");

@@ -1,12 +1,12 @@
 """Show a control frame's pose batches at their times: :class:`PosePacer`.
 
-A live trial steps its world every 100 ms, in a few milliseconds, and sends the frame's pose
-batches together (:class:`~sim.scene.ViewFrames`: the arm's intermediate physics states, the
-car's interpolated poses). Applied at once, they would reach the browser as one burst and the
-view would still move at 10 Hz. The pacer holds them and hands out each at ``t0 + i ·
-spacing_s``; a viewer that is behind gets only the newest batch whose time has come (the older
-ones are skipped, as viser itself sends only a body's newest pose), and a new frame replaces
-what is left of the previous one.
+A live trial steps its world once per 100 ms control period, in a small part of it, and sends
+the frame's pose batches together (:class:`~sim.scene.ViewFrames`: the arm's intermediate
+physics states, the car's interpolated poses). Applied at once, they would reach the browser as
+one burst and the view would still move at 10 Hz. The pacer holds them and hands out each at
+``t0 + i · spacing_s``; a viewer that is behind gets only the newest batch whose time has come
+(the older ones are skipped, as viser itself sends only a body's newest pose), and a new frame
+replaces what is left of the previous one.
 
 The pacer keeps no clock of its own: callers pass ``now`` (``time.monotonic()``), so a test can
 drive it through any sequence of times.

@@ -735,7 +735,10 @@ GARBAGE = [
 
 def test_garbage_nan_and_floods_leave_the_loop_at_10_hz(tmp_path: Path) -> None:
     server = build_server(_settings(tmp_path, countdown_s=0.1, input_grace_s=30.0))
-    study_id = _study(server, time_limit_s=4.0)
+    # the view at one batch a period: this test is about the input path, and on two cores shared
+    # with another test file the 40 Hz viewer's CPU would be measured too (the frames counted
+    # here are those that reached the server, whose threads share the cores with everything)
+    study_id = _study(server, time_limit_s=4.0, view={"update_hz": 10})
     token = add_participant(server.engine, study_id).token
     http = ThreadedUvicorn(create_app(server))
     stop = threading.Event()

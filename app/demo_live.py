@@ -217,9 +217,21 @@ class DemoManager(TokenRoutes):
             station.viewer = kind.start(env.scene(), depth_cues=cues, **self.viewer_options)
         return station.viewer
 
-    def _show(self, station: DemoStation, task: str, goal: str, seed: int, limit: float) -> None:
+    def _show(
+        self,
+        station: DemoStation,
+        task: str,
+        goal: str,
+        seed: int,
+        limit: float,
+        preview: bool = False,
+    ) -> None:
+        """Show the start of episode ``(goal, seed)`` in the station's view. A ``preview`` gives
+        way to an episode that began meanwhile (its start is shown by :meth:`begin`)."""
         key = (goal, seed)
         with station.viewer_lock:
+            if preview and station.busy:
+                return
             if station.preview_key == key and station.viewer is not None and station.viewer.running:
                 return
             env = make_trial_env(task, limit)

@@ -17,8 +17,8 @@ import typer
 from typer.core import TyperGroup
 
 from app.admission import IDLE_RELEASE_S
-from core.kinds import COPILOT_KINDS, PILOT_KINDS, SEEDINGS, choices
-from study.cli_options import DbOption
+from core.kinds import COPILOT_KINDS, SEEDINGS, choices
+from study.cli_options import DbOption, PilotOption, PilotSetOption, cli_pilot
 
 app = typer.Typer(
     name="disco",
@@ -260,7 +260,8 @@ def _check_writable(path: Path) -> None:
 def evaluate(
     task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],
     copilot: Annotated[str, typer.Option(help=choices(COPILOT_KINDS))] = "none",
-    pilot: Annotated[str, typer.Option(help=choices(PILOT_KINDS))] = "corrupted",
+    pilot: PilotOption = "corrupted",
+    pilot_set: PilotSetOption = None,
     episodes: Annotated[int, typer.Option(help="episodes per repeat")] = 50,
     repeats: Annotated[int, typer.Option(help="independent repeats")] = 1,
     seed: Annotated[int, typer.Option()] = 0,
@@ -284,9 +285,11 @@ def evaluate(
         Path | None, typer.Option(help="policy checkpoint (default: the shipped one)")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    db: DbOption = None,
 ) -> None:
     """Surrogate pilots drive the task through a copilot; prints success / failure rates."""
     _check_task(task)
+    pilot_cfg = cli_pilot(pilot, task, pilot_set, db)
     from study.evaluation import copilot_config
     from study.evaluation import evaluate as run_evaluation
 
@@ -302,7 +305,7 @@ def evaluate(
     )
     result = run_evaluation(
         task,
-        pilot=pilot,
+        pilot=pilot_cfg,
         episodes=episodes,
         repeats=repeats,
         seed=seed,
@@ -683,7 +686,8 @@ def compare(
     task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],
     episodes: Annotated[int, typer.Option(help="episodes per repeat")] = 50,
     repeats: Annotated[int, typer.Option(help="repeats per condition (the test's samples)")] = 10,
-    pilot: Annotated[str, typer.Option(help=choices(PILOT_KINDS))] = "corrupted",
+    pilot: PilotOption = "corrupted",
+    pilot_set: PilotSetOption = None,
     seed: Annotated[int, typer.Option(help="seed of the episode seeds (stored in the output)")] = 0,
     checkpoint: Annotated[
         Path | None, typer.Option(help="DiSCo diffusion checkpoint (default: the shipped one)")
@@ -705,14 +709,15 @@ def compare(
     out: Annotated[
         Path | None, typer.Option(help="folder for compare.md / .csv / _tests.csv / .json")
     ] = None,
+    db: DbOption = None,
 ) -> None:
     """No Copilot vs State-Based vs DiSCo at the paper's settings: table + rank tests."""
     from study.simeval.compare import compare as run_compare
     from study.simeval.compare import to_markdown, write_outputs
     from study.simeval.conditions import check_counts, check_pilot, check_task, paper_conditions
 
-    check_task(task)
-    check_pilot(pilot)
+    task = check_task(task)
+    pilot_cfg = check_pilot(cli_pilot(pilot, task, pilot_set, db), task)
     check_counts(episodes, repeats)
     if out is not None:
         _check_writable(out / "compare.md")
@@ -721,7 +726,7 @@ def compare(
     try:
         result = run_compare(
             task,
-            pilot,
+            pilot_cfg,
             episodes,
             repeats,
             seed,
@@ -754,7 +759,8 @@ def sweep(
     rhos: Annotated[str, typer.Option(help="comma-separated ρ values in [0, 1]")],
     episodes: Annotated[int, typer.Option(help="episodes per repeat")] = 50,
     repeats: Annotated[int, typer.Option(help="repeats per cell")] = 10,
-    pilot: Annotated[str, typer.Option(help=choices(PILOT_KINDS))] = "corrupted",
+    pilot: PilotOption = "corrupted",
+    pilot_set: PilotSetOption = None,
     seed: Annotated[int, typer.Option(help="seed of the episode seeds (every cell the same)")] = 0,
     beta: Annotated[float | None, typer.Option(help="blending ratio β (default: preset)")] = None,
     seedings: Annotated[
@@ -774,6 +780,7 @@ def sweep(
         str | None, typer.Option(help="run the cells as Ray tasks on this cluster")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    db: DbOption = None,
 ) -> None:
     """DiSCo over a γ × ρ grid: cells.csv + heatmap.png (resumable: rerun the same command)."""
     from study.simeval.sweep import SweepSpec, parse_list
@@ -783,7 +790,7 @@ def sweep(
         task,
         tuple(parse_list(gammas, "gammas")),
         tuple(parse_list(rhos, "rhos")),
-        pilot=pilot,
+        pilot=cli_pilot(pilot, task, pilot_set, db),
         episodes=episodes,
         repeats=repeats,
         seed=seed,
@@ -823,7 +830,8 @@ def plot_trajectories(
     task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],
     out: Annotated[Path, typer.Option(help="PNG file to write")],
     episodes: Annotated[int, typer.Option(help="episodes per condition")] = 10,
-    pilot: Annotated[str, typer.Option(help=choices(PILOT_KINDS))] = "corrupted",
+    pilot: PilotOption = "corrupted",
+    pilot_set: PilotSetOption = None,
     seed: Annotated[int, typer.Option()] = 0,
     goal: Annotated[
         str | None,
@@ -836,6 +844,7 @@ def plot_trajectories(
         Path | None, typer.Option(help="State-Based checkpoint (default: the shipped one)")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    db: DbOption = None,
 ) -> None:
     """Sample paths per condition coloured by outcome (car: Fig. 3b; arm, top-down: Fig. 4c)."""
     from study.simeval.trajplot import plot_trajectories as run_plot
@@ -844,7 +853,7 @@ def plot_trajectories(
     result = run_plot(
         task,
         out,
-        pilot=pilot,
+        pilot=cli_pilot(pilot, task, pilot_set, db),
         episodes=episodes,
         seed=seed,
         goal="default" if goal is None else (None if goal == "all" else goal),

@@ -28,7 +28,7 @@ Clock = Literal["virtual", "wall"]
 CLOCKS: tuple[str, ...] = get_args(Clock)
 
 #: The surrogate pilots of the simulated evaluation (``--pilot``; :mod:`study.pilots`).
-PilotKind = Literal["clean", "corrupted", "broken-pedal"]
+PilotKind = Literal["clean", "corrupted", "broken-pedal", "calibrated"]
 PILOT_KINDS: tuple[str, ...] = get_args(PilotKind)
 
 #: The participant's input device as the page sends it (:mod:`app.input.channel`) and as the

@@ -14,6 +14,7 @@ training job starts from).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from typing import Any
@@ -166,8 +167,12 @@ class TaskSpec:
     simulated evaluation steps together at most; ``measures``: the per-repeat measures it
     reports (keys of ``study.evaluation.ConditionResult.rates()``); ``plot``: the trajectory
     plots' layout; ``robot_type``: what a LeRobot dataset of the task names its robot
-    (``meta/info.json``'s ``robot_type``).
-    plots' layout; ``recipe``: how its shipped checkpoints are trained (:class:`TrainingRecipe`).
+    (``meta/info.json``'s ``robot_type``); ``recipe``: how its shipped checkpoints are trained
+    (:class:`TrainingRecipe`). ``goal_parts(goal)``: the goal's (object, place) — what is to be
+    picked and where to go or put it, None where the task has no such choice — so a surrogate
+    pilot can mistake one of them (:mod:`study.pilots`); ``depth_axis``: the participant's line
+    of sight as weights on observation fields (the gripper's position along the arm's view
+    direction), along which a surrogate pilot misjudges depth.
     """
 
     name: str
@@ -187,8 +192,17 @@ class TaskSpec:
     plot: PlotDefaults
     robot_type: str
     recipe: TrainingRecipe
+    goal_parts: Callable[[str], tuple[str | None, str | None]]
+    depth_axis: tuple[tuple[str, float], ...] = ()
     state_based_gamma: float = STATE_BASED_GAMMA
     demo_noise: float = 0.0
+
+    def goal_with(self, goal: str, obj: str | None, place: str | None) -> str:
+        """The goal of this task whose parts are ``goal``'s with ``obj`` / ``place`` (None:
+        keep) replaced; ``goal`` itself if no goal has those parts."""
+        o, p = self.goal_parts(goal)
+        want = (o if obj is None else obj, p if place is None else place)
+        return next((g for g in self.goals if self.goal_parts(g) == want), goal)
 
     @property
     def compared_seedings(self) -> tuple[str, ...]:
@@ -241,6 +255,7 @@ def _intersection() -> TaskSpec:
         plot=PlotDefaults(goal="left", columns=3, panel_in=4.2),  # the paper's Fig. 3b: left
         robot_type="kinematic_bicycle",
         recipe=INTERSECTION_RECIPE,
+        goal_parts=_place_goal,
     )
 
 
@@ -254,6 +269,39 @@ _ARM_PILOT_GAIN = 0.4
 _ARM_EVAL_BATCH = 50
 _ARM_PLOT = PlotDefaults(goal=None, columns=4, panel_in=3.6)
 _ARM_ROBOT = "franka_panda"
+#: The arm tasks' view: the table camera (``app.viewer.cameras.TableCamera``) heads this way
+#: from +x about +z, from the robot's right side, and looks down this much below the horizontal.
+ARM_VIEW_AZIMUTH_DEG = 90.0
+ARM_VIEW_ELEVATION_DEG = 40.0
+
+
+def view_direction(azimuth_deg: float, elevation_deg: float) -> tuple[float, float, float]:
+    """The unit direction of a camera heading ``azimuth_deg`` and looking ``elevation_deg`` down."""
+    a, e = math.radians(azimuth_deg), math.radians(elevation_deg)
+    return (math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), -math.sin(e))
+
+
+_ARM_DEPTH_AXIS = tuple(
+    zip(
+        ("ee_x", "ee_y", "ee_z"),
+        view_direction(ARM_VIEW_AZIMUTH_DEG, ARM_VIEW_ELEVATION_DEG),
+        strict=True,
+    )
+)
+
+
+def _place_goal(goal: str) -> tuple[str | None, str | None]:
+    return None, goal
+
+
+def _object_goal(goal: str) -> tuple[str | None, str | None]:
+    return goal, None
+
+
+def _drawers_goal(goal: str) -> tuple[str | None, str | None]:
+    from sim.panda.drawers import parse_goal
+
+    return parse_goal(goal)
 
 
 def _block_choice() -> TaskSpec:
@@ -277,6 +325,8 @@ def _block_choice() -> TaskSpec:
         plot=_ARM_PLOT,
         robot_type=_ARM_ROBOT,
         recipe=BLOCK_CHOICE_RECIPE,
+        goal_parts=_object_goal,
+        depth_axis=_ARM_DEPTH_AXIS,
     )
 
 
@@ -301,6 +351,8 @@ def _drawers() -> TaskSpec:
         plot=_ARM_PLOT,
         robot_type=_ARM_ROBOT,
         recipe=DRAWERS_RECIPE,
+        goal_parts=_drawers_goal,
+        depth_axis=_ARM_DEPTH_AXIS,
     )
 
 

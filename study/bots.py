@@ -17,8 +17,8 @@ slows it, for tests that must catch a trial in flight); ``pace="realtime"`` on t
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Literal
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -55,6 +55,10 @@ class BotConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     human: Literal["imperfect", "perfect"] = "imperfect"
+    #: A resolved pilot (:meth:`study.pilots.PilotConfig.as_dict`, e.g. ``--pilot calibrated``
+    #: with ``--pilot-set``): its human model replaces ``human``'s; its corruption is not used
+    #: (the runner applies the study's). Stored in each bot's ``participant-added`` event.
+    pilot: dict[str, Any] | None = None
     pace: Literal["fast", "realtime"] = "fast"
     sleep_per_frame: float = Field(default=0.0, ge=0.0, le=1.0)
     max_steps: int = Field(default=100_000, ge=1)  # guards against a session that never ends
@@ -63,7 +67,15 @@ class BotConfig(BaseModel):
         return WallClock() if self.pace == "realtime" else VirtualClock(self.sleep_per_frame)
 
     def human_model(self, task: str) -> HumanModel:
+        if self.pilot is not None:
+            return HumanModel.from_dict(self.pilot["human"])
         return HumanModel.perfect() if self.human == "perfect" else HumanModel.for_task(task)
+
+    def recorded(self, task: str) -> dict[str, Any]:
+        """What a bot participant's event records of its pilot."""
+        if self.pilot is not None:
+            return {k: self.pilot[k] for k in ("kind", "human", "overrides") if k in self.pilot}
+        return {"kind": self.human, "human": asdict(self.human_model(task)), "overrides": {}}
 
 
 def synthetic_answers(
@@ -244,8 +256,11 @@ def _run_bots(
     if resume:
         todo = unfinished_bot_sessions(engine, study_id)
         report.recovered = flow.recover_interrupted(session_ids=todo)
+    task = _task(flow, study_id) if participants else ""
     for _ in range(participants):
-        cred = add_participant(engine, study_id, is_bot=True, actor="bot")
+        cred = add_participant(
+            engine, study_id, is_bot=True, actor="bot", detail={"pilot": config.recorded(task)}
+        )
         todo.append(flow.open_session(cred.participant_id).session_id)
 
     def counted(session: int, outcome: str) -> None:

@@ -19,7 +19,7 @@ from typing import Annotated, Any
 
 import typer
 
-from study.cli_options import DbOption
+from study.cli_options import DbOption, PilotSetOption, cli_pilot
 
 db_app = typer.Typer(help="The study database (Alembic migrations).", no_args_is_help=True)
 study_app = typer.Typer(help="Create and inspect studies.", no_args_is_help=True)
@@ -218,6 +218,14 @@ def bots_command(
     ] = False,
     pace: Annotated[str, typer.Option(help="fast (virtual clock) | realtime")] = "fast",
     human: Annotated[str, typer.Option(help="imperfect | perfect")] = "imperfect",
+    pilot: Annotated[
+        str | None,
+        typer.Option(
+            help="the bots' human model from this pilot (a kind or a stored name; default: "
+            "--human); the study's corruption applies as for people"
+        ),
+    ] = None,
+    pilot_set: PilotSetOption = None,
     frame_sleep: Annotated[
         float, typer.Option(help="seconds to sleep per frame in fast mode (testing)")
     ] = 0.0,
@@ -226,18 +234,31 @@ def bots_command(
     """Run simulated participants through the study (flagged as bots, synthetic answers)."""
     from study.bots import BotConfig, run_bots
     from study.config import format_validation_error
-    from study.db import open_database
+    from study.db import open_database, transaction
     from study.errors import StudyConfigError
 
+    engine = open_database(db)
+    pilot_dict = None
+    if pilot is not None or pilot_set:
+        from study.store import get_study
+
+        with transaction(engine) as s:
+            task = get_study(s, study).task
+        base = pilot or ("clean" if human == "perfect" else "corrupted")
+        pilot_dict = cli_pilot(base, task, pilot_set, db).as_dict()
     try:
-        config = BotConfig(pace=pace, human=human, sleep_per_frame=frame_sleep)  # type: ignore[arg-type]
+        config = BotConfig(
+            pace=pace,  # type: ignore[arg-type]
+            human=human,  # type: ignore[arg-type]
+            sleep_per_frame=frame_sleep,
+            pilot=pilot_dict,
+        )
     except ValueError as exc:
         from pydantic import ValidationError
 
         if isinstance(exc, ValidationError):
             raise StudyConfigError(f"bad bot option: {format_validation_error(exc)}") from None
         raise
-    engine = open_database(db)
     report = run_bots(engine, study, participants=participants, config=config, resume=resume)
     _print(
         {
@@ -292,6 +313,7 @@ def export_command(
 def register(app: typer.Typer) -> None:
     """Add the study core's commands to the ``disco`` app."""
     from study.jobs_cli import jobs_app
+    from study.pilots_cli import pilots_app
     from study.registry_cli import checkpoints_app
 
     app.add_typer(db_app, name="db")
@@ -299,6 +321,7 @@ def register(app: typer.Typer) -> None:
     app.add_typer(participant_app, name="participant")
     app.add_typer(checkpoints_app, name="checkpoints")
     app.add_typer(jobs_app, name="jobs")
+    app.add_typer(pilots_app, name="pilots")
     app.command("bots")(bots_command)
     app.command("export")(export_command)
 

@@ -20,7 +20,7 @@ from policies.checkpoint import default_checkpoint_path, policy_kind_for
 from policies.copilots import CopilotConfig, make_batch_copilot
 from sim.tasks import balanced_goals, task_spec
 from sim.vector import EpisodeRecord, make_batch
-from study.pilots import PilotConfig, SurrogatePilots
+from study.pilots import PilotConfig, SurrogatePilots, as_pilot
 
 
 class EvaluationError(ValueError):
@@ -136,7 +136,7 @@ def copilot_config(task: str, copilot: str = "none", **params: Any) -> CopilotCo
 
 def evaluate(
     task: str,
-    pilot: str = "corrupted",
+    pilot: PilotConfig | str = "corrupted",
     episodes: int = 50,
     repeats: int = 1,
     seed: int = 0,
@@ -157,7 +157,7 @@ def evaluate(
     spec = task_spec(task)
     if episodes < 1 or repeats < 1:
         raise EvaluationError(f"episodes and repeats must be >= 1, got {episodes} and {repeats}")
-    pilot_cfg = PilotConfig.named(pilot, spec.name)
+    pilot_cfg = as_pilot(pilot, spec.name)
     config = copilot or CopilotConfig.preset(spec.name, "none")
     engine = make_batch_copilot(config, checkpoint, task=spec.name)
     per_repeat: list[dict[str, Any]] = []
@@ -203,7 +203,7 @@ def evaluate(
         "checkpoint": None
         if config.kind == "none"
         else str(checkpoint or default_checkpoint_path(spec.name, policy_kind_for(config.kind))),
-        "pilot": pilot,
+        "pilot": pilot_cfg.kind,
         "pilot_config": pilot_cfg.as_dict(),
         "episodes": episodes,
         "repeats": repeats,

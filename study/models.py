@@ -510,3 +510,21 @@ class TrainingJob(Base):
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+
+
+class PilotModel(Base):
+    """A named surrogate pilot fitted to a study's trials (``disco pilots fit --study``): its
+    human model and the corruption of the data it was fitted to, with the fit (targets,
+    simulated measures, residuals, optimiser, seed) and where the data came from."""
+
+    __tablename__ = "pilot_model"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(120), unique=True)
+    task: Mapped[str] = mapped_column(String(40))
+    human: Mapped[dict[str, Any]] = mapped_column(JSON)
+    corruption: Mapped[dict[str, Any]] = mapped_column(JSON)
+    source: Mapped[dict[str, Any]] = mapped_column(JSON)
+    fit: Mapped[dict[str, Any]] = mapped_column(JSON)
+    code_version: Mapped[str | None] = mapped_column(String(80))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import secrets
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
@@ -182,12 +183,14 @@ def add_participant(
     is_pilot: bool = False,
     is_bot: bool = False,
     actor: str = "admin",
+    detail: dict[str, Any] | None = None,
 ) -> Credentials:
-    """Register a participant in ``study_id`` (bots are always also pilots)."""
+    """Register a participant in ``study_id`` (bots are always also pilots); ``detail`` is
+    added to the ``participant-added`` event (a bot's pilot)."""
     token = secrets.token_urlsafe(24)
     with transaction(engine) as db:
         get_study(db, study_id, lock=True)  # codes are numbered one participant at a time
-        return insert_participant(db, study_id, token, code, is_pilot, is_bot, actor)
+        return insert_participant(db, study_id, token, code, is_pilot, is_bot, actor, detail=detail)
 
 
 def insert_participant(
@@ -201,6 +204,7 @@ def insert_participant(
     source: str | None = None,
     external_id: str | None = None,
     recruitment: dict[str, str] | None = None,
+    detail: dict[str, Any] | None = None,
 ) -> Credentials:
     """Add a participant with access ``token`` inside ``db``'s transaction, which must hold the
     study row's lock (:func:`get_study` ``lock=True``): codes are numbered one at a time.
@@ -247,6 +251,7 @@ def insert_participant(
                 "is_pilot": is_pilot,
                 "is_bot": is_bot,
                 "source": p.source,
+                **(detail or {}),
             },
         )
     )

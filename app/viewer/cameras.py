@@ -17,6 +17,7 @@ import numpy as np
 
 from app.viewer.geometry import SceneBuildError, quat_rotate, unit_quat
 from sim.scene import SceneDescription
+from sim.tasks import ARM_VIEW_AZIMUTH_DEG, ARM_VIEW_ELEVATION_DEG, view_direction
 
 
 @dataclass
@@ -94,8 +95,8 @@ class TableCamera:
     "forward" still moves the gripper away from the participant.
     """
 
-    azimuth_deg: float = 90.0
-    elevation_deg: float = 40.0
+    azimuth_deg: float = ARM_VIEW_AZIMUTH_DEG
+    elevation_deg: float = ARM_VIEW_ELEVATION_DEG
     fov_deg: float = 40.0
     aspect: float = 1.2
     margin: float = 0.04
@@ -111,8 +112,7 @@ class TableCamera:
 
     def direction(self) -> np.ndarray:
         """The unit view direction (camera towards the look-at point)."""
-        a, e = math.radians(self.azimuth_deg), math.radians(self.elevation_deg)
-        return np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), -math.sin(e)])
+        return np.array(view_direction(self.azimuth_deg, self.elevation_deg))
 
     def fits(self, position: np.ndarray, look_at: np.ndarray, points: np.ndarray) -> bool:
         """Whether every point of ``points`` (K, 3) is in view, inside the margin."""

@@ -169,7 +169,7 @@ def disco_lead(
 
 def compare(
     task: str,
-    pilot: str = "corrupted",
+    pilot: PilotConfig | str = "corrupted",
     episodes: int = 50,
     repeats: int = 10,
     seed: int = 0,
@@ -190,7 +190,7 @@ def compare(
     (pairwise: measure, a, b, statistic = z, p, p_holm, …), ``disco_lead``, ``failures``.
     """
     task = check_task(task)
-    check_pilot(pilot)
+    pilot_cfg = check_pilot(pilot, task)
     check_counts(episodes, repeats)
     test = check_test(test)
     alpha = check_alpha(alpha)
@@ -208,7 +208,7 @@ def compare(
         shas = {k: file_sha256(v) for k, v in copies.items()}
         result = _run(
             task,
-            pilot,
+            pilot_cfg,
             episodes,
             repeats,
             seed,
@@ -239,14 +239,14 @@ def compare(
     )
     return {
         "task": task,
-        "pilot": pilot,
+        "pilot": pilot_cfg.kind,
         "episodes": episodes,
         "repeats": repeats,
         "seed": seed,
         "test": test,
         "test_description": PAIR_TEST_DESCRIPTIONS[test] + "; Holm over the pairs of a measure",
         "alpha": alpha,
-        "pilot_config": PilotConfig.named(pilot, task).as_dict(),
+        "pilot_config": pilot_cfg.as_dict(),
         "checkpoints": {k: {"path": v, "sha256": shas[k]} for k, v in paths.items()},
         "copilot_configs": {c.label: c.copilot.to_dict() for c in conds},
         "conditions": rows,
@@ -260,7 +260,7 @@ def compare(
 
 def _run(
     task: str,
-    pilot: str,
+    pilot: PilotConfig,
     episodes: int,
     repeats: int,
     seed: int,
@@ -279,7 +279,7 @@ def _run(
             CellJob(
                 key=f"c{i}",
                 task=task,
-                pilot=pilot,
+                pilot=pilot.as_dict(),
                 copilot=c.copilot.to_dict(),
                 episodes=episodes,
                 repeats=repeats,

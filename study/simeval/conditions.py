@@ -26,7 +26,7 @@ from policies.diffusion.modeling import DiffusionPolicy
 from sim.tasks import TASK_NAMES, balanced_goals, task_spec
 from sim.vector import EpisodeRecord
 from study.evaluation import ConditionResult, episode_seeds, run_episodes
-from study.pilots import PILOT_KINDS, PilotConfig
+from study.pilots import PILOT_KINDS, PilotConfig, PilotConfigError, as_pilot
 from study.simeval.errors import SimEvalError
 
 
@@ -43,11 +43,14 @@ def check_task(task: str) -> str:
     return task_spec(task).name
 
 
-def check_pilot(pilot: str) -> str:
-    """``pilot`` if it is a surrogate pilot kind, else :class:`SimEvalError`."""
-    if pilot not in PILOT_KINDS:
+def check_pilot(pilot: PilotConfig | str, task: str = "intersection") -> PilotConfig:
+    """The pilot ``pilot`` names (a kind) or is, for ``task``; else :class:`SimEvalError`."""
+    if isinstance(pilot, str) and pilot not in PILOT_KINDS:
         raise SimEvalError(f"unknown pilot {pilot!r}; expected one of {list(PILOT_KINDS)}")
-    return pilot
+    try:
+        return as_pilot(pilot, task)
+    except PilotConfigError as exc:
+        raise SimEvalError(str(exc)) from None
 
 
 def check_counts(episodes: int, repeats: int) -> None:
@@ -213,7 +216,7 @@ class ConditionRun:
 
 def run_condition(
     task: str,
-    pilot: str,
+    pilot: PilotConfig | str,
     copilot: CopilotConfig,
     episodes: int,
     repeats: int,
@@ -233,7 +236,7 @@ def run_condition(
     ``goal``: give every episode this goal instead of the balanced cycle.
     """
     task = check_task(task)
-    check_pilot(pilot)
+    pilot_cfg = check_pilot(pilot, task)
     check_counts(episodes, repeats)
     limit = batch_size or task_spec(task).eval_batch
     if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
@@ -241,7 +244,6 @@ def run_condition(
     spec = task_spec(task)
     if goal is not None:
         spec.check_goal(goal)
-    pilot_cfg = PilotConfig.named(pilot, task)
     policy = None
     if copilot.kind != "none":
         kind = policy_kind_for(copilot.kind)

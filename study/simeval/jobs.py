@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from policies.copilots import CopilotConfig
+from study.pilots import PilotConfig
 from study.simeval.conditions import run_condition
 from study.simeval.errors import SimEvalError
 
@@ -47,11 +48,12 @@ RAY_ATTEMPTS = 3
 
 @dataclass(frozen=True)
 class CellJob:
-    """One condition to run: everything needed, as plain values (``copilot``: a config dict)."""
+    """One condition to run: everything needed, as plain values (``copilot``: a config dict;
+    ``pilot``: :meth:`study.pilots.PilotConfig.as_dict`)."""
 
     key: str
     task: str
-    pilot: str
+    pilot: dict[str, Any]
     copilot: dict[str, Any]
     episodes: int
     repeats: int
@@ -77,7 +79,7 @@ def execute_job(job: CellJob) -> dict[str, Any]:
     """Run one job; its per-repeat measures, summary, timing and network work."""
     run = run_condition(
         job.task,
-        job.pilot,
+        PilotConfig.from_dict(job.pilot),
         job.config(),
         job.episodes,
         job.repeats,

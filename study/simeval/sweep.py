@@ -38,6 +38,7 @@ from core.kinds import SEEDINGS
 from policies.copilots import CopilotConfig
 from sim.tasks import task_spec
 from sim.version import code_version, library_versions
+from study.pilots import PilotConfig
 from study.simeval.conditions import (
     Condition,
     check_counts,
@@ -87,7 +88,7 @@ class SweepSpec:
     task: str
     gammas: tuple[float, ...]
     rhos: tuple[float, ...]
-    pilot: str = "corrupted"
+    pilot: PilotConfig | str = "corrupted"  # resolved to a PilotConfig
     episodes: int = 50
     repeats: int = 10
     seed: int = 0
@@ -98,7 +99,7 @@ class SweepSpec:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "task", check_task(self.task))
-        check_pilot(self.pilot)
+        object.__setattr__(self, "pilot", check_pilot(self.pilot, self.task))
         check_counts(self.episodes, self.repeats)
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise SimEvalError(f"seed must be an integer, got {self.seed!r}")
@@ -124,6 +125,11 @@ class SweepSpec:
             over["beta"] = self.beta
         return CopilotConfig.preset(self.task, "disco", **over)
 
+    @property
+    def pilot_config(self) -> PilotConfig:
+        assert isinstance(self.pilot, PilotConfig)
+        return self.pilot
+
     def cells(self) -> list[tuple[str, float, float]]:
         """(seeding, γ, ρ) of every cell, seeding-major."""
         assert self.seedings is not None
@@ -135,7 +141,8 @@ class SweepSpec:
         return {
             "format": FORMAT,
             "task": self.task,
-            "pilot": self.pilot,
+            "pilot": self.pilot_config.kind,
+            "pilot_config": self.pilot_config.as_dict(),
             "episodes": self.episodes,
             "repeats": self.repeats,
             "seed": self.seed,
@@ -317,7 +324,7 @@ def sweep(
             CellJob(
                 key=key,
                 task=spec.task,
-                pilot=spec.pilot,
+                pilot=spec.pilot_config.as_dict(),
                 copilot=spec.config(seeding, gamma, rho).to_dict(),
                 episodes=spec.episodes,
                 repeats=spec.repeats,
@@ -343,7 +350,7 @@ def sweep(
         row = {
             "key": job.key,
             "task": job.task,
-            "pilot": job.pilot,
+            "pilot": job.pilot["kind"],
             "seeding": c["seeding"],
             "gamma": float(c["gamma"]),
             "rho": float(c["rho"]),
@@ -395,7 +402,8 @@ def sweep(
     return {
         "out": str(out),
         "task": spec.task,
-        "pilot": spec.pilot,
+        "pilot": spec.pilot_config.kind,
+        "pilot_config": spec.pilot_config.as_dict(),
         "episodes": spec.episodes,
         "repeats": spec.repeats,
         "seed": spec.seed,
@@ -489,6 +497,6 @@ def render_heatmap(spec: SweepSpec, rows: Sequence[dict[str, Any]], path: Path) 
     from study.simeval.plots import heatmap_figure, save_figure
 
     fig = heatmap_figure(
-        spec.task, spec.pilot, spec.gammas, spec.rhos, spec.seedings or ("user",), rows
+        spec.task, spec.pilot_config.kind, spec.gammas, spec.rhos, spec.seedings or ("user",), rows
     )
     return save_figure(fig, path)

@@ -20,6 +20,7 @@ from matplotlib.patches import Polygon
 
 from sim.tasks import task_spec
 from sim.vector import EpisodeRecord
+from study.pilots import PilotConfig
 from study.simeval.conditions import (
     Condition,
     check_counts,
@@ -127,7 +128,7 @@ def plot_trajectories(
     task: str,
     out: str | Path,
     *,
-    pilot: str = "corrupted",
+    pilot: PilotConfig | str = "corrupted",
     episodes: int = 10,
     seed: int = 0,
     goal: str | None = "default",
@@ -141,7 +142,7 @@ def plot_trajectories(
     (balanced) or a goal name given to every episode. Returns what was plotted.
     """
     task = check_task(task)
-    check_pilot(pilot)
+    pilot_cfg = check_pilot(pilot, task)
     check_counts(episodes, 1)
     if goal == "default":
         goal = task_spec(task).plot.goal
@@ -159,7 +160,7 @@ def plot_trajectories(
         kind = {"disco": "diffusion", "state-based": "state-based"}.get(cond.kind)
         run = run_condition(
             task,
-            pilot,
+            pilot_cfg,
             cond.copilot,
             episodes,
             1,
@@ -170,12 +171,13 @@ def plot_trajectories(
         )
         runs.append((cond, run.repeats[0]))
     what = "end-effector paths, top-down" if task != "intersection" else "car paths"
-    title = f"{task}: {what}, {pilot} pilot, goal {goal or 'balanced'}, seed {seed}"
+    title = f"{task}: {what}, {pilot_cfg.kind} pilot, goal {goal or 'balanced'}, seed {seed}"
     save_figure(trajectory_figure(task, runs, title), out)
     return {
         "out": str(out),
         "task": task,
-        "pilot": pilot,
+        "pilot": pilot_cfg.kind,
+        "pilot_config": pilot_cfg.as_dict(),
         "goal": goal,
         "episodes": episodes,
         "seed": seed,

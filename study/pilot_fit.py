@@ -1,0 +1,341 @@
+"""Fitting the surrogate pilot's human model to people: the paper's No Copilot rows, or a study.
+
+What is fitted: some parameters of :class:`study.pilots.HumanModel` (the task's :class:`FitPlan`
+names which, with their bounds; the others keep fixed values), so that simulated No Copilot
+episodes — the pilot's corrupted input executed as it is, as in a study's No Copilot condition —
+show the targets' measures.
+
+The objective: the sum over the targets' measures of ``((simulated − target) / scale)²``, where
+``scale`` is :data:`RATE_SCALE` for a rate and :data:`RELATIVE_SCALE` of the target (at least
+:data:`MIN_SCALE`) for a time, a count or an input statistic. Every evaluation runs the same
+episode seeds (common random numbers), so two parameter sets are compared on the same episodes.
+
+The optimiser: a Latin-hypercube design over the bounds (``scipy.stats.qmc``, seeded) plus the
+plan's start point, then Nelder–Mead (``scipy.optimize.minimize``, bounded) from the best of them.
+Each simulated measure and its residual are returned, so how close the fit came is on record.
+
+Input statistics (a study's recorded trajectories; the paper has none): ``input_mean_abs`` — the
+mean absolute raw input over the motion axes and the frames of a trial; ``input_rest_fraction`` —
+the share of frames whose motion axes are all under :data:`REST_LEVEL` (hands at rest).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from sim.tasks import balanced_goals, task_spec
+from sim.vector import make_batch
+from study.corruption import CorruptionConfig
+from study.evaluation import ConditionResult, episode_seeds
+from study.pilots import HumanModel, PilotConfig, SurrogatePilots
+
+#: Residual scale of a rate (a binomial standard error at about 100 trials).
+RATE_SCALE = 0.05
+#: Residual scale of a time, a count or an input statistic, relative to its target.
+RELATIVE_SCALE = 0.1
+MIN_SCALE = 0.02
+#: A motion axis under this (fraction of full scale) counts as at rest.
+REST_LEVEL = 0.02
+
+INPUT_STATISTICS = ("input_mean_abs", "input_rest_fraction")
+RATES = (
+    "success_rate",
+    "wrong_rate",
+    "any_goal_rate",
+    "crash_rate",
+    "timeout_rate",
+    "correct_drawer_rate",
+    "correct_object_rate",
+)
+#: Every measure a target may name.
+MEASURES = (*RATES, "mean_time_s", "mean_collisions", *INPUT_STATISTICS)
+
+#: The paper's No Copilot rows (Tables 1–3): the participants' (arm tasks) and the paper's
+#: corrupted surrogate's (intersection) measures.
+PAPER_NO_COPILOT: dict[str, dict[str, float]] = {
+    "intersection": {"success_rate": 0.002, "crash_rate": 0.998},
+    "block-choice": {
+        "success_rate": 0.45,
+        "wrong_rate": 0.00,
+        "mean_time_s": 17.82,
+        "mean_collisions": 4.24,
+    },
+    "drawers": {
+        "success_rate": 0.28,
+        "correct_drawer_rate": 0.89,
+        "correct_object_rate": 0.67,
+        "mean_time_s": 93.03,
+        "mean_collisions": 9.11,
+    },
+}
+
+
+class PilotFitError(ValueError):
+    """A fit that cannot run: no targets, unknown measures, bad bounds or counts."""
+
+
+@dataclass(frozen=True)
+class FitPlan:
+    """What a fit varies: ``free`` (name, low, high) from ``start``; every other parameter is
+    ``base`` with ``fixed`` applied."""
+
+    free: tuple[tuple[str, float, float], ...]
+    start: dict[str, float]
+    fixed: dict[str, float] = field(default_factory=dict)
+
+    def base(self, task: str) -> HumanModel:
+        return HumanModel.for_task(task).with_overrides({**self.fixed, **self.start})
+
+
+#: The parameters each task's fit varies, and from where. The car is fitted on its noise and its
+#: rests (no gripper to misjudge, and the paper's surrogate had no choice to mistake); the arm
+#: tasks on speed, rests and the misjudged depth of the gripper — Block Choice also on how fast
+#: that misjudgement changes, which sets how often a descent bumps the table or the block;
+#: Drawers also on first heading for the wrong drawer or object, noticed after 30 s on average
+#: (a person who misread the prompt finds out when the wrong drawer is open or the wrong object
+#: is in hand).
+FIT_PLANS: dict[str, FitPlan] = {
+    "intersection": FitPlan(
+        free=(("noise_std", 0.0, 0.6), ("pause_rate", 0.0, 1.0)),
+        start={"noise_std": 0.15, "pause_rate": 0.1},
+    ),
+    "block-choice": FitPlan(
+        free=(
+            ("gain", 0.1, 0.8),
+            ("pause_rate", 0.0, 1.0),
+            ("depth_error", 0.0, 0.08),
+            ("depth_error_s", 0.3, 5.0),
+        ),
+        start={"gain": 0.4, "pause_rate": 0.1, "depth_error": 0.03, "depth_error_s": 2.0},
+    ),
+    "drawers": FitPlan(
+        free=(
+            ("gain", 0.2, 1.0),
+            ("pause_rate", 0.0, 1.0),
+            ("depth_error", 0.0, 0.08),
+            ("wrong_place_rate", 0.0, 0.5),
+            ("wrong_object_rate", 0.0, 0.7),
+        ),
+        start={
+            "gain": 0.6,
+            "pause_rate": 0.1,
+            "depth_error": 0.01,
+            "wrong_place_rate": 0.15,
+            "wrong_object_rate": 0.4,
+        },
+        fixed={"notice_s": 30.0},
+    ),
+}
+
+
+def fit_plan(task: str, free: Sequence[str] | None = None) -> FitPlan:
+    """The task's plan, or one varying only ``free`` (names of the plan's free parameters)."""
+    plan = FIT_PLANS[task_spec(task).name]
+    if free is None:
+        return plan
+    known = {name for name, _, _ in plan.free}
+    unknown = set(free) - known
+    if unknown:
+        raise PilotFitError(f"cannot fit {sorted(unknown)} on {task}; it fits {sorted(known)}")
+    kept = tuple(row for row in plan.free if row[0] in free)
+    return replace(plan, free=kept)
+
+
+def residual_scale(measure: str, target: float) -> float:
+    if measure in RATES:
+        return RATE_SCALE
+    return max(abs(target) * RELATIVE_SCALE, MIN_SCALE)
+
+
+def simulate_no_copilot(
+    task: str,
+    pilot: PilotConfig,
+    episodes: int,
+    seed: int = 0,
+    goals: Sequence[str] | None = None,
+) -> dict[str, float | None]:
+    """``episodes`` No Copilot episodes (the corrupted input executed): the evaluation's rates
+    plus the input statistics of the raw input."""
+    spec = task_spec(task)
+    seeds = episode_seeds(seed, 0, episodes)
+    goal_list = list(goals) if goals is not None else balanced_goals(task, episodes)
+    motion = np.array([f != "dgripper" for f in spec.action_fields])
+    records = []
+    abs_sum = rest = frames = 0.0
+    for start in range(0, episodes, spec.eval_batch):
+        chunk = slice(start, start + spec.eval_batch)
+        batch = make_batch(task, len(seeds[chunk]))
+        obs = batch.reset(goal_list[chunk], seeds[chunk])
+        pilots = SurrogatePilots(task, pilot, seeds[chunk])
+        pilots.reset(goal_list[chunk], obs)
+        for _ in range(spec.max_frames + 1):
+            if batch.done.all():
+                break
+            active = ~batch.done
+            raw, corrupted = pilots.act(obs)
+            m = np.abs(raw[active][:, motion])
+            abs_sum += float(m.mean(axis=1).sum())
+            rest += float((m.max(axis=1) < REST_LEVEL).sum())
+            frames += float(active.sum())
+            obs = batch.step(corrupted)
+        records += batch.records
+    out: dict[str, float | None] = dict(ConditionResult(records).rates())
+    out["input_mean_abs"] = abs_sum / frames if frames else None
+    out["input_rest_fraction"] = rest / frames if frames else None
+    return out
+
+
+@dataclass
+class FitResult:
+    """A fitted human model with how well it reproduces each target."""
+
+    task: str
+    human: dict[str, Any]
+    free: list[str]
+    targets: dict[str, float]
+    simulated: dict[str, float | None]
+    residuals: dict[str, float | None]
+    objective: float
+    evaluations: int
+    episodes: int
+    seed: int
+    corruption: dict[str, Any]
+    seconds: float
+    optimiser: str
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def objective_value(simulated: dict[str, float | None], targets: dict[str, float]) -> float:
+    total = 0.0
+    for measure, target in targets.items():
+        value = simulated.get(measure)
+        if value is None:
+            return math.inf
+        total += ((value - target) / residual_scale(measure, target)) ** 2
+    return total
+
+
+def fit_human_model(
+    task: str,
+    targets: dict[str, float],
+    *,
+    corruption: CorruptionConfig | None = None,
+    plan: FitPlan | None = None,
+    episodes: int = 40,
+    seed: int = 0,
+    design_points: int = 12,
+    max_evaluations: int = 60,
+    goals: Sequence[str] | None = None,
+    on_evaluation: Callable[[int, float], None] | None = None,
+) -> FitResult:
+    """Fit the human model of ``task`` to ``targets`` (measure → value); see the module
+    docstring. ``corruption``: the input corruption of the data (default: the paper's)."""
+    from scipy.optimize import minimize
+    from scipy.stats import qmc
+
+    spec = task_spec(task)
+    plan = plan or FIT_PLANS[spec.name]
+    if not targets:
+        raise PilotFitError("no targets to fit")
+    unknown = set(targets) - set(MEASURES)
+    if unknown:
+        raise PilotFitError(f"unknown target measure(s) {sorted(unknown)}")
+    if episodes < 1 or max_evaluations < 1 or design_points < 0:
+        raise PilotFitError("episodes and max_evaluations must be >= 1, design_points >= 0")
+    if not plan.free:
+        raise PilotFitError("the fit plan varies no parameter")
+    corruption = corruption or CorruptionConfig.preset("paper")
+    names = [n for n, _, _ in plan.free]
+    low = np.array([lo for _, lo, _ in plan.free], dtype=np.float64)
+    high = np.array([hi for _, _, hi in plan.free], dtype=np.float64)
+    if not np.all(high > low):
+        raise PilotFitError("every free parameter needs low < high")
+    base = plan.base(spec.name)
+    cache: dict[tuple[float, ...], tuple[float, dict[str, float | None]]] = {}
+    history: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+
+    def human_at(unit: np.ndarray) -> HumanModel:
+        values = low + np.clip(unit, 0.0, 1.0) * (high - low)
+        return base.with_overrides({n: float(v) for n, v in zip(names, values, strict=True)})
+
+    def evaluate(unit: np.ndarray) -> float:
+        key = tuple(np.round(np.clip(unit, 0.0, 1.0), 6))
+        if key in cache:
+            return cache[key][0]
+        if len(cache) >= max_evaluations:
+            return math.inf  # the budget is spent: Nelder–Mead stops on maxfev as well
+        human = human_at(np.array(key))
+        pilot = PilotConfig("fit", human, corruption)
+        sim = simulate_no_copilot(spec.name, pilot, episodes, seed, goals)
+        value = objective_value(sim, targets)
+        cache[key] = (value, sim)
+        history.append({**{n: getattr(human, n) for n in names}, "objective": value})
+        if on_evaluation is not None:
+            on_evaluation(len(cache), value)
+        return value
+
+    start = np.array(
+        [(plan.start.get(n, lo) - lo) / (hi - lo) for n, lo, hi in plan.free], dtype=np.float64
+    )
+    points = [np.clip(start, 0.0, 1.0)]
+    if design_points:
+        sampler = qmc.LatinHypercube(d=len(names), seed=seed)
+        points += list(sampler.random(design_points))
+    scores = [evaluate(p) for p in points]
+    best = points[int(np.argmin(scores))]
+    remaining = max_evaluations - len(cache)
+    if remaining > 0:
+        step = 0.15
+        simplex = [best] + [
+            np.clip(best + step * (1 if best[i] < 0.5 else -1) * np.eye(len(names))[i], 0, 1)
+            for i in range(len(names))
+        ]
+        minimize(
+            evaluate,
+            best,
+            method="Nelder-Mead",
+            bounds=[(0.0, 1.0)] * len(names),
+            options={
+                "initial_simplex": np.array(simplex),
+                "maxfev": remaining,
+                "xatol": 1e-3,
+                "fatol": 1e-3,
+            },
+        )
+    key = min(cache, key=lambda k: cache[k][0])
+    value, sim = cache[key]
+    human = human_at(np.array(key))
+    residuals = {
+        m: (None if sim.get(m) is None else float(sim[m]) - t)  # type: ignore[arg-type]
+        for m, t in targets.items()
+    }
+    return FitResult(
+        task=spec.name,
+        human=asdict(human),
+        free=names,
+        targets=dict(targets),
+        simulated={k: v for k, v in sim.items() if v is not None},
+        residuals=residuals,
+        objective=float(value),
+        evaluations=len(cache),
+        episodes=episodes,
+        seed=seed,
+        corruption=corruption.as_dict(),
+        seconds=time.perf_counter() - t0,
+        optimiser=(
+            f"Latin hypercube ({design_points} points + start, scipy.stats.qmc, seed {seed}), "
+            f"then Nelder-Mead (scipy.optimize.minimize, bounded, initial step 0.15 of each "
+            f"range); budget {max_evaluations} evaluations of {episodes} episodes"
+        ),
+        history=history,
+    )

@@ -10,6 +10,11 @@ The objective: the sum over the targets' measures of ``((simulated − target) /
 :data:`MIN_SCALE`) for a time, a count or an input statistic. Every evaluation runs the same
 episode seeds (common random numbers), so two parameter sets are compared on the same episodes.
 
+Ties: the paper's rows have four or five numbers and many parameter sets can match them (any
+pilot bad enough matches the car's 0.998 crash rate), so the objective adds a small prior,
+:data:`PRIOR_WEIGHT` times the squared distance from the task's default human model in units of
+each parameter's range: of the models that fit, the one that departs least from the default.
+
 The optimiser: a Latin-hypercube design over the bounds (``scipy.stats.qmc``, seeded) plus the
 plan's start point, then Nelder–Mead (``scipy.optimize.minimize``, bounded) from the best of them.
 Each simulated measure and its residual are returned, so how close the fit came is on record.
@@ -24,7 +29,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -40,6 +45,9 @@ RATE_SCALE = 0.05
 #: Residual scale of a time, a count or an input statistic, relative to its target.
 RELATIVE_SCALE = 0.1
 MIN_SCALE = 0.02
+#: Weight of the prior (squared distance from the default model, in units of each range): moving
+#: one parameter across its whole range costs as much as a rate missed by 0.016.
+PRIOR_WEIGHT = 0.1
 #: A motion axis under this (fraction of full scale) counts as at rest.
 REST_LEVEL = 0.02
 
@@ -77,51 +85,70 @@ PAPER_NO_COPILOT: dict[str, dict[str, float]] = {
 
 
 class PilotFitError(ValueError):
-    """A fit that cannot run: no targets, unknown measures, bad bounds or counts."""
+    """A fit that cannot run: no targets, unknown measures or parameters, bad counts."""
+
+
+#: The range a fit searches for each parameter it may vary.
+PARAMETER_BOUNDS: dict[str, tuple[float, float]] = {
+    "lag_frames": (0.0, 8.0),  # rounded to whole frames
+    "gain": (0.1, 1.0),
+    "overshoot": (0.0, 1.5),
+    "noise_std": (0.0, 0.6),
+    "noise_corr": (0.0, 0.95),
+    "deadband": (0.0, 0.3),
+    "pause_rate": (0.0, 1.0),
+    "pause_s": (0.2, 5.0),
+    "depth_error": (0.0, 0.08),
+    "depth_error_s": (0.3, 5.0),
+    "wrong_object_rate": (0.0, 0.7),
+    "wrong_place_rate": (0.0, 0.7),
+    "notice_s": (1.0, 60.0),
+}
 
 
 @dataclass(frozen=True)
 class FitPlan:
-    """What a fit varies: ``free`` (name, low, high) from ``start``; every other parameter is
-    ``base`` with ``fixed`` applied."""
+    """What a fit varies: ``free`` (within :data:`PARAMETER_BOUNDS`) from ``start``; every other
+    parameter is the task's default human model with ``fixed`` applied."""
 
-    free: tuple[tuple[str, float, float], ...]
-    start: dict[str, float]
+    free: tuple[str, ...]
+    start: dict[str, float] = field(default_factory=dict)
     fixed: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        unknown = [n for n in self.free if n not in PARAMETER_BOUNDS]
+        if unknown:
+            raise PilotFitError(
+                f"cannot fit {unknown}; a fit varies some of {sorted(PARAMETER_BOUNDS)}"
+            )
+        if not self.free:
+            raise PilotFitError("the fit varies no parameter")
 
     def base(self, task: str) -> HumanModel:
         return HumanModel.for_task(task).with_overrides({**self.fixed, **self.start})
 
+    def bounds(self) -> list[tuple[float, float]]:
+        return [PARAMETER_BOUNDS[n] for n in self.free]
 
-#: The parameters each task's fit varies, and from where. The car is fitted on its noise and its
-#: rests (no gripper to misjudge, and the paper's surrogate had no choice to mistake); the arm
-#: tasks on speed, rests and the misjudged depth of the gripper — Block Choice also on how fast
-#: that misjudgement changes, which sets how often a descent bumps the table or the block;
-#: Drawers also on first heading for the wrong drawer or object, noticed after 30 s on average
-#: (a person who misread the prompt finds out when the wrong drawer is open or the wrong object
-#: is in hand).
+
+#: The parameters each task's fit to the paper varies, and from where.
+#:
+#: - The car: its reaction lag and overshoot (slow corrections, over-steering). The paper's row
+#:   (success and crash only) is also matched by noise large enough to leave the road on the
+#:   straight within seconds: a pilot that carries no goal for a copilot to follow.
+#: - The arm tasks: speed, rests and the misjudged depth of the gripper; Block Choice also how
+#:   fast that misjudgement changes, which sets how often a descent bumps the table or the block.
+#: - Drawers also: first heading for the wrong drawer or object, noticed after 30 s on average
+#:   (a person who misread the prompt finds out when the wrong drawer is open or the wrong
+#:   object is in hand).
 FIT_PLANS: dict[str, FitPlan] = {
-    "intersection": FitPlan(
-        free=(("noise_std", 0.0, 0.6), ("pause_rate", 0.0, 1.0)),
-        start={"noise_std": 0.15, "pause_rate": 0.1},
-    ),
+    "intersection": FitPlan(free=("lag_frames", "overshoot"), start={"lag_frames": 2}),
     "block-choice": FitPlan(
-        free=(
-            ("gain", 0.1, 0.8),
-            ("pause_rate", 0.0, 1.0),
-            ("depth_error", 0.0, 0.08),
-            ("depth_error_s", 0.3, 5.0),
-        ),
+        free=("gain", "pause_rate", "depth_error", "depth_error_s"),
         start={"gain": 0.4, "pause_rate": 0.1, "depth_error": 0.03, "depth_error_s": 2.0},
     ),
     "drawers": FitPlan(
-        free=(
-            ("gain", 0.2, 1.0),
-            ("pause_rate", 0.0, 1.0),
-            ("depth_error", 0.0, 0.08),
-            ("wrong_place_rate", 0.0, 0.5),
-            ("wrong_object_rate", 0.0, 0.7),
-        ),
+        free=("gain", "pause_rate", "depth_error", "wrong_place_rate", "wrong_object_rate"),
         start={
             "gain": 0.6,
             "pause_rate": 0.1,
@@ -135,16 +162,16 @@ FIT_PLANS: dict[str, FitPlan] = {
 
 
 def fit_plan(task: str, free: Sequence[str] | None = None) -> FitPlan:
-    """The task's plan, or one varying only ``free`` (names of the plan's free parameters)."""
+    """The task's plan, or one varying ``free`` instead (starting from the plan's start where it
+    has one, else from the task's default human model)."""
     plan = FIT_PLANS[task_spec(task).name]
     if free is None:
         return plan
-    known = {name for name, _, _ in plan.free}
-    unknown = set(free) - known
-    if unknown:
-        raise PilotFitError(f"cannot fit {sorted(unknown)} on {task}; it fits {sorted(known)}")
-    kept = tuple(row for row in plan.free if row[0] in free)
-    return replace(plan, free=kept)
+    return FitPlan(
+        free=tuple(free),
+        start={k: v for k, v in plan.start.items() if k in free},
+        fixed={k: v for k, v in plan.fixed.items() if k not in free},
+    )
 
 
 def residual_scale(measure: str, target: float) -> float:
@@ -201,7 +228,8 @@ class FitResult:
     targets: dict[str, float]
     simulated: dict[str, float | None]
     residuals: dict[str, float | None]
-    objective: float
+    objective: float  # misfit + prior
+    misfit: float  # the sum of the squared scaled residuals alone
     evaluations: int
     episodes: int
     seed: int
@@ -251,42 +279,47 @@ def fit_human_model(
         raise PilotFitError(f"unknown target measure(s) {sorted(unknown)}")
     if episodes < 1 or max_evaluations < 1 or design_points < 0:
         raise PilotFitError("episodes and max_evaluations must be >= 1, design_points >= 0")
-    if not plan.free:
-        raise PilotFitError("the fit plan varies no parameter")
     corruption = corruption or CorruptionConfig.preset("paper")
-    names = [n for n, _, _ in plan.free]
-    low = np.array([lo for _, lo, _ in plan.free], dtype=np.float64)
-    high = np.array([hi for _, _, hi in plan.free], dtype=np.float64)
-    if not np.all(high > low):
-        raise PilotFitError("every free parameter needs low < high")
+    names = list(plan.free)
+    low = np.array([lo for lo, _ in plan.bounds()], dtype=np.float64)
+    high = np.array([hi for _, hi in plan.bounds()], dtype=np.float64)
     base = plan.base(spec.name)
-    cache: dict[tuple[float, ...], tuple[float, dict[str, float | None]]] = {}
+    default = HumanModel.for_task(spec.name).with_overrides(plan.fixed)
+    default_unit = np.clip(
+        (np.array([getattr(default, n) for n in names], dtype=np.float64) - low) / (high - low),
+        0.0,
+        1.0,
+    )
+    cache: dict[tuple[float, ...], tuple[float, dict[str, float | None], HumanModel]] = {}
     history: list[dict[str, Any]] = []
     t0 = time.perf_counter()
 
     def human_at(unit: np.ndarray) -> HumanModel:
         values = low + np.clip(unit, 0.0, 1.0) * (high - low)
-        return base.with_overrides({n: float(v) for n, v in zip(names, values, strict=True)})
+        chosen = {n: float(v) for n, v in zip(names, values, strict=True)}
+        if "lag_frames" in chosen:
+            chosen["lag_frames"] = round(chosen["lag_frames"])
+        return base.with_overrides(chosen)
 
     def evaluate(unit: np.ndarray) -> float:
-        key = tuple(np.round(np.clip(unit, 0.0, 1.0), 6))
+        human = human_at(np.round(np.clip(unit, 0.0, 1.0), 6))
+        key = tuple(float(getattr(human, n)) for n in names)  # one evaluation per model
         if key in cache:
             return cache[key][0]
         if len(cache) >= max_evaluations:
             return math.inf  # the budget is spent: Nelder–Mead stops on maxfev as well
-        human = human_at(np.array(key))
         pilot = PilotConfig("fit", human, corruption)
         sim = simulate_no_copilot(spec.name, pilot, episodes, seed, goals)
-        value = objective_value(sim, targets)
-        cache[key] = (value, sim)
+        at = (np.array(key) - low) / (high - low)
+        prior = PRIOR_WEIGHT * float(np.sum((at - default_unit) ** 2))
+        value = objective_value(sim, targets) + prior
+        cache[key] = (value, sim, human)
         history.append({**{n: getattr(human, n) for n in names}, "objective": value})
         if on_evaluation is not None:
             on_evaluation(len(cache), value)
         return value
 
-    start = np.array(
-        [(plan.start.get(n, lo) - lo) / (hi - lo) for n, lo, hi in plan.free], dtype=np.float64
-    )
+    start = (np.array([getattr(base, n) for n in names], dtype=np.float64) - low) / (high - low)
     points = [np.clip(start, 0.0, 1.0)]
     if design_points:
         sampler = qmc.LatinHypercube(d=len(names), seed=seed)
@@ -313,8 +346,7 @@ def fit_human_model(
             },
         )
     key = min(cache, key=lambda k: cache[k][0])
-    value, sim = cache[key]
-    human = human_at(np.array(key))
+    value, sim, human = cache[key]
     residuals = {
         m: (None if sim.get(m) is None else float(sim[m]) - t)  # type: ignore[arg-type]
         for m, t in targets.items()
@@ -327,6 +359,7 @@ def fit_human_model(
         simulated={k: v for k, v in sim.items() if v is not None},
         residuals=residuals,
         objective=float(value),
+        misfit=float(objective_value(sim, targets)),
         evaluations=len(cache),
         episodes=episodes,
         seed=seed,

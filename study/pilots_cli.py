@@ -82,7 +82,13 @@ def pilots_fit(
             )
             out = result.as_dict()
             if write_calibrated:
-                out["written"] = str(_write_calibrated(task, out))
+                command = (
+                    f"disco pilots fit --paper {task} --episodes {result.episodes} "
+                    f"--evaluations {evaluations} --design {design} --seed {seed} "
+                    + (f"--free {','.join(free_list)} " if free_list else "")
+                    + "--write-calibrated"
+                )
+                out["written"] = str(_write_calibrated(task, out, command))
         else:
             from study.db import open_database
             from study.pilot_store import fit_study_pilot, save_pilot
@@ -120,17 +126,14 @@ def pilots_fit(
     _print(out)
 
 
-def _write_calibrated(task: str, fit: dict[str, Any]) -> Any:
+def _write_calibrated(task: str, fit: dict[str, Any], command: str) -> Any:
     from sim.version import code_version
     from study.pilots import CALIBRATED_FILE
 
     table = json.loads(CALIBRATED_FILE.read_text()) if CALIBRATED_FILE.exists() else {}
     entry = {k: v for k, v in fit.items() if k != "history"}
     entry["code_version"] = code_version()
-    entry["command"] = (
-        f"disco pilots fit --paper {task} --episodes {fit['episodes']} "
-        f"--seed {fit['seed']} --write-calibrated"
-    )
+    entry["command"] = command
     table[task] = entry
     CALIBRATED_FILE.write_text(json.dumps(table, indent=2, sort_keys=True) + "\n")
     return CALIBRATED_FILE

@@ -825,6 +825,83 @@ def sweep(
     _report_failures(result["failures"])
 
 
+@app.command()
+def power(
+    participants: Annotated[
+        str, typer.Option(help="comma-separated participant counts, e.g. 6,10,16,24")
+    ],
+    pilot: PilotOption,
+    config: Annotated[
+        Path | None, typer.Option("--config", help="study config (.toml or .json)")
+    ] = None,
+    study: Annotated[int | None, typer.Option("--study", help="a stored study's id")] = None,
+    pilot_set: PilotSetOption = None,
+    sims: Annotated[int, typer.Option(help="simulated datasets per participant count")] = 200,
+    pool: Annotated[
+        int | None, typer.Option(help="simulated participants (default: 2 × the most)")
+    ] = None,
+    alpha: Annotated[float, typer.Option(help="significance level")] = 0.01,
+    test: Annotated[
+        str, typer.Option(help="mannwhitney (tie-corrected) | ranksums (the paper's scipy call)")
+    ] = "mannwhitney",
+    seed: Annotated[int, typer.Option(help="seed of every seed (stored in the output)")] = 0,
+    common_seeds: Annotated[
+        bool,
+        typer.Option(
+            "--common-seeds", help="the same episode seeds in every condition (default: not)"
+        ),
+    ] = False,
+    workers: Annotated[
+        int | None, typer.Option(help="local worker processes (default: one per core)")
+    ] = None,
+    ray_address: Annotated[
+        str | None, typer.Option(help="simulate the pool as Ray tasks on this cluster")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="folder for power.png / .csv / .json / .md + the pool")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    db: DbOption = None,
+) -> None:
+    """Simulated power of a study before recruiting (docs/evaluation.md): per measure and
+    comparison, P(p < α) against the number of participants."""
+    from study.simeval import power as pw
+
+    counts = pw.parse_participants(participants)
+    settings = pw.PowerSettings(counts, sims, pool, alpha, test, seed, common_seeds)
+    plan = pw.load_plan(config, study, db)
+    pilot_cfg = cli_pilot(pilot, plan.task, pilot_set, db)
+    if out is not None:
+        _check_writable(out / "power.json")
+    bar = _tick_bar(0, "pool", not as_json)
+
+    def stage(name: str, total: int) -> None:
+        bar.reset(total)
+        bar.set_description(name)
+
+    try:
+        result, table = pw.power(
+            plan,
+            pilot_cfg,
+            settings,
+            workers=workers,
+            ray_address=ray_address,
+            on_stage=stage,
+            progress=lambda: bar.update(1),
+        )
+    finally:
+        bar.close()
+    if out is not None and not result["failures"]:
+        paths = pw.write_outputs(result, table, out)
+        if not as_json:
+            typer.echo("wrote " + ", ".join(str(p) for p in paths), err=True)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2, ensure_ascii=False, default=_json_default))
+    else:
+        typer.echo(pw.to_markdown(result), nl=False)
+    _report_failures(result["failures"])
+
+
 @app.command("plot-trajectories")
 def plot_trajectories(
     task: Annotated[str, typer.Argument(help="intersection | block-choice | drawers")],

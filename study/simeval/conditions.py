@@ -227,13 +227,16 @@ def run_condition(
     record_positions: bool = False,
     progress: bool = False,
     goal: str | None = None,
+    goal_lists: Sequence[Sequence[str]] | None = None,
 ) -> ConditionRun:
     """Run ``repeats`` × ``episodes`` episodes of one condition (see the module docstring).
 
     ``checkpoint``: the policy for ``copilot`` (None: the shipped one). ``batch_size``: episodes
     stepped together (default: the task's ``eval_batch``, :class:`sim.tasks.TaskSpec`);
     outcomes do not depend on it.
-    ``goal``: give every episode this goal instead of the balanced cycle.
+    ``goal``: give every episode this goal instead of the balanced cycle. ``goal_lists``: the
+    goals of each repeat's episodes (``repeats`` lists of ``episodes`` goals; ``disco power``
+    gives each simulated participant the goals the study would assign); not with ``goal``.
     """
     task = check_task(task)
     pilot_cfg = check_pilot(pilot, task)
@@ -244,6 +247,13 @@ def run_condition(
     spec = task_spec(task)
     if goal is not None:
         spec.check_goal(goal)
+    if goal_lists is not None:
+        if goal is not None:
+            raise SimEvalError("give goal or goal_lists, not both")
+        if len(goal_lists) != repeats or any(len(g) != episodes for g in goal_lists):
+            raise SimEvalError(f"goal_lists must hold {repeats} lists of {episodes} goals")
+        for g in (g for gs in goal_lists for g in gs):
+            spec.check_goal(g)
     policy = None
     if copilot.kind != "none":
         kind = policy_kind_for(copilot.kind)
@@ -251,7 +261,10 @@ def run_condition(
     engine = BatchCopilot(copilot, policy)
     jobs: list[tuple[int, int, str]] = []  # (repeat, seed, goal)
     for r in range(repeats):
-        goals = [goal] * episodes if goal else balanced_goals(task, episodes, offset=r)
+        if goal_lists is not None:
+            goals = list(goal_lists[r])
+        else:
+            goals = [goal] * episodes if goal else balanced_goals(task, episodes, offset=r)
         jobs += [(r, s, g) for s, g in zip(episode_seeds(seed, r, episodes), goals, strict=True)]
     grouped: list[list[EpisodeRecord]] = [[] for _ in range(repeats)]
     run = ConditionRun(task, grouped, 0.0)

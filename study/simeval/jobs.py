@@ -49,7 +49,9 @@ RAY_ATTEMPTS = 3
 @dataclass(frozen=True)
 class CellJob:
     """One condition to run: everything needed, as plain values (``copilot``: a config dict;
-    ``pilot``: :meth:`study.pilots.PilotConfig.as_dict`)."""
+    ``pilot``: :meth:`study.pilots.PilotConfig.as_dict`). ``goals``: each repeat's goals
+    (None: the balanced cycle, :func:`~study.simeval.conditions.run_condition`);
+    ``records``: return every episode's outcome and metrics too (``"episodes"``)."""
 
     key: str
     task: str
@@ -60,6 +62,8 @@ class CellJob:
     seed: int
     checkpoint: str | None = None
     batch_size: int | None = None
+    goals: tuple[tuple[str, ...], ...] | None = None
+    records: bool = False
 
     def config(self) -> CopilotConfig:
         return CopilotConfig(**self.copilot)
@@ -76,7 +80,8 @@ class CellJob:
 
 
 def execute_job(job: CellJob) -> dict[str, Any]:
-    """Run one job; its per-repeat measures, summary, timing and network work."""
+    """Run one job; its per-repeat measures, summary, timing and network work (and, with
+    ``job.records``, each repeat's episodes: goal, seed, outcome, metrics)."""
     run = run_condition(
         job.task,
         PilotConfig.from_dict(job.pilot),
@@ -86,8 +91,9 @@ def execute_job(job: CellJob) -> dict[str, Any]:
         job.seed,
         job.checkpoint,
         batch_size=job.batch_size,
+        goal_lists=job.goals,
     )
-    return {
+    out: dict[str, Any] = {
         "key": job.key,
         "summary": run.summary(),
         "per_repeat": run.per_repeat(),
@@ -97,6 +103,15 @@ def execute_job(job: CellJob) -> dict[str, Any]:
         "network_rows": run.network_rows,
         "pid": os.getpid(),
     }
+    if job.records:
+        out["episodes"] = [
+            [
+                {"goal": e.goal, "seed": e.seed, "outcome": e.outcome, "metrics": e.metrics}
+                for e in rep
+            ]
+            for rep in run.repeats
+        ]
+    return out
 
 
 def cost_rank(job: CellJob) -> tuple[int, float]:

@@ -749,18 +749,33 @@ def power_csv(result: dict[str, Any]) -> str:
 
 
 def power_figure(result: dict[str, Any]) -> Figure:
-    """Power against participants: one panel per measure, one line per comparison (with its
-    Monte-Carlo error as error bars), the conventional 0.8 dashed."""
+    """Power against participants: one panel per measure, one line per comparison with its
+    Monte-Carlo error as error bars (a pair's colour is the same in every panel and for both of
+    its tests: rank-sum solid, signed-rank dashed; the omnibus tests black), 0.8 dotted, and one
+    legend for all panels below them."""
     from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
     measures = _measure_order(result) or ["success"]
+    pairs = list(dict.fromkeys((r["a"], r["b"]) for r in result["power"] if r["a"] != "*"))
+    cmap = "tab10" if len(pairs) <= 10 else "tab20"
+
+    def colour(a: str, b: str) -> Any:
+        if a == "*":
+            return "black"
+        from matplotlib import colormaps
+
+        return colormaps[cmap](pairs.index((a, b)) % (10 if cmap == "tab10" else 20))
+
     cols = min(3, len(measures))
     rows_n = math.ceil(len(measures) / cols)
-    fig = Figure(figsize=(5.2 * cols, 3.8 * rows_n + 0.4), layout="constrained")
+    legend_rows = math.ceil((len(pairs) + 1) / 2)
+    height = 3.4 * rows_n + 0.5 + 0.22 * legend_rows
+    fig = Figure(figsize=(5.2 * cols, height), layout="constrained")
     axes = fig.subplots(rows_n, cols, squeeze=False).ravel()
     for ax, measure in zip(axes, measures, strict=False):
         rows = [r for r in result["power"] if r["measure"] == measure]
-        for i, name in enumerate(dict.fromkeys(r["comparison"] for r in rows)):
+        for name in dict.fromkeys(r["comparison"] for r in rows):
             mine = sorted(
                 (r for r in rows if r["comparison"] == name), key=lambda r: r["participants"]
             )
@@ -771,9 +786,8 @@ def power_figure(result: dict[str, Any]) -> Figure:
                 marker="o",
                 markersize=3,
                 capsize=2,
-                linestyle="--" if mine and mine[0]["level"] == "participants" else "-",
-                color=f"C{i % 10}",
-                label=name,
+                linestyle="--" if mine[0]["level"] == "participants" else "-",
+                color=colour(mine[0]["a"], mine[0]["b"]),
             )
         ax.axhline(0.8, color="grey", linewidth=0.8, linestyle=":")
         ax.set_ylim(-0.03, 1.03)
@@ -781,12 +795,14 @@ def power_figure(result: dict[str, Any]) -> Figure:
         ax.set_xlabel("participants")
         ax.set_ylabel(f"P(p < {result['alpha']:g})")
         ax.set_title(MEASURES[measure].label, fontsize=10)
-        ax.legend(fontsize=6, loc="best")
     for ax in axes[len(measures) :]:
         ax.set_visible(False)
+    handles = [Line2D([], [], color="black", label="Kruskal-Wallis (solid), Friedman (dashed)")]
+    handles += [Line2D([], [], color=colour(a, b), label=f"{a} vs {b}") for a, b in pairs]
+    fig.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=7, frameon=False)
     fig.suptitle(
-        f"{result['task']}: simulated power ({result['pilot']} pilot, {result['sims']} datasets, "
-        f"pool {result['pool']}; dashed: per-participant tests)",
+        f"{result['task']}: simulated power ({result['pilot']} pilot, {result['sims']} datasets "
+        f"per count, pool {result['pool']}); pairs: rank-sum solid, signed-rank dashed, Holm",
         fontsize=10,
     )
     return fig

@@ -108,12 +108,14 @@ PARAMETER_BOUNDS: dict[str, tuple[float, float]] = {
 
 @dataclass(frozen=True)
 class FitPlan:
-    """What a fit varies: ``free`` (within :data:`PARAMETER_BOUNDS`) from ``start``; every other
-    parameter is the task's default human model with ``fixed`` applied."""
+    """What a fit varies: ``free`` (within :data:`PARAMETER_BOUNDS`, or the plan's own
+    ``limits``) from ``start``; every other parameter is the task's default human model with
+    ``fixed`` applied."""
 
     free: tuple[str, ...]
     start: dict[str, float] = field(default_factory=dict)
     fixed: dict[str, float] = field(default_factory=dict)
+    limits: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         unknown = [n for n in self.free if n not in PARAMETER_BOUNDS]
@@ -128,7 +130,7 @@ class FitPlan:
         return HumanModel.for_task(task).with_overrides({**self.fixed, **self.start})
 
     def bounds(self) -> list[tuple[float, float]]:
-        return [PARAMETER_BOUNDS[n] for n in self.free]
+        return [self.limits.get(n, PARAMETER_BOUNDS[n]) for n in self.free]
 
 
 #: The parameters each task's fit to the paper varies, and from where.
@@ -136,11 +138,13 @@ class FitPlan:
 #: - The car: its reaction lag and overshoot (slow corrections, over-steering). The paper's row
 #:   (success and crash only) is also matched by noise large enough to leave the road on the
 #:   straight within seconds: a pilot that carries no goal for a copilot to follow.
-#: - The arm tasks: speed, rests and the misjudged depth of the gripper; Block Choice also how
-#:   fast that misjudgement changes, which sets how often a descent bumps the table or the block.
-#: - Drawers also: first heading for the wrong drawer or object, noticed after 30 s on average
-#:   (a person who misread the prompt finds out when the wrong drawer is open or the wrong
-#:   object is in hand).
+#: - Block Choice: speed, rests, the misjudged depth of the gripper and how fast that
+#:   misjudgement changes, which sets how often a descent bumps the table or the block.
+#: - Drawers: the gain within 0.3–0.7 (under the paper's corruption the pilot succeeds only in a
+#:   narrow band of speeds: slower runs out of time, faster knocks things over), the overshoot,
+#:   and first heading for the wrong drawer or object, noticed after 30 s on average (a person
+#:   who misread the prompt finds out when the wrong drawer is open or the wrong object is in
+#:   hand). Rests and a depth error only cost it success, which it already lacks.
 FIT_PLANS: dict[str, FitPlan] = {
     "intersection": FitPlan(free=("lag_frames", "overshoot"), start={"lag_frames": 2}),
     "block-choice": FitPlan(
@@ -148,15 +152,10 @@ FIT_PLANS: dict[str, FitPlan] = {
         start={"gain": 0.4, "pause_rate": 0.1, "depth_error": 0.03, "depth_error_s": 2.0},
     ),
     "drawers": FitPlan(
-        free=("gain", "pause_rate", "depth_error", "wrong_place_rate", "wrong_object_rate"),
-        start={
-            "gain": 0.6,
-            "pause_rate": 0.1,
-            "depth_error": 0.01,
-            "wrong_place_rate": 0.15,
-            "wrong_object_rate": 0.4,
-        },
+        free=("gain", "overshoot", "wrong_place_rate", "wrong_object_rate"),
+        start={"gain": 0.5, "wrong_place_rate": 0.1, "wrong_object_rate": 0.3},
         fixed={"notice_s": 30.0},
+        limits={"gain": (0.3, 0.7)},
     ),
 }
 
@@ -171,6 +170,7 @@ def fit_plan(task: str, free: Sequence[str] | None = None) -> FitPlan:
         free=tuple(free),
         start={k: v for k, v in plan.start.items() if k in free},
         fixed={k: v for k, v in plan.fixed.items() if k not in free},
+        limits={k: v for k, v in plan.limits.items() if k in free},
     )
 
 

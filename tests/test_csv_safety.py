@@ -19,7 +19,7 @@ from analysis.synthetic import SyntheticConfig, synthetic_long_table
 from study.bots import BotConfig, run_bot_session
 from study.db import open_database
 from study.session.flow import Flow
-from study.simeval.compare import _csv_text
+from study.simeval.compare import csv_text
 from study.simeval.sweep import _table_csv
 from study.store import add_participant, create_study
 from study.testing import quick_study
@@ -115,7 +115,7 @@ def test_analysis_and_simulated_comparison_csvs_neutralise_labels() -> None:
     tables = to_csv(analyze_frame(frame, AnalysisConfig()))
     labels = {r["condition"] for r in _rows(tables["descriptives.csv"])}
     assert "'=1+1" in labels and "=1+1" not in labels
-    compare = _rows(_csv_text([{"label": "@x", "gamma": -0.5}], ["label", "gamma"]))
+    compare = _rows(csv_text([{"label": "@x", "gamma": -0.5}], ["label", "gamma"]))
     assert compare == [{"label": "'@x", "gamma": "-0.5"}]
     failures = _rows(_table_csv([{"key": "user-0.1", "error": "-1 is not a rate"}]))
     assert failures == [{"key": "user-0.1", "error": "'-1 is not a rate"}]

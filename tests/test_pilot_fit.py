@@ -147,3 +147,25 @@ def test_a_paper_fit_is_reproducible_and_reports_every_residual() -> None:
     assert a.evaluations <= 6 and set(a.residuals) == {"success_rate", "crash_rate"}
     for m, r in a.residuals.items():
         assert r == pytest.approx(a.simulated[m] - PAPER_NO_COPILOT["intersection"][m])
+
+
+def test_the_shipped_calibrated_pilots_hold_their_fit() -> None:
+    from sim.tasks import TASK_NAMES
+    from study.pilots import HumanModel, calibrated_fit
+
+    for task in TASK_NAMES:
+        fit = calibrated_fit(task)
+        assert set(fit["residuals"]) == set(PAPER_NO_COPILOT[task]) == set(fit["targets"])
+        for measure, residual in fit["residuals"].items():
+            assert residual == pytest.approx(fit["simulated"][measure] - fit["targets"][measure])
+        assert fit["command"].startswith(f"disco pilots fit --paper {task} ")
+        pilot = PilotConfig.named("calibrated", task)
+        assert pilot.human == HumanModel.from_dict(fit["human"])
+        assert pilot.corruption.kind == "paper"
+    shown = subprocess.run(
+        [sys.executable, "-m", "app.cli", "pilots", "show", "calibrated", "--task", "drawers"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert json.loads(shown.stdout)["fit"]["task"] == "drawers"

@@ -405,7 +405,8 @@ def to_markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _csv_text(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:
+def csv_text(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:
+    """``rows`` as spreadsheet-safe CSV with ``columns`` (the compare and power tables)."""
     buf = io.StringIO()
     writer = csv.DictWriter(
         buf, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n"
@@ -431,7 +432,7 @@ def conditions_csv(result: dict[str, Any]) -> str:
     columns += ["rho", "beta", "seeding", *measures]
     columns += [f"per_repeat_{short_name(m)}" for m in measures] + ["seconds"]
     common = {k: result[k] for k in ("task", "pilot", "episodes", "repeats", "seed")}
-    return _csv_text([{**common, **c} for c in result["conditions"]], columns)
+    return csv_text([{**common, **c} for c in result["conditions"]], columns)
 
 
 def tests_csv(result: dict[str, Any]) -> str:
@@ -442,7 +443,7 @@ def tests_csv(result: dict[str, Any]) -> str:
     ]
     rows += [{"test": result["test"], **t} for t in result["tests"]]
     columns = ["test", "measure", "a", "b", "statistic", "p", "p_holm", "significant"]
-    return _csv_text(rows, [*columns, "U", "rank_biserial", "epsilon_sq", "note"])
+    return csv_text(rows, [*columns, "U", "rank_biserial", "epsilon_sq", "note"])
 
 
 def write_outputs(result: dict[str, Any], out_dir: str | Path) -> list[Path]:

@@ -52,7 +52,7 @@ from sim.version import code_version, library_versions
 from study.config import ConditionConfig, StudyConfig
 from study.order import plan_sequence
 from study.pilots import PilotConfig
-from study.simeval.compare import _csv_text
+from study.simeval.compare import csv_text
 from study.simeval.errors import SimEvalError
 from study.simeval.jobs import CellJob, run_jobs, snapshot
 
@@ -745,7 +745,7 @@ def to_markdown(result: dict[str, Any]) -> str:
 
 def power_csv(result: dict[str, Any]) -> str:
     """One row per participant count, measure and comparison."""
-    return _csv_text(result["power"], POWER_COLUMNS)
+    return csv_text(result["power"], POWER_COLUMNS)
 
 
 def power_figure(result: dict[str, Any]) -> Figure:

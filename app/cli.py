@@ -869,6 +869,9 @@ def power(
 
     counts = pw.parse_participants(participants)
     settings = pw.PowerSettings(counts, sims, pool, alpha, test, seed, common_seeds)
+    from study.pilots import parse_pilot_sets
+
+    parse_pilot_sets(pilot_set)  # a typo fails before the checkpoints load
     plan = pw.load_plan(config, study, db)
     pilot_cfg = cli_pilot(pilot, plan.task, pilot_set, db)
     if out is not None:

@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 
 from core.kinds import SEEDINGS, Seeding
 from sim.expert import Expert
@@ -216,6 +217,11 @@ class TaskSpec:
     @property
     def action_dim(self) -> int:
         return len(self.action_fields)
+
+    @property
+    def motion_mask(self) -> np.ndarray:
+        """Which action elements move the robot (all but the gripper, which is a button)."""
+        return np.array([f != "dgripper" for f in self.action_fields])
 
     @property
     def max_frames(self) -> int:

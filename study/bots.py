@@ -75,7 +75,8 @@ class BotConfig(BaseModel):
         """What a bot participant's event records of its pilot."""
         if self.pilot is not None:
             return {k: self.pilot[k] for k in ("kind", "human", "overrides") if k in self.pilot}
-        return {"kind": self.human, "human": asdict(self.human_model(task)), "overrides": {}}
+        kind = "clean" if self.human == "perfect" else "corrupted"  # the pilots with this human
+        return {"kind": kind, "human": asdict(self.human_model(task)), "overrides": {}}
 
 
 def synthetic_answers(

@@ -88,12 +88,14 @@ def run_episodes(
     record_positions: bool = False,
     progress: bool = False,
     on_frame: Callable[[], None] | None = None,
+    on_input: Callable[[np.ndarray], None] | None = None,
 ) -> tuple[list[EpisodeRecord], dict[str, Any]]:
     """Run one batch of episodes to the end; one copilot call per frame for the whole batch.
 
     Returns the episode records and the copilot's counters / latencies for the batch.
     ``on_frame()`` is called before each frame (a background evaluation may wait there: the
-    copilots' virtual clock counts frames, not seconds, so waiting changes nothing).
+    copilots' virtual clock counts frames, not seconds, so waiting changes nothing);
+    ``on_input(raw)`` gets each frame's raw pilot input of the episodes still running.
     """
     batch = make_batch(task, len(seeds), record_positions=record_positions)
     obs = batch.reset(goals, seeds)
@@ -110,7 +112,9 @@ def run_episodes(
             break
         if on_frame is not None:
             on_frame()
-        _, user = pilots.act(obs)
+        raw, user = pilots.act(obs)
+        if on_input is not None:
+            on_input(raw[~batch.done])
         action, info = copilot.step(obs, user, active=~batch.done)
         obs = batch.step(action)
         if info is not None:

@@ -35,10 +35,9 @@ from typing import Any
 import numpy as np
 
 from sim.tasks import balanced_goals, task_spec
-from sim.vector import make_batch
 from study.corruption import CorruptionConfig
-from study.evaluation import ConditionResult, episode_seeds
-from study.pilots import HumanModel, PilotConfig, SurrogatePilots
+from study.evaluation import ConditionResult, episode_seeds, run_episodes
+from study.pilots import HumanModel, PilotConfig, inert_parameters
 
 #: Residual scale of a rate (a binomial standard error at about 100 trials).
 RATE_SCALE = 0.05
@@ -125,6 +124,8 @@ class FitPlan:
             )
         if not self.free:
             raise PilotFitError("the fit varies no parameter")
+        if len(set(self.free)) != len(self.free):
+            raise PilotFitError(f"the fit names a parameter twice: {list(self.free)}")
 
     def base(self, task: str) -> HumanModel:
         return HumanModel.for_task(task).with_overrides({**self.fixed, **self.start})
@@ -166,6 +167,9 @@ def fit_plan(task: str, free: Sequence[str] | None = None) -> FitPlan:
     plan = FIT_PLANS[task_spec(task).name]
     if free is None:
         return plan
+    inert = sorted(set(free) & inert_parameters(task))
+    if inert:
+        raise PilotFitError(f"cannot fit {inert} on {task}: they change nothing there")
     return FitPlan(
         free=tuple(free),
         start={k: v for k, v in plan.start.items() if k in free},
@@ -180,6 +184,23 @@ def residual_scale(measure: str, target: float) -> float:
     return max(abs(target) * RELATIVE_SCALE, MIN_SCALE)
 
 
+def input_statistics(raw_blocks: Sequence[np.ndarray], task: str) -> dict[str, float | None]:
+    """``input_mean_abs`` and ``input_rest_fraction`` of raw input frames (blocks of
+    ``(frames, action_dim)``: a trial's, or a batch's active rows of one frame)."""
+    motion = task_spec(task).motion_mask
+    abs_sum = rest = frames = 0.0
+    for raw in raw_blocks:
+        m = np.abs(np.asarray(raw, dtype=np.float64)[:, motion])
+        if not m.size:
+            continue
+        abs_sum += float(m.mean(axis=1).sum())
+        rest += float((m.max(axis=1) < REST_LEVEL).sum())
+        frames += m.shape[0]
+    if not frames:
+        return {"input_mean_abs": None, "input_rest_fraction": None}
+    return {"input_mean_abs": abs_sum / frames, "input_rest_fraction": rest / frames}
+
+
 def simulate_no_copilot(
     task: str,
     pilot: PilotConfig,
@@ -187,34 +208,34 @@ def simulate_no_copilot(
     seed: int = 0,
     goals: Sequence[str] | None = None,
 ) -> dict[str, float | None]:
-    """``episodes`` No Copilot episodes (the corrupted input executed): the evaluation's rates
-    plus the input statistics of the raw input."""
+    """``episodes`` No Copilot episodes (the corrupted input executed; the episodes of ``disco
+    evaluate TASK`` with this pilot and seed): the evaluation's rates plus the input statistics
+    of the raw input."""
+    from policies.copilots import CopilotConfig, make_batch_copilot
+
     spec = task_spec(task)
     seeds = episode_seeds(seed, 0, episodes)
     goal_list = list(goals) if goals is not None else balanced_goals(task, episodes)
-    motion = np.array([f != "dgripper" for f in spec.action_fields])
+    copilot = make_batch_copilot(CopilotConfig.preset(spec.name, "none"), None, task=spec.name)
     records = []
-    abs_sum = rest = frames = 0.0
-    for start in range(0, episodes, spec.eval_batch):
-        chunk = slice(start, start + spec.eval_batch)
-        batch = make_batch(task, len(seeds[chunk]))
-        obs = batch.reset(goal_list[chunk], seeds[chunk])
-        pilots = SurrogatePilots(task, pilot, seeds[chunk])
-        pilots.reset(goal_list[chunk], obs)
-        for _ in range(spec.max_frames + 1):
-            if batch.done.all():
-                break
-            active = ~batch.done
-            raw, corrupted = pilots.act(obs)
-            m = np.abs(raw[active][:, motion])
-            abs_sum += float(m.mean(axis=1).sum())
-            rest += float((m.max(axis=1) < REST_LEVEL).sum())
-            frames += float(active.sum())
-            obs = batch.step(corrupted)
-        records += batch.records
+    raw_blocks: list[np.ndarray] = []
+    try:
+        for start in range(0, episodes, spec.eval_batch):
+            chunk = slice(start, start + spec.eval_batch)
+            done, _ = run_episodes(
+                spec.name,
+                pilot,
+                copilot,
+                goal_list[chunk],
+                seeds[chunk],
+                copilot_seed=seeds[chunk][0],
+                on_input=raw_blocks.append,
+            )
+            records += done
+    finally:
+        copilot.close()
     out: dict[str, float | None] = dict(ConditionResult(records).rates())
-    out["input_mean_abs"] = abs_sum / frames if frames else None
-    out["input_rest_fraction"] = rest / frames if frames else None
+    out.update(input_statistics(raw_blocks, task))
     return out
 
 

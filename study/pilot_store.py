@@ -13,10 +13,11 @@ a built-in kind (``clean``, ``corrupted``, ``broken-pedal``, ``calibrated``), el
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from sqlalchemy import Engine, select
+from sqlalchemy.exc import IntegrityError
 
 from core.kinds import PILOT_KINDS
 from sim.tasks import task_spec
@@ -25,7 +26,7 @@ from study.corruption import CorruptionConfig
 from study.db import read_transaction, transaction
 from study.errors import NotFoundError
 from study.models import Condition, Participant, PilotModel, StudySession, Trajectory, Trial
-from study.pilot_fit import REST_LEVEL, FitResult, fit_human_model, fit_plan
+from study.pilot_fit import FitResult, fit_human_model, fit_plan, input_statistics
 from study.pilots import HumanModel, PilotConfig, PilotConfigError
 from study.store import get_study, study_config
 from study.trajectory import Frames
@@ -34,6 +35,20 @@ from study.trajectory import Frames
 NO_COPILOT_LABEL = "No Copilot"
 #: Fewer completed trials than this cannot pin a rate down; the fit refuses.
 MIN_TRIALS = 5
+
+
+class _Fitted(NamedTuple):
+    """One completed trial a study fit reads."""
+
+    trial_id: int
+    participant: int
+    goal: str
+    outcome: str | None
+    time_s: float | None
+    collisions: int | None
+    correct_drawer: bool | None
+    correct_object: bool | None
+    raw: np.ndarray | None  # the recorded raw input, (frames, action_dim)
 
 
 class PilotStoreError(ValueError):
@@ -86,7 +101,17 @@ def study_targets(
         task = study.task
         corruption = cfg.corruption.runtime()
         records = [
-            (t.outcome, t.time_s, t.collisions, t.correct_drawer, t.correct_object, t.goal, tr, p)
+            _Fitted(
+                t.id,
+                p,
+                t.goal,
+                t.outcome,
+                t.time_s,
+                t.collisions,
+                t.correct_drawer,
+                t.correct_object,
+                None if tr is None else Frames.decode(tr.data, tr.encoding).raw,
+            )
             for t, tr, p in rows
         ]
     if len(records) < MIN_TRIALS:
@@ -95,8 +120,7 @@ def study_targets(
             f"(participants who withdrew{'' if include_bots else ' and bots'} left out); "
             f"a fit needs at least {MIN_TRIALS}"
         )
-    spec = task_spec(task)
-    outcomes = [r[0] for r in records]
+    outcomes = [r.outcome for r in records]
     n = len(records)
     # The timeout rate is what the other outcomes leave; it is not a target of its own.
     targets: dict[str, float] = {
@@ -105,36 +129,31 @@ def study_targets(
     }
     if task == "intersection":
         targets["crash_rate"] = outcomes.count("crash") / n
-    times = [float(r[1]) for r in records if r[1] is not None]
-    if times:
-        targets["mean_time_s"] = float(np.mean(times))
-    collisions = [float(r[2]) for r in records if r[2] is not None]
-    if collisions:
-        targets["mean_collisions"] = float(np.mean(collisions))
-    for key, idx in (("correct_drawer_rate", 3), ("correct_object_rate", 4)):
-        values = [float(bool(r[idx])) for r in records if r[idx] is not None]
-        if values and task == "drawers":
-            targets[key] = float(np.mean(values))
-    motion = np.array([f != "dgripper" for f in spec.action_fields])
-    abs_sum = rest = frames = 0.0
-    for *_, traj, _ in records:
-        if traj is None:
-            continue
-        raw = np.abs(Frames.decode(traj.data, traj.encoding).raw[:, motion])
-        if raw.size:
-            abs_sum += float(raw.mean(axis=1).sum())
-            rest += float((raw.max(axis=1) < REST_LEVEL).sum())
-            frames += raw.shape[0]
-    if frames:
-        targets["input_mean_abs"] = abs_sum / frames
-        targets["input_rest_fraction"] = rest / frames
+    for key, values in (
+        ("mean_time_s", [r.time_s for r in records]),
+        ("mean_collisions", [r.collisions for r in records]),
+    ):
+        known = [float(v) for v in values if v is not None]
+        if known:
+            targets[key] = float(np.mean(known))
+    if task == "drawers":
+        for key, values in (
+            ("correct_drawer_rate", [r.correct_drawer for r in records]),
+            ("correct_object_rate", [r.correct_object for r in records]),
+        ):
+            known = [float(bool(v)) for v in values if v is not None]
+            if known:
+                targets[key] = float(np.mean(known))
+    stats = input_statistics([r.raw for r in records if r.raw is not None], task)
+    targets.update({k: v for k, v in stats.items() if v is not None})
     return {
         "task": task,
         "targets": targets,
         "corruption": corruption,
-        "goals": [r[5] for r in records],
+        "goals": [r.goal for r in records],
         "trials": n,
-        "participants": len({r[7] for r in records}),
+        "trial_ids": [r.trial_id for r in records],
+        "participants": len({r.participant for r in records}),
         "condition": condition,
     }
 
@@ -153,10 +172,11 @@ def fit_study_pilot(
     on_evaluation: Callable[[int, float], None] | None = None,
 ) -> tuple[dict[str, Any], FitResult]:
     """Fit the human model to a study's trials (see the module docstring); (data, fit).
-    ``episodes`` per evaluation default: the number of trials, repeated over their goals."""
+    ``episodes`` per evaluation default: the number of trials (at least 20), cycling through
+    their goals."""
     data = study_targets(engine, study_id, condition, include_bots)
     goals = data["goals"]
-    n = episodes or max(len(goals), 20)
+    n = max(len(goals), 20) if episodes is None else episodes
     sim_goals = [goals[i % len(goals)] for i in range(n)]
     result = fit_human_model(
         data["task"],
@@ -175,14 +195,28 @@ def fit_study_pilot(
 
 def save_pilot(engine: Engine, name: str, result: FitResult, source: dict[str, Any]) -> PilotModel:
     """Store a fitted pilot under ``name`` (unique; built-in kinds are reserved)."""
+    name = check_name_free(engine, name)
+    try:
+        return _insert(engine, name, result, source)
+    except IntegrityError:  # stored by another process since the check
+        raise PilotStoreError(f"a pilot named {name!r} exists; choose another name") from None
+
+
+def check_name_free(engine: Engine, name: str) -> str:
+    """``name`` stripped, if a new pilot may take it (before a fit spends minutes on it)."""
     name = name.strip()
-    if not name or len(name) > 120:
-        raise PilotStoreError("a pilot name must be 1-120 characters")
+    if not name or len(name) > 120 or not name.isprintable():
+        raise PilotStoreError("a pilot name must be 1-120 printable characters")
     if name in PILOT_KINDS:
         raise PilotStoreError(f"{name!r} is a built-in pilot kind; choose another name")
-    with transaction(engine) as db:
+    with read_transaction(engine) as db:
         if db.scalars(select(PilotModel).where(PilotModel.name == name)).first() is not None:
             raise PilotStoreError(f"a pilot named {name!r} exists; choose another name")
+    return name
+
+
+def _insert(engine: Engine, name: str, result: FitResult, source: dict[str, Any]) -> PilotModel:
+    with transaction(engine) as db:
         row = PilotModel(
             name=name,
             task=result.task,

@@ -15,7 +15,8 @@ The human model acts on what the pilot sees and on what it pushes:
   AR(1) noise, and pauses (``pause_rate`` per second, ``pause_s`` long on average) in which the
   hands rest.
 
-Every new behaviour defaults to off, so ``HumanModel()`` is the model of the ``corrupted`` pilot.
+Every behaviour beyond lag, gain, overshoot and noise defaults to off, so
+``HumanModel.for_task(task)`` is the ``corrupted`` pilot's model as it always was.
 
 Pilot kinds (the ``--pilot`` flag): ``clean`` — the expert alone, no imperfection, no corruption;
 ``corrupted`` — imperfect human + the paper's corruption; ``broken-pedal`` — imperfect human +
@@ -138,6 +139,8 @@ def _coerce(name: str, value: Any) -> float | int:
         number = float(value)
     except (TypeError, ValueError):
         raise PilotConfigError(f"human.{name} must be a number, got {value!r}") from None
+    if not math.isfinite(number):
+        raise PilotConfigError(f"human.{name} must be a finite number, got {value!r}")
     if name == "lag_frames":
         if number != int(number):
             raise PilotConfigError(f"human.lag_frames must be a whole number, got {value!r}")
@@ -160,6 +163,30 @@ def parse_pilot_sets(items: list[str] | tuple[str, ...] | None) -> dict[str, flo
         out[name] = _coerce(name, value.strip())
     HumanModel().with_overrides(out)  # range checks
     return out
+
+
+def inert_parameters(task: str) -> set[str]:
+    """The human-model parameters that change nothing on ``task``: the depth error where the task
+    has no line of sight to misjudge, a mistaken object or place where its goals have none."""
+    spec = task_spec(task)
+    inert: set[str] = set()
+    if not spec.depth_axis:
+        inert |= {"depth_error", "depth_error_s"}
+    parts = [spec.goal_parts(g) for g in spec.goals]
+    if all(o is None for o, _ in parts):
+        inert.add("wrong_object_rate")
+    if all(p is None for _, p in parts):
+        inert.add("wrong_place_rate")
+    if {"wrong_object_rate", "wrong_place_rate"} <= inert:
+        inert.add("notice_s")
+    return inert
+
+
+def check_applies(overrides: dict[str, float] | set[str], task: str) -> None:
+    """:class:`PilotConfigError` for a parameter set on ``task`` where it changes nothing."""
+    inert = sorted(set(overrides) & inert_parameters(task))
+    if inert:
+        raise PilotConfigError(f"{', '.join(inert)} change(s) nothing on {task}")
 
 
 @cache
@@ -191,7 +218,7 @@ class PilotConfig:
     kind: str = "corrupted"
     human: HumanModel = field(default_factory=HumanModel)
     corruption: CorruptionConfig = field(default_factory=CorruptionConfig)
-    overrides: dict[str, float] = field(default_factory=dict)
+    overrides: dict[str, float] = field(default_factory=dict, hash=False)
 
     @classmethod
     def named(
@@ -211,6 +238,7 @@ class PilotConfig:
             base = cls("calibrated", human, CorruptionConfig.preset("paper"))
         else:
             raise PilotConfigError(f"unknown pilot {kind!r}; expected one of {list(PILOT_KINDS)}")
+        check_applies(overrides or {}, task)
         return base.with_overrides(overrides or {})
 
     def with_overrides(self, overrides: dict[str, float]) -> PilotConfig:
@@ -261,7 +289,7 @@ class SurrogatePilots:
         self._noise: np.ndarray | None = None
         self._lag: list[np.ndarray] = []
         self._previous: np.ndarray | None = None
-        self._motion = np.array([f != "dgripper" for f in self.spec.action_fields])
+        self._motion = self.spec.motion_mask
         self._depth_idx = np.array(
             [self.spec.obs_fields.index(f) for f, _ in self.spec.depth_axis], dtype=np.int64
         )
@@ -292,7 +320,9 @@ class SurrogatePilots:
             if wrong_obj or wrong_place:
                 first = self._mistaken(goal, wrong_obj, wrong_place, rng)
             if first != goal:
-                self._notice_frame[i] = max(1, int(round(notice / dt)))
+                # act() counts frames from 1 and switches before acting: the mistaken goal
+                # drives the first max(1, notice / dt) frames
+                self._notice_frame[i] = 1 + max(1, int(round(notice / dt)))
             self._goals.append(first)
         self._frame = 0
         self._pause_left = np.zeros(self.n, dtype=np.int64)

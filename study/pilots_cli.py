@@ -58,7 +58,13 @@ def pilots_fit(
 
     if (paper is None) == (study is None):
         raise PilotStoreError("give exactly one of --paper TASK and --study ID")
+    if paper is not None and (name is not None or include_bots or condition != "No Copilot"):
+        raise PilotStoreError("--name, --condition and --include-bots are for --study fits")
+    if study is not None and write_calibrated:
+        raise PilotStoreError("--write-calibrated is for --paper fits")
     free_list = None if free is None else [f.strip() for f in free.split(",") if f.strip()]
+    if free_list is not None and len(set(free_list)) != len(free_list):
+        raise PilotStoreError(f"--free names a parameter twice: {free}")
     bar = tqdm(total=evaluations, desc="fit", unit="eval", leave=False)
 
     def tick(n: int, value: float) -> None:
@@ -74,7 +80,7 @@ def pilots_fit(
                 task,
                 PAPER_NO_COPILOT[task],
                 plan=fit_plan(task, free_list),
-                episodes=episodes or 40,
+                episodes=40 if episodes is None else episodes,
                 seed=seed,
                 max_evaluations=evaluations,
                 design_points=design,
@@ -91,12 +97,12 @@ def pilots_fit(
                 out["written"] = str(_write_calibrated(task, out, command))
         else:
             from study.db import open_database
-            from study.pilot_store import fit_study_pilot, save_pilot
+            from study.pilot_store import check_name_free, fit_study_pilot, save_pilot
 
-            if write_calibrated:
-                raise PilotStoreError("--write-calibrated is for --paper fits")
             assert study is not None
             engine = open_database(db)
+            if name is not None:
+                name = check_name_free(engine, name)
             data, result = fit_study_pilot(
                 engine,
                 study,
@@ -113,6 +119,7 @@ def pilots_fit(
                 "study": study,
                 "condition": condition,
                 "trials": data["trials"],
+                "trial_ids": data["trial_ids"],
                 "participants": data["participants"],
                 "include_bots": include_bots,
             }

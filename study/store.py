@@ -247,11 +247,11 @@ def insert_participant(
             actor=actor,
             kind="participant-added",
             detail={
+                **(detail or {}),
                 "participant": code,
                 "is_pilot": is_pilot,
                 "is_bot": is_bot,
                 "source": p.source,
-                **(detail or {}),
             },
         )
     )

@@ -121,6 +121,18 @@ def test_cli_fits_a_study_and_a_stored_pilot_drives_evaluate(
     )
     assert bad.returncode == 2 and "no condition 'Nope'" in bad.stderr
     assert "Traceback" not in bad.stderr
+    for args, message in [
+        (["--paper", "intersection", "--name", "x"], "are for --study fits"),
+        (["--study", str(study_id), "--name", "mine"], "a pilot named 'mine' exists"),
+        (["--study", str(study_id), "--include-bots", "--free", "gain,gain"], "twice"),
+        (["--study", str(study_id), "--include-bots", "--free", "depth_error"], "change nothing"),
+        (["--paper", "intersection", "--episodes", "0"], "episodes"),
+    ]:
+        bad = subprocess.run(
+            [*cli, "pilots", "fit", *args, "--db", db_url], capture_output=True, text=True
+        )
+        assert bad.returncode == 2 and message in bad.stderr, (args, bad.stderr)
+        assert "Traceback" not in bad.stderr
 
 
 def test_objective_and_plans() -> None:
@@ -159,6 +171,9 @@ def test_the_shipped_calibrated_pilots_hold_their_fit() -> None:
         for measure, residual in fit["residuals"].items():
             assert residual == pytest.approx(fit["simulated"][measure] - fit["targets"][measure])
         assert fit["command"].startswith(f"disco pilots fit --paper {task} ")
+        assert fit["free"] == list(FIT_PLANS[task].free)  # made by the plan the code has
+        for name, (low, high) in zip(fit["free"], FIT_PLANS[task].bounds(), strict=True):
+            assert low <= fit["human"][name] <= high
         pilot = PilotConfig.named("calibrated", task)
         assert pilot.human == HumanModel.from_dict(fit["human"])
         assert pilot.corruption.kind == "paper"

@@ -52,10 +52,23 @@ def test_parse_pilot_sets_validates_names_values_and_ranges() -> None:
         ("gain=0", "gain must be > 0"),
         ("noise_corr=1", r"in \[0, 1\)"),
         ("lag_frames=1.5", "whole number"),
-        ("pause_rate=nan", "pause_rate"),
+        ("pause_rate=nan", "finite"),
+        ("lag_frames=inf", "finite"),
+        ("lag_frames=1e300", "lag_frames must be in"),
     ]:
         with pytest.raises(PilotConfigError, match=message):
             parse_pilot_sets([bad])
+
+
+def test_a_parameter_that_changes_nothing_on_a_task_is_refused() -> None:
+    for task, name in [
+        ("intersection", "depth_error"),
+        ("intersection", "wrong_object_rate"),
+        ("block-choice", "wrong_place_rate"),
+    ]:
+        with pytest.raises(PilotConfigError, match=f"{name} change"):
+            PilotConfig.named("corrupted", task, {name: 0.1})
+    PilotConfig.named("corrupted", "drawers", {"wrong_place_rate": 0.1, "depth_error": 0.01})
 
 
 def test_overrides_are_applied_and_recorded() -> None:

@@ -161,8 +161,8 @@ def test_pool_goals_seeds_and_corruption() -> None:
 
 
 def test_null_case_rejects_at_most_alpha() -> None:
-    """Two identical No Copilot conditions: every comparison's rejection rate is within
-    3 Monte-Carlo errors of α."""
+    """Two identical No Copilot conditions: every comparison's rejection rate is at most α plus
+    3 Monte-Carlo errors."""
     plan = _plan()
     settings = PowerSettings((6, 8), sims=100, pool=40, alpha=0.05, seed=1)
     pilot = PilotConfig.named("corrupted", "intersection")

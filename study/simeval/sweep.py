@@ -275,6 +275,12 @@ def _check_manifest(out: Path, shared: dict[str, Any]) -> None:
             old = json.loads(path.read_text(encoding="utf-8"))["shared"]
         except (OSError, ValueError, KeyError, TypeError):
             raise SimEvalError(f"{path} is not a sweep manifest; use an empty --out") from None
+        if "pilot_config" not in old and "pilot" in old:
+            # a manifest written before pilots carried their config ran the named pilot
+            try:
+                old["pilot_config"] = PilotConfig.named(old["pilot"], shared["task"]).as_dict()
+            except ValueError:
+                pass
         diff = [f"{k} {old.get(k)!r} -> {v!r}" for k, v in shared.items() if old.get(k) != v]
         if diff:
             raise SimEvalError(

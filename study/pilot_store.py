@@ -18,6 +18,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from sqlalchemy import Engine, select
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
 
 from core.kinds import PILOT_KINDS
 from sim.tasks import task_spec
@@ -233,12 +234,14 @@ def _insert(engine: Engine, name: str, result: FitResult, source: dict[str, Any]
 
 
 def list_pilots(engine: Engine) -> list[dict[str, Any]]:
+    """Every stored pilot's summary, oldest first."""
     with read_transaction(engine) as db:
         rows = db.scalars(select(PilotModel).order_by(PilotModel.id)).all()
         return [pilot_summary(r) for r in rows]
 
 
 def pilot_summary(row: PilotModel) -> dict[str, Any]:
+    """What ``disco pilots list`` shows of a stored pilot."""
     return {
         "name": row.name,
         "task": row.task,
@@ -251,21 +254,25 @@ def pilot_summary(row: PilotModel) -> dict[str, Any]:
     }
 
 
+def _find(db: Session, name: str) -> PilotModel:
+    row = db.scalars(select(PilotModel).where(PilotModel.name == name)).first()
+    if row is None:
+        raise NotFoundError(f"no stored pilot named {name!r} (disco pilots list)")
+    return row
+
+
 def get_pilot(engine: Engine, name: str) -> PilotModel:
+    """The stored pilot ``name`` (detached), else :class:`NotFoundError`."""
     with read_transaction(engine) as db:
-        row = db.scalars(select(PilotModel).where(PilotModel.name == name)).first()
-        if row is None:
-            raise NotFoundError(f"no stored pilot named {name!r} (disco pilots list)")
+        row = _find(db, name)
         db.expunge(row)
         return row
 
 
 def delete_pilot(engine: Engine, name: str) -> None:
+    """Delete the stored pilot ``name`` (results that used it keep its full config)."""
     with transaction(engine) as db:
-        row = db.scalars(select(PilotModel).where(PilotModel.name == name)).first()
-        if row is None:
-            raise NotFoundError(f"no stored pilot named {name!r}")
-        db.delete(row)
+        db.delete(_find(db, name))
 
 
 def resolve_pilot(

@@ -87,8 +87,10 @@ def test_the_fit_recovers_known_parameters_from_synthetic_trials(synthetic_study
 
 @pytest.mark.parametrize("db_backend", ["sqlite"])
 def test_cli_fits_a_study_and_a_stored_pilot_drives_evaluate(
-    synthetic_study, db_url: str, tmp_path
+    synthetic_study, db_url: str, tmp_path, capsys
 ) -> None:
+    from app.cli import main
+
     engine, study_id = synthetic_study
     cli = [sys.executable, "-m", "app.cli"]
     fit = subprocess.run(
@@ -128,11 +130,11 @@ def test_cli_fits_a_study_and_a_stored_pilot_drives_evaluate(
         (["--study", str(study_id), "--include-bots", "--free", "depth_error"], "change nothing"),
         (["--paper", "intersection", "--episodes", "0"], "episodes"),
     ]:
-        bad = subprocess.run(
-            [*cli, "pilots", "fit", *args, "--db", db_url], capture_output=True, text=True
-        )
-        assert bad.returncode == 2 and message in bad.stderr, (args, bad.stderr)
-        assert "Traceback" not in bad.stderr
+        # in-process, through the CLI's own entry point (the subprocesses above cover a launch)
+        with pytest.raises(SystemExit) as exit_info:
+            main(["pilots", "fit", *args, "--db", db_url])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and message in err, (args, err)
 
 
 def test_objective_and_plans() -> None:

@@ -186,7 +186,8 @@ def check_applies(overrides: dict[str, float] | set[str], task: str) -> None:
     """:class:`PilotConfigError` for a parameter set on ``task`` where it changes nothing."""
     inert = sorted(set(overrides) & inert_parameters(task))
     if inert:
-        raise PilotConfigError(f"{', '.join(inert)} change(s) nothing on {task}")
+        verb = "changes" if len(inert) == 1 else "change"
+        raise PilotConfigError(f"{', '.join(inert)} {verb} nothing on {task}")
 
 
 @cache

@@ -186,3 +186,28 @@ def test_the_shipped_calibrated_pilots_hold_their_fit() -> None:
         check=True,
     )
     assert json.loads(shown.stdout)["fit"]["task"] == "drawers"
+
+
+@pytest.mark.parametrize("db_backend", ["sqlite"])
+def test_cli_bots_drive_with_a_named_pilot_and_record_it(db_url: str, capsys) -> None:
+    from app.cli import main
+
+    engine = open_database(db_url)
+    study_id = create_study(engine, quick_study(conditions=[{"label": "A"}]))
+    with pytest.raises(SystemExit) as exit_info:  # typer exits 0 when a command is done
+        main(
+            ["bots", "--study", str(study_id), "--pilot", "calibrated"]
+            + ["--pilot-set", "overshoot=0.5", "--db", db_url]
+        )
+    assert exit_info.value.code == 0
+    assert json.loads(capsys.readouterr().out)["trials_run"] == 2
+    with transaction(engine) as db:
+        (event,) = db.scalars(select(Event).where(Event.kind == "participant-added")).all()
+        pilot = event.detail["pilot"]
+    calibrated = PilotConfig.named("calibrated", "intersection")
+    assert pilot["kind"] == "calibrated" and pilot["overrides"] == {"overshoot": 0.5}
+    assert pilot["human"]["lag_frames"] == calibrated.human.lag_frames
+    assert pilot["human"]["overshoot"] == 0.5
+    with pytest.raises(SystemExit) as exit_info:
+        main(["bots", "--study", str(study_id), "--pilot-set", "depth_error=0.1", "--db", db_url])
+    assert exit_info.value.code == 2 and "changes nothing" in capsys.readouterr().err

@@ -299,7 +299,10 @@ def fit_human_model(
     if unknown:
         raise PilotFitError(f"unknown target measure(s) {sorted(unknown)}")
     if episodes < 1 or max_evaluations < 1 or design_points < 0:
-        raise PilotFitError("episodes and max_evaluations must be >= 1, design_points >= 0")
+        raise PilotFitError(
+            f"a fit needs episodes >= 1 (got {episodes}), evaluations >= 1 (got "
+            f"{max_evaluations}) and design points >= 0 (got {design_points})"
+        )
     corruption = corruption or CorruptionConfig.preset("paper")
     names = list(plan.free)
     low = np.array([lo for lo, _ in plan.bounds()], dtype=np.float64)

@@ -42,7 +42,11 @@ def pilots_fit(
         str | None, typer.Option(help="comma-separated parameters to fit (default: the task's)")
     ] = None,
     episodes: Annotated[
-        int | None, typer.Option(help="simulated episodes per evaluation (paper default 40)")
+        int | None,
+        typer.Option(
+            help="simulated episodes per evaluation (default: fit_human_model's for --paper, "
+            "the number of trials for --study)"
+        ),
     ] = None,
     evaluations: Annotated[int, typer.Option(help="evaluations of the objective at most")] = 60,
     design: Annotated[int, typer.Option(help="Latin-hypercube points before Nelder-Mead")] = 12,
@@ -80,7 +84,7 @@ def pilots_fit(
                 task,
                 PAPER_NO_COPILOT[task],
                 plan=fit_plan(task, free_list),
-                episodes=40 if episodes is None else episodes,
+                **({} if episodes is None else {"episodes": episodes}),
                 seed=seed,
                 max_evaluations=evaluations,
                 design_points=design,

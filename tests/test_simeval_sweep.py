@@ -465,3 +465,44 @@ def test_bench_helpers() -> None:
     assert _lpt_makespan([3.0, 3.0, 2.0, 2.0, 2.0], 2) == 7.0
     assert _lpt_makespan([5.0, 1.0], 8) == 5.0
     assert matmul_peak_gflops(seconds=0.05, size=256) > 0
+
+
+def test_local_workers_end_with_the_process_that_started_them(tmp_path: Path) -> None:
+    # A parent that starts a pool of local workers and is then killed: no worker runs on.
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import os, time\n"
+        "from concurrent.futures import ProcessPoolExecutor\n"
+        "from multiprocessing import get_context\n"
+        "from study.simeval.jobs import _worker_init\n"
+        "def pid(_):\n"
+        "    return os.getpid()\n"
+        "if __name__ == '__main__':\n"
+        "    pool = ProcessPoolExecutor(2, mp_context=get_context('spawn'),\n"
+        "                               initializer=_worker_init, initargs=(os.getpid(),))\n"
+        "    list(pool.map(pid, range(4)))\n"
+        "    print(' '.join(str(p) for p in pool._processes), flush=True)\n"
+        "    time.sleep(60)\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    parent = subprocess.Popen(
+        [sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=root, env=env
+    )
+    assert parent.stdout is not None
+    workers = [int(p) for p in parent.stdout.readline().split()]
+    assert len(workers) == 2
+    parent.kill()
+    parent.wait()
+
+    def running(pid: int) -> bool:  # a zombie (killed, not yet reaped) does not run
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            return False
+        return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+    deadline = time.monotonic() + 10
+    while any(running(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(running(p) for p in workers)

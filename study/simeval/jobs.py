@@ -140,9 +140,14 @@ def _error_text(exc: BaseException) -> str:
     return last.splitlines()[0] if last else type(exc).__name__
 
 
-def _worker_init() -> None:
+def _worker_init(parent_pid: int) -> None:
+    """A local worker: one torch thread, and it ends with the process that started it (a
+    killed ``disco sweep`` leaves no worker running on)."""
     import torch
 
+    from study.job_process import die_with_parent
+
+    die_with_parent(parent_pid)
     torch.set_num_threads(1)
 
 
@@ -178,7 +183,9 @@ def run_jobs(
             tick()
         return
     ctx = get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init)
+    pool = ProcessPoolExecutor(
+        max_workers=n, mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),)
+    )
     try:
         futures = {pool.submit(execute_job, job): job for job in jobs}
         for fut in as_completed(futures):

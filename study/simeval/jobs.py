@@ -140,15 +140,19 @@ def _error_text(exc: BaseException) -> str:
     return last.splitlines()[0] if last else type(exc).__name__
 
 
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def _worker_init(parent_pid: int) -> None:
     """A local worker: one torch thread, and it ends with the process that started it (a
     killed ``disco sweep`` leaves no worker running on)."""
-    import torch
-
     from study.job_process import die_with_parent
 
     die_with_parent(parent_pid)
-    torch.set_num_threads(1)
+    _one_thread()
 
 
 def run_jobs(
@@ -219,7 +223,7 @@ def _materialize(blob: bytes) -> str:
 
 def ray_execute(job: CellJob, blob: bytes | None) -> dict[str, Any]:
     """The body of a Ray task: the job with its checkpoint taken from ``blob``."""
-    _worker_init()
+    _one_thread()  # Ray owns its workers' lifetime
     if blob is not None:
         job = replace(job, checkpoint=_materialize(blob))
     return execute_job(job)
